@@ -67,7 +67,10 @@ def rollout(envs, agent: DDPG, rng: np.random.Generator, noise: float = 0.0, ran
 
 
 def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_module: str | None = None,
-          progress: Callable[[dict], None] | None = None) -> tuple[Policy, list[dict]]:
+          progress: Callable[[dict], None] | None = None,
+          on_epoch: Callable[[Policy, list[dict]], None] | None = None) -> tuple[Policy, list[dict]]:
+    """Train DDPG + HER; `on_epoch(policy, history)` runs after every test epoch (the CLI saves a
+    checkpoint there, so a stopped run keeps its latest policy)."""
     # these networks are small: one thread is faster than two fighting the env workers for the cores
     torch.set_num_threads(1)
     env_kwargs = dict(env_kwargs or {})
@@ -102,8 +105,8 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                     stats.append(agent.update(batch) + (float(batch["reward"].mean()),))
                 agent.update_targets()
                 if progress:
-                    progress({"epoch": epoch + 1, "cycle": cycle + 1, "elapsed": time.perf_counter() - began,
-                              **(history[-1] if history else {})})
+                    progress({**(history[-1] if history else {}), "epoch": epoch + 1, "cycle": cycle + 1,
+                              "elapsed": time.perf_counter() - began})
             success = evaluate_agent(envs, agent, config.test_episodes, rng)
             history.append({"epoch": epoch + 1, "test_success": success,
                             "mean_reward": float(np.mean([s[3] for s in stats])),
@@ -111,14 +114,22 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                             "elapsed": time.perf_counter() - began})
             if progress:
                 progress(history[-1])
+            if on_epoch:
+                on_epoch(_policy(agent, env_id, env_module, env_kwargs, layout, history), history)
     finally:
         envs.close()
+    return _policy(agent, env_id, env_module, env_kwargs, layout, history), history
+
+
+def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, layout: dict,
+            history: list[dict]) -> Policy:
+    config = agent.config
     meta = {"env_id": env_id, "env_module": env_module, "env_kwargs": env_kwargs, "layout": layout,
             "hidden": config.hidden, "layers": config.layers, "clip_obs": config.clip_obs,
-            "clip_range": config.clip_range, "config": asdict(config), "history": history}
+            "clip_range": config.clip_range, "config": asdict(config), "history": list(history)}
     normalizers = {"obs_mean": agent.obs_norm.mean, "obs_std": agent.obs_norm.std,
                    "goal_mean": agent.goal_norm.mean, "goal_std": agent.goal_norm.std}
-    return Policy(agent.actor, normalizers, meta), history
+    return Policy(agent.actor, normalizers, meta)
 
 
 def evaluate_agent(envs, agent: DDPG, episodes: int, rng: np.random.Generator) -> float:

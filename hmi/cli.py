@@ -1,8 +1,8 @@
 """The `mimir` command.
 
-  mimir demo            the lever pull on the simulated rig (until the cooperation loop exists, the
-                        scripted expert does the pulling) and what happened
+  mimir demo            the cooperation challenge on the simulated rig with a scripted operator
   mimir bench sim       env steps per second and the ratio to raw MuJoCo
+  mimir bench expert    the scripted expert on LeverPull episodes
   mimir bench safety    raw against filtered commands in MuJoCo: collisions, limits, latency
   mimir lever-sensor    send (Raspberry Pi) / listen (host): the lever potentiometer over UDP
   mimir rig check       what is on the Dynamixel bus, and its health
@@ -24,6 +24,22 @@ def _headless() -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    from hmi import demo
+
+    summary = demo.run(goal_deg=args.goal_deg, lever_x=args.lever_x, agent=args.agent, policy=args.policy,
+                       seed=args.seed)
+    print(f"cooperation challenge on the simulated rig ({summary['agent']}):")
+    print(f"  goal {summary['goal_deg']:+.1f} deg, final lever angle {summary['final_angle_deg']:+.2f} deg: "
+          f"{'SUCCESS' if summary['success'] else 'FAILED'}; bulb {'lit' if summary['bulb_lit'] else 'never lit'}")
+    print(f"  states: {' -> '.join(summary['states_visited'])}")
+    print(f"  {summary['duration_s']:.1f} s simulated in {summary['wall_time_s']:.1f} s; collisions "
+          f"{summary['collisions']}; filter interventions {summary['interventions']} of {summary['ticks']} ticks, "
+          f"backup plan {summary['backup_used']}, closest approach {summary['min_clearance_m'] * 1e3:.1f} mm")
+    _write_json(args.json, summary)
+    return 0 if summary["success"] else 1
+
+
+def _bench_expert(args: argparse.Namespace) -> int:
     import sim
     from sim.expert import run_episode
 
@@ -39,8 +55,7 @@ def _demo(args: argparse.Namespace) -> int:
         result = run_episode(env, seed=args.seed + episode, options=options or None)
         successes += result["success"]
         print(_describe(episode, result))
-    if args.episodes > 1:
-        print(f"success {successes}/{args.episodes}")
+    print(f"success {successes}/{args.episodes}")
     env.close()
     return 0 if successes == args.episodes else 1
 
@@ -181,7 +196,10 @@ def _train(args: argparse.Namespace) -> int:
               f"  reward {state.get('mean_reward', float('nan')):7.3f}  Q {state.get('mean_q', float('nan')):7.2f}"
               f"  {time.perf_counter() - began:6.0f} s", end="", file=sys.stderr, flush=True)
 
-    policy, history = train(args.env, config, _options(args.env_option), args.env_module, progress)
+    def checkpoint(policy, history: list[dict]) -> None:
+        policy.save(args.out)
+
+    policy, history = train(args.env, config, _options(args.env_option), args.env_module, progress, checkpoint)
     print(file=sys.stderr)
     weights, meta = policy.save(args.out)
     plot = weights.with_suffix(".png")
@@ -219,12 +237,15 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mimir", description="Human-machine cooperation on an OpenManipulator-X.")
     commands = parser.add_subparsers(dest="command", required=True)
 
-    demo = commands.add_parser("demo", help="the lever pull on the simulated rig")
-    demo.add_argument("--episodes", type=_positive_int, default=1)
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--goal-deg", type=float, help="goal lever angle in degrees (default: drawn at random)")
+    demo = commands.add_parser("demo", help="the cooperation challenge on the simulated rig, scripted operator")
+    demo.add_argument("--goal-deg", type=float, default=-45.0, help="goal lever angle in degrees (default -45)")
     demo.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
-    demo.add_argument("--config", type=Path, help="TOML file with a [lever_pull] table (see sim/lever_pull.toml)")
+    demo.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto",
+                      help="who acts in AI control: the policy (models/policies/lever_pull, or --policy), the "
+                           "scripted expert, or auto: the policy when there is one")
+    demo.add_argument("--policy", type=Path, help="a saved policy to use instead of the shipped one")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--json", type=Path, help="write the summary here")
     demo.set_defaults(run=_demo)
 
     bench = commands.add_parser("bench", help="benchmarks that print figures")
@@ -236,6 +257,14 @@ def _parser() -> argparse.ArgumentParser:
                            help="random joint configurations for the kinematics agreement")
     bench_sim.add_argument("--json", type=Path, help="write the figures to this JSON file")
     bench_sim.set_defaults(run=_bench_sim)
+    bench_expert = benches.add_parser("expert", help="the scripted expert on LeverPull episodes")
+    bench_expert.add_argument("--episodes", type=_positive_int, default=10)
+    bench_expert.add_argument("--seed", type=int, default=0)
+    bench_expert.add_argument("--goal-deg", type=float, help="goal lever angle in degrees (default: drawn at random)")
+    bench_expert.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
+    bench_expert.add_argument("--config", type=Path,
+                              help="TOML file with a [lever_pull] table (see sim/lever_pull.toml)")
+    bench_expert.set_defaults(run=_bench_expert)
     bench_safety = benches.add_parser("safety", help="raw against filtered on the expert and adversarial streams")
     bench_safety.add_argument("--episodes", type=_positive_int, default=5, help="episodes per scenario and mode")
     bench_safety.add_argument("--seed", type=int, default=0)

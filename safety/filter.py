@@ -37,6 +37,7 @@ import osqp
 import scipy.sparse as sparse
 
 from models import ArmState, Command, omx
+from safety.commands import SERVO_SPEED
 from safety.model import SafetyModel
 
 JOINTS = 4
@@ -51,7 +52,7 @@ class SafetyConfig:
     d_safe: float = 0.012
     influence: float = 0.08  # m: pairs farther than this are not constrained this step
     limit_margin: float = 0.03  # rad inside each joint limit
-    velocity_limit: float = 4.8  # rad/s (ROBOTIS URDF)
+    velocity_limit: float = SERVO_SPEED  # rad/s
     # rad/s^2: the XM430 reaches full speed within ~0.1 s; this leaves a stop from full speed
     # inside the default horizon at the 20 Hz agent rate and inside 0.25 s at 100 Hz
     acceleration_limit: float = 20.0
@@ -102,6 +103,11 @@ class SafetyFilter:
         self._setpoint = None if setpoint is None else np.asarray(setpoint, dtype=float).copy()
         self._last_step = np.zeros(JOINTS)
         self._plan: np.ndarray | None = None
+
+    @property
+    def setpoint(self) -> np.ndarray | None:
+        """The set point the last filtered command leads to: what to send the arm."""
+        return None if self._setpoint is None else self._setpoint.copy()
 
     def set_lever_angle(self, angle: float) -> None:
         """Place the lever handle as the latest lever reading has it."""

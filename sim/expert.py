@@ -47,10 +47,14 @@ class ScriptedExpert:
     expert and the env changes its action (a safety filter), report what was applied with
     `applied(action)`, so the expert's idea of the env's joint targets stays true."""
 
-    def __init__(self, env: LeverPullEnv):
-        self.env = env.unwrapped
-        self.planner = GraspPlanner(self.env.arm.model)
-        self.scale = self.env.config.action_scale
+    def __init__(self, env: LeverPullEnv | None = None, *, model=None, action_scale: float | None = None):
+        """For an env, or, driving a rig outside one, for the rig's MuJoCo model and LeverPull's action scale."""
+        if env is not None:
+            model, action_scale = env.unwrapped.arm.model, env.unwrapped.config.action_scale
+        if model is None or action_scale is None:
+            raise ValueError("ScriptedExpert needs an env, or the rig's model and the action scale")
+        self.planner = GraspPlanner(model)
+        self.scale = action_scale
         self.phase = Phase.REACH
 
     # --- what the expert sees -------------------------------------------------------------

@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from models import LeverSource, lever, omx, scene
+from models import ArmState, LeverSource, lever, omx, scene
 from sim.arm import SimArm
 from sim.grasp import CLAMPED_FINGERS, GraspPlanner, perpendicular_pitch
 
@@ -255,16 +255,8 @@ class LeverPullEnv(gym.Env):
         return float(angle), position
 
     def _observation(self) -> dict:
-        state = self.arm.state()
         self._seen = self._lever_seen()
-        angle, position = self._seen
-        relative = position - self.arm.tool_position()
-        observation = np.array([state.gripper, *state.q[1:], angle, relative[0], relative[2]])
-        return {
-            "observation": observation,
-            "achieved_goal": np.array([angle]),
-            "desired_goal": np.array([self._goal]),
-        }
+        return observe(self.arm.state(), *self._seen, self.arm.tool_position(), self._goal)
 
     def _info(self, **extra) -> dict:
         true_angle = self.arm.lever_angle()
@@ -276,6 +268,18 @@ class LeverPullEnv(gym.Env):
             "collisions": [(c.arm_geom, c.touches.value) for c in self.arm.collisions()],
             **extra,
         }
+
+
+def observe(state: ArmState, lever_angle: float, lever_position: np.ndarray, tool_position: np.ndarray,
+            goal: float) -> dict:
+    """LeverPull's observation from the arm's state and the lever as seen: the one layout the env,
+    and the cooperation loop feeding a policy on the live rig, both use."""
+    relative = np.asarray(lever_position, dtype=float) - np.asarray(tool_position, dtype=float)
+    return {
+        "observation": np.array([state.gripper, *state.q[1:], lever_angle, relative[0], relative[2]]),
+        "achieved_goal": np.array([lever_angle]),
+        "desired_goal": np.array([goal]),
+    }
 
 
 def _ee_lever_distance(info, shape) -> np.ndarray:

@@ -3,8 +3,8 @@ import json
 from hmi.cli import main
 
 
-def test_demo_prints_what_happened(capsys):
-    assert main(["demo", "--seed", "1"]) == 0
+def test_bench_expert_prints_what_happened(capsys):
+    assert main(["bench", "expert", "--episodes", "1", "--seed", "1"]) == 0
     out = capsys.readouterr().out
     for word in ("goal", "final", "SUCCESS", "steps", "collisions"):
         assert word in out

@@ -1,0 +1,207 @@
+"""AI control: what the loop does while the operator shows FLIP_HAND (thesis §4.5.4, FACTS §7).
+
+Align: turn joint 1 until the tool is in the lever's plane (|y_EF - y_lever| < 5 mm; slow within
+5 cm). To start: if the arm is not in a pose the policy was trained from (home with the training
+noise, gripper open), move there first. Run: the policy on the live lever reading, every action
+through the safety filter; a reading older than 0.5 s pauses it. Success (the lever within the
+threshold, held for `settle_time`): the bulb lights for 3 s while the arm lets go and retracts.
+Leaving FLIP_HAND suspends all of this at once; flipping again resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from models import ArmState, Command, CommandSource, LeverReading, lever, omx
+from safety.commands import FASTEST, OperatorRates, agent_action, agent_command, operator_command
+from sim.lever_pull import LeverPullConfig, observe
+
+ALIGNED = 0.005  # m of |y_EF - y_lever| that counts as aligned
+PRECISION_RANGE = 0.05  # m: within this, align at the slow rate
+SLOW_SHARE = 0.2
+STALE_READING = 0.5  # s: an older lever reading pauses the agent
+BULB_TIME = 3.0  # s the success bulb stays lit
+START_SPREAD = 2.0  # the trained starts: home plus this many sigmas of the training noise
+START_SPEED = 1.0  # rad/s of each joint on the way to a trained start
+RETRACT_DISTANCE = 0.05  # m the tool backs away from the handle before going home
+OPEN_TIME = 0.4  # s to open the gripper (Table 4.2's gripper path time)
+
+
+class Phase(enum.Enum):
+    ALIGN = "align"
+    TO_START = "to_start"
+    RUN = "run"
+    PAUSED = "paused"
+    RELEASE = "release"
+    RETRACT = "retract"
+    HOME = "home"
+    DONE = "done"
+    TIMED_OUT = "timed_out"
+
+
+@dataclass(frozen=True)
+class AiConfig:
+    settle_time: float = 0.5  # s the lever must stay within the threshold to count as success
+    time_limit: float = 20.0  # s the agent gets (LeverPull's episode: 400 steps at 20 Hz)
+
+
+class AiControl:
+    """One tick at a time: `command(state, reading, goal, now) -> Command` (nominal; the loop filters
+    it and reports the filtered one back with `applied`)."""
+
+    def __init__(self, agent, env_config: LeverPullConfig | None = None, config: AiConfig | None = None):
+        self.agent = agent
+        self.env_config = env_config or LeverPullConfig()
+        self.config = config or AiConfig()
+        self.period = self.env_config.control_period
+        self._gripper_step = self.env_config.gripper_action_scale * (omx.GRIPPER_RANGE[1] - omx.GRIPPER_RANGE[0])
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = Phase.ALIGN
+        self.bulb_until = -math.inf
+        self.success = False
+        self._gripper = omx.GRIPPER_RANGE[1]
+        self._started = 0.0
+        self._settled_since: float | None = None
+        self._phase_since = 0.0
+        self._last_action: np.ndarray | None = None
+        self._reference = omx.HOME.copy()
+
+    @property
+    def policy_acting(self) -> bool:
+        """The policy drives (joint 1 must then stay where alignment left it)."""
+        return self.phase in (Phase.RUN, Phase.PAUSED)
+
+    def bulb(self, now: float) -> bool:
+        return now < self.bulb_until
+
+    # --- one tick ----------------------------------------------------------------------------
+    def command(self, state: ArmState, reading: LeverReading | None, goal: float, now: float,
+                setpoint: np.ndarray | None = None) -> Command:
+        """The nominal command of this tick; joint moves are planned from `setpoint` (where the
+        filter is sending the arm), or from the measured joints when there is none."""
+        self._last_action = None
+        self._reference = np.asarray(state.q if setpoint is None else setpoint, dtype=float)
+        if self.phase in (Phase.DONE, Phase.TIMED_OUT):
+            return self._hold(state)
+        if self.phase in (Phase.RELEASE, Phase.RETRACT, Phase.HOME):
+            return self._retract(state, now)
+        if reading is None or reading.age(now) > STALE_READING:
+            if self.phase is Phase.RUN:
+                self.phase = Phase.PAUSED
+            return self._hold(state)
+        if self.phase is Phase.PAUSED:
+            self.phase = Phase.RUN
+        if self.phase is Phase.ALIGN:
+            return self._align(state, reading, now)
+        if self.phase is Phase.TO_START:
+            return self._to_start(state, reading, goal, now)
+        return self._run(state, reading, goal, now)
+
+    def applied(self, command: Command) -> None:
+        """The filtered command that went to the arm, so the agent's idea of its targets stays true."""
+        if self._last_action is not None and hasattr(self.agent, "applied"):
+            self.agent.applied(agent_action(command, float(self._last_action[0]), self.env_config.action_scale))
+
+    # --- phases --------------------------------------------------------------------------------
+    def _enter(self, phase: Phase, now: float) -> None:
+        self.phase, self._phase_since = phase, now
+
+    def _align(self, state: ArmState, reading: LeverReading, now: float) -> Command:
+        tool = omx.forward_kinematics(state.q)[:3, 3]
+        error = float(tool[1] - reading.position[1])
+        if abs(error) < ALIGNED:
+            self._enter(Phase.TO_START, now)
+            return self._to_start(state, reading, None, now)
+        rate = FASTEST.bearing * (SLOW_SHARE if abs(error) < PRECISION_RANGE else 1.0)
+        bearing = -math.copysign(rate, error)  # turning +joint 1 moves the tool toward +y
+        radius = math.hypot(tool[0] - omx.BASE_X, tool[1])
+        step = abs(error) / max(radius, 1e-3)  # rad of joint 1 that would close the gap
+        rates = OperatorRates(bearing=math.copysign(min(abs(bearing), step / self.period), bearing))
+        try:
+            return operator_command(state.q, rates, self._gripper, self.period)
+        except omx.UnreachableError:
+            dq = np.array([rates.bearing * self.period, 0.0, 0.0, 0.0])
+            return Command(dq=dq, gripper=self._gripper, source=CommandSource.AGENT, duration=self.period)
+
+    def trained_start(self, q: np.ndarray, lever_position: np.ndarray) -> np.ndarray:
+        """The nearest pose the policy was trained to start from: joint 1 facing the lever exactly
+        (the policy knows the lever only in the arm's plane), joints 2-4 within the training noise
+        of home."""
+        spread = START_SPREAD * self.env_config.home_noise
+        start = np.asarray(q, dtype=float).copy()
+        start[0] = math.atan2(lever_position[1], lever_position[0] - omx.BASE_X)
+        start[1:] = np.clip(start[1:], omx.HOME[1:] - spread, omx.HOME[1:] + spread)
+        return start
+
+    def _to_start(self, state: ArmState, reading: LeverReading, goal: float | None, now: float) -> Command:
+        start = self.trained_start(state.q, reading.position)
+        self._gripper = omx.GRIPPER_RANGE[1]
+        opened = state.gripper > omx.GRIPPER_RANGE[1] - 0.004
+        if np.max(np.abs(start - state.q)) < 0.02 and opened:
+            if goal is None:
+                return self._hold(state)
+            self._enter(Phase.RUN, now)
+            self._started = now
+            self._settled_since = None
+            if hasattr(self.agent, "reset"):
+                self.agent.reset(self._observe(state, reading, goal))
+            return self._run(state, reading, goal, now)
+        return self._move_toward(start)
+
+    def _move_toward(self, target: np.ndarray) -> Command:
+        dq = np.clip(target - self._reference, -START_SPEED * self.period, START_SPEED * self.period)
+        return Command(dq=dq, gripper=self._gripper, source=CommandSource.AGENT, duration=self.period)
+
+    def _observe(self, state: ArmState, reading: LeverReading, goal: float) -> dict:
+        tool = omx.forward_kinematics(state.q)[:3, 3]
+        return observe(state, reading.angle, reading.position, tool, goal)
+
+    def _run(self, state: ArmState, reading: LeverReading, goal: float, now: float) -> Command:
+        if abs(reading.angle - goal) <= lever.SUCCESS_THRESHOLD:
+            self._settled_since = now if self._settled_since is None else self._settled_since
+            if now - self._settled_since >= self.config.settle_time - 1e-9:
+                self.success = True
+                self.bulb_until = now + BULB_TIME
+                self._enter(Phase.RELEASE, now)
+                return self._retract(state, now)
+        else:
+            self._settled_since = None
+        if now - self._started > self.config.time_limit:
+            self._enter(Phase.TIMED_OUT, now)
+            return self._hold(state)
+        action = np.clip(np.asarray(self.agent.act(self._observe(state, reading, goal)), dtype=float), -1.0, 1.0)
+        self._gripper = float(np.clip(self._gripper + action[0] * self._gripper_step, *omx.GRIPPER_RANGE))
+        self._last_action = action
+        return agent_command(action, self._gripper, self.env_config.action_scale, self.period)
+
+    def _retract(self, state: ArmState, now: float) -> Command:
+        """Let go, back away from the handle, go home: each step filtered like any other."""
+        self._gripper = omx.GRIPPER_RANGE[1]
+        elapsed = now - self._phase_since
+        if self.phase is Phase.RELEASE:
+            if elapsed < OPEN_TIME + 0.1:
+                return self._hold(state)
+            self._enter(Phase.RETRACT, now)
+            elapsed = 0.0
+        if self.phase is Phase.RETRACT:
+            if elapsed < RETRACT_DISTANCE / FASTEST.radius:
+                try:
+                    return operator_command(state.q, OperatorRates(radius=-FASTEST.radius, height=FASTEST.height),
+                                            self._gripper, self.period)
+                except omx.UnreachableError:
+                    pass
+            self._enter(Phase.HOME, now)
+        home = np.array([state.q[0], *omx.HOME[1:]])
+        if np.max(np.abs(home - state.q)) < 0.02:
+            self._enter(Phase.DONE, now)
+            return self._hold(state)
+        return self._move_toward(home)
+
+    def _hold(self, state: ArmState) -> Command:
+        return Command(dq=np.zeros(4), gripper=self._gripper, source=CommandSource.AGENT, duration=self.period)

@@ -1,0 +1,136 @@
+"""`mimir demo`: the thesis's cooperation challenge on the simulated rig with a scripted operator.
+
+The operator is synthetic hand poses (hmi.synthetic) turned into MediaPipe-style landmarks each
+frame, with a little tracking jitter, and passed through the real hand model, zones and state
+machine: tilt the tool down, lower the arm, turn it away from the lever, stop, set the goal,
+flip the hand; the loop aligns with the lever, moves to a start the agent knows, the agent pulls
+the lever into the threshold, the bulb lights and the arm retracts.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hmi.ai import AiControl, Phase
+from hmi.hand import Gesture
+from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick
+from hmi.synthetic import POSES, HandPose, landmarks
+from hmi.zones import Zone, zone_centre
+from models import LeverSource, lever, omx
+from safety.filter import SafetyFilter
+from sim.arm import SimArm
+from sim.lever_pull import LeverPullConfig
+
+CAMERA_SIZE = (640, 480)
+JITTER = 0.0007  # normalized image units (about half a pixel at 640 x 480) of frame-to-frame landmark wobble
+SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "models" / "policies" / "lever_pull"
+
+
+@dataclass(frozen=True)
+class OperatorStep:
+    what: str
+    pose: HandPose | None  # None: no hand in view
+    zone: Zone = Zone.MISC
+    duration: float = 1.0  # s (for the hand-over: the longest it is held)
+    distance: float = 0.6  # m from the operator camera
+    hand_over: bool = False  # hold until AI control is done
+
+
+def challenge() -> list[OperatorStep]:
+    return [
+        OperatorStep("no hand", None, duration=0.5),
+        OperatorStep("tilt the tool down", POSES[Gesture.TILT_DOWN], duration=1.0),
+        OperatorStep("lower the arm (hand far from the camera)", POSES[Gesture.MOVE_HEIGHT], duration=1.5,
+                     distance=0.70),
+        OperatorStep("turn away from the lever", POSES[Gesture.UNGRIP], Zone.TURN_RIGHT, duration=1.5),
+        OperatorStep("stop", POSES[Gesture.STOP], duration=0.5),
+        OperatorStep("flip the hand: AI control", POSES[Gesture.FLIP_HAND], duration=40.0, hand_over=True),
+        OperatorStep("no hand", None, duration=0.5),
+    ]
+
+
+def make_agent(arm: SimArm, choice: str, policy_path: Path | None):
+    """The policy (shipped or given), or the scripted expert; returns (agent, its name)."""
+    from agent.policy import Policy
+    from sim.expert import ScriptedExpert
+
+    path = policy_path or SHIPPED_POLICY
+    have_policy = path.with_suffix(".pt").exists()
+    if choice == "policy" and not have_policy:
+        raise ValueError(f"no policy at {path}.pt; train one with `mimir train` or use --agent expert")
+    if choice == "policy" or (choice == "auto" and have_policy):
+        return Policy.load(path), f"policy {path}"
+    return ScriptedExpert(model=arm.model, action_scale=LeverPullConfig().action_scale), "scripted expert"
+
+
+def run(goal_deg: float = -45.0, lever_x: float | None = None, agent: str = "auto", policy: Path | None = None,
+        seed: int = 0, on_tick=None) -> dict:
+    rng = np.random.default_rng(seed)
+    arm = SimArm(lever_base_x=lever_x)
+    arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
+    arm.advance(0.3)
+    actor, agent_name = make_agent(arm, agent, policy)
+    ai = AiControl(actor)
+    lever_x = float(arm.lever_base[0])
+    safety = SafetyFilter(lever_base_x=lever_x)
+    agent_safety = SafetyFilter(safety.config, lever_base_x=lever_x, movable=(False, True, True, True))
+    loop = CooperationLoop(arm, lambda: arm.lever_reading(LeverSource.MEASURED), ai, safety, agent_safety,
+                           clock=lambda: arm.time, wait=arm.advance, settings=LoopSettings())
+    began = time.perf_counter()
+    ticks: list[Tick] = []
+    width, height = CAMERA_SIZE
+    try:
+        for step in challenge():
+            if step.hand_over:
+                loop.set_goal(math.radians(goal_deg))
+            end = arm.time + step.duration
+            while arm.time < end - 1e-9:
+                hand = None
+                if step.pose is not None:
+                    hand = landmarks(step.pose, tuple(zone_centre(step.zone, width, height)), step.distance,
+                                     width, height)
+                    hand = type(hand).from_arrays(hand.landmarks + rng.normal(0, JITTER, hand.landmarks.shape),
+                                                  hand.world, hand.handedness)
+                tick = loop.tick(HandFrame(hand, arm.time, width, height))
+                ticks.append(tick)
+                if on_tick:
+                    on_tick(tick)
+                if step.hand_over and ai.phase in (Phase.DONE, Phase.TIMED_OUT):
+                    break
+    finally:
+        loop.stop()
+    final = arm.lever_angle()
+    summary = summarise(ticks, goal_deg, final, ai.success, agent_name)
+    summary["wall_time_s"] = round(time.perf_counter() - began, 2)
+    arm.close()
+    return summary
+
+
+def summarise(ticks: list[Tick], goal_deg: float, final_angle: float, success: bool, agent_name: str) -> dict:
+    states: list[str] = []
+    for tick in ticks:
+        name = tick.state.value if tick.ai_phase is None else f"{tick.state.value}:{tick.ai_phase.value}"
+        if not states or states[-1] != name:
+            states.append(name)
+    latency = np.array([t.report.solve_time for t in ticks]) * 1e3
+    return {
+        "success": bool(success and abs(final_angle - math.radians(goal_deg)) <= lever.SUCCESS_THRESHOLD),
+        "goal_deg": goal_deg,
+        "final_angle_deg": round(math.degrees(final_angle), 2),
+        "states_visited": states,
+        "collisions": int(sum(t.collisions > 0 for t in ticks)),
+        "interventions": int(sum(t.report.intervened for t in ticks)),
+        "backup_used": int(sum(t.report.backup_used for t in ticks)),
+        "min_clearance_m": round(float(min(t.report.min_clearance for t in ticks)), 4),
+        "bulb_lit": bool(any(t.bulb for t in ticks)),
+        "duration_s": round(ticks[-1].time - ticks[0].time + 0.05, 2) if ticks else 0.0,
+        "ticks": len(ticks),
+        "filter_ms_p50": round(float(np.percentile(latency, 50)), 3) if ticks else 0.0,
+        "filter_ms_p99": round(float(np.percentile(latency, 99)), 3) if ticks else 0.0,
+        "agent": agent_name,
+    }

@@ -1,0 +1,111 @@
+import math
+
+import numpy as np
+import pytest
+
+from hmi import demo
+from hmi.ai import AiControl, Phase
+from hmi.fsm import State
+from hmi.hand import Gesture
+from hmi.loop import CooperationLoop, HandFrame
+from hmi.synthetic import POSES, landmarks
+from hmi.zones import Zone, zone_centre
+from models import ArmState, LeverReading, LeverSource, omx
+from safety.filter import SafetyFilter
+from sim.arm import SimArm
+
+
+class Recorder:
+    """An agent that pushes joint 2 forward and remembers what it was asked and told."""
+
+    def __init__(self):
+        self.acted, self.applied_actions = 0, []
+
+    def act(self, obs):
+        self.acted += 1
+        return np.array([0.0, 0.5, 0.0, 0.0])
+
+    def applied(self, action):
+        self.applied_actions.append(action)
+
+
+def make_loop(agent):
+    arm = SimArm()
+    arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
+    arm.advance(0.3)
+    x = float(arm.lever_base[0])
+    safety = SafetyFilter(lever_base_x=x)
+    agent_safety = SafetyFilter(lever_base_x=x, movable=(False, True, True, True))
+    loop = CooperationLoop(arm, lambda: arm.lever_reading(LeverSource.MEASURED), AiControl(agent), safety,
+                           agent_safety, clock=lambda: arm.time, wait=arm.advance, goal=math.radians(-45))
+    return arm, loop
+
+
+def frame(arm, gesture, zone=Zone.MISC):
+    hand = None if gesture is None else landmarks(POSES[gesture], zone_centre(zone, 640, 480), 0.6, 640, 480)
+    return HandFrame(hand, arm.time, 640, 480)
+
+
+def test_the_cooperation_challenge_succeeds_with_the_scripted_expert():
+    summary = demo.run(agent="expert")
+    assert summary["success"] and summary["bulb_lit"]
+    assert abs(summary["final_angle_deg"] - summary["goal_deg"]) < 1.5
+    assert summary["collisions"] == 0
+    visited = summary["states_visited"]
+    for state in ("tilt_down", "move_height", "turn_right", "ai_control:align", "ai_control:run",
+                  "ai_control:retract", "ai_control:done"):
+        assert state in visited
+    assert visited.index("ai_control:align") < visited.index("ai_control:run") < visited.index("ai_control:done")
+
+
+def test_changing_the_gesture_takes_control_back_within_one_frame():
+    agent = Recorder()
+    arm, loop = make_loop(agent)
+    ticks = [loop.tick(frame(arm, Gesture.FLIP_HAND)) for _ in range(40)]
+    assert ticks[-1].state is State.AI_CONTROL and ticks[-1].ai_phase is Phase.RUN
+    acted = agent.acted
+    assert acted > 0 and len(agent.applied_actions) == acted  # every action came back filtered
+    for gesture in (Gesture.STOP, None):
+        tick = loop.tick(frame(arm, gesture))
+        assert tick.state is State.STOP and np.all(tick.nominal.dq == 0)
+    assert agent.acted == acted
+    arm.close()
+
+
+def test_a_stale_lever_reading_pauses_the_agent():
+    agent = Recorder()
+    control = AiControl(agent)
+    state = ArmState(q=omx.HOME.copy(), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=10.0)
+    fresh = LeverReading(0.0, np.array([0.245, 0.0, 0.04]), LeverSource.MEASURED, timestamp=10.0)
+    for _ in range(3):
+        control.command(state, fresh, -0.5, 10.0)
+    assert control.phase is Phase.RUN and agent.acted > 0
+    acted = agent.acted
+    stale = LeverReading(0.0, fresh.position, LeverSource.MEASURED, timestamp=9.4)
+    command = control.command(state, stale, -0.5, 10.0)
+    assert control.phase is Phase.PAUSED and np.all(command.dq == 0) and agent.acted == acted
+    control.command(state, fresh, -0.5, 10.0)
+    assert control.phase is Phase.RUN and agent.acted == acted + 1
+
+
+def test_a_hand_over_from_an_untrained_pose_first_moves_to_a_trained_start():
+    control = AiControl(Recorder())
+    lever = np.array([0.245, 0.0, 0.04])
+    far = np.array([0.3, 0.2, -0.6, 1.5])
+    start = control.trained_start(far, lever)
+    spread = 2 * control.env_config.home_noise
+    assert start[0] == pytest.approx(0.0)
+    assert np.all(np.abs(start[1:] - omx.HOME[1:]) <= spread + 1e-12)
+    state = ArmState(q=far, dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=0.0)
+    reading = LeverReading(0.0, lever, LeverSource.MEASURED, timestamp=0.0)
+    control.phase = Phase.TO_START
+    command = control.command(state, reading, -0.5, 0.0)
+    assert control.phase is Phase.TO_START
+    assert np.all(np.sign(command.dq[1:]) == np.sign(start[1:] - far[1:]))
+
+
+def test_a_goal_outside_the_levers_range_is_refused():
+    arm, loop = make_loop(Recorder())
+    with pytest.raises(ValueError, match="outside the lever's range"):
+        loop.set_goal(math.radians(120))
+    arm.close()
