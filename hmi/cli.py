@@ -1,8 +1,10 @@
 """The `mimir` command.
 
   mimir demo            the cooperation challenge on the simulated rig with a scripted operator
+  mimir panel           the operator panel (PySide6) on the simulated rig
   mimir bench sim       env steps per second and the ratio to raw MuJoCo
   mimir bench expert    the scripted expert on LeverPull episodes
+  mimir bench hmi       per-frame latency from a camera image to the filtered command
   mimir bench safety    raw against filtered commands in MuJoCo: collisions, limits, latency
   mimir lever-sensor    send (Raspberry Pi) / listen (host): the lever potentiometer over UDP
   mimir rig check       what is on the Dynamixel bus, and its health
@@ -37,6 +39,21 @@ def _demo(args: argparse.Namespace) -> int:
           f"backup plan {summary['backup_used']}, closest approach {summary['min_clearance_m'] * 1e3:.1f} mm")
     _write_json(args.json, summary)
     return 0 if summary["success"] else 1
+
+
+def _panel(args: argparse.Namespace) -> int:
+    from hmi.panel import run_panel
+
+    return run_panel(args.camera, args.screenshot, args.ticks, args.goal_deg, args.agent)
+
+
+def _bench_hmi(args: argparse.Namespace) -> int:
+    from hmi.bench import benchmark, format_table
+
+    figures = benchmark(frames=args.frames, seed=args.seed, agent=args.agent)
+    print(format_table(figures))
+    _write_json(args.json, figures)
+    return 0
 
 
 def _bench_expert(args: argparse.Namespace) -> int:
@@ -248,6 +265,16 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--json", type=Path, help="write the summary here")
     demo.set_defaults(run=_demo)
 
+    panel = commands.add_parser("panel", help="the operator panel on the simulated rig")
+    panel.add_argument("--camera", default="scripted",
+                       help="'scripted' (the demo's scripted operator), a webcam index, 'realsense', a video "
+                            "file or an image folder")
+    panel.add_argument("--goal-deg", type=float, default=-45.0)
+    panel.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
+    panel.add_argument("--screenshot", type=Path, help="run --ticks ticks, save the panel as a PNG and exit")
+    panel.add_argument("--ticks", type=_positive_int, default=260)
+    panel.set_defaults(run=_panel)
+
     bench = commands.add_parser("bench", help="benchmarks that print figures")
     benches = bench.add_subparsers(dest="bench", required=True)
     bench_sim = benches.add_parser("sim", help="env steps/s and the ratio to raw mj_step")
@@ -257,6 +284,12 @@ def _parser() -> argparse.ArgumentParser:
                            help="random joint configurations for the kinematics agreement")
     bench_sim.add_argument("--json", type=Path, help="write the figures to this JSON file")
     bench_sim.set_defaults(run=_bench_sim)
+    bench_hmi = benches.add_parser("hmi", help="per-frame latency from image to filtered command")
+    bench_hmi.add_argument("--frames", type=_positive_int, default=300)
+    bench_hmi.add_argument("--seed", type=int, default=0)
+    bench_hmi.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
+    bench_hmi.add_argument("--json", type=Path)
+    bench_hmi.set_defaults(run=_bench_hmi)
     bench_expert = benches.add_parser("expert", help="the scripted expert on LeverPull episodes")
     bench_expert.add_argument("--episodes", type=_positive_int, default=10)
     bench_expert.add_argument("--seed", type=int, default=0)

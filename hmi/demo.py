@@ -68,44 +68,53 @@ def make_agent(arm: SimArm, choice: str, policy_path: Path | None):
     return ScriptedExpert(model=arm.model, action_scale=LeverPullConfig().action_scale), "scripted expert"
 
 
-def run(goal_deg: float = -45.0, lever_x: float | None = None, agent: str = "auto", policy: Path | None = None,
-        seed: int = 0, on_tick=None) -> dict:
-    rng = np.random.default_rng(seed)
+def build(lever_x: float | None = None, agent: str = "auto", policy: Path | None = None):
+    """The simulated rig at home with the lever upright, and the cooperation loop driving it."""
     arm = SimArm(lever_base_x=lever_x)
     arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
     arm.advance(0.3)
     actor, agent_name = make_agent(arm, agent, policy)
-    ai = AiControl(actor)
     lever_x = float(arm.lever_base[0])
     safety = SafetyFilter(lever_base_x=lever_x)
     agent_safety = SafetyFilter(safety.config, lever_base_x=lever_x, movable=(False, True, True, True))
-    loop = CooperationLoop(arm, lambda: arm.lever_reading(LeverSource.MEASURED), ai, safety, agent_safety,
-                           clock=lambda: arm.time, wait=arm.advance, settings=LoopSettings())
+    loop = CooperationLoop(arm, lambda: arm.lever_reading(LeverSource.MEASURED), AiControl(actor), safety,
+                           agent_safety, clock=lambda: arm.time, wait=arm.advance, settings=LoopSettings())
+    return arm, loop, agent_name
+
+
+def scripted_frames(arm: SimArm, loop: CooperationLoop, goal_deg: float, rng: np.random.Generator):
+    """The scripted operator, one camera frame per tick; sets the goal before the hand-over and
+    ends the hand-over when AI control is done."""
+    width, height = CAMERA_SIZE
+    for step in challenge():
+        if step.hand_over:
+            loop.set_goal(math.radians(goal_deg))
+        end = arm.time + step.duration
+        while arm.time < end - 1e-9:
+            hand = None
+            if step.pose is not None:
+                hand = landmarks(step.pose, tuple(zone_centre(step.zone, width, height)), step.distance, width, height)
+                hand = type(hand).from_arrays(hand.landmarks + rng.normal(0, JITTER, hand.landmarks.shape),
+                                              hand.world, hand.handedness)
+            yield HandFrame(hand, arm.time, width, height)
+            if step.hand_over and loop.ai.phase in (Phase.DONE, Phase.TIMED_OUT):
+                break
+
+
+def run(goal_deg: float = -45.0, lever_x: float | None = None, agent: str = "auto", policy: Path | None = None,
+        seed: int = 0, on_tick=None) -> dict:
+    arm, loop, agent_name = build(lever_x, agent, policy)
     began = time.perf_counter()
     ticks: list[Tick] = []
-    width, height = CAMERA_SIZE
     try:
-        for step in challenge():
-            if step.hand_over:
-                loop.set_goal(math.radians(goal_deg))
-            end = arm.time + step.duration
-            while arm.time < end - 1e-9:
-                hand = None
-                if step.pose is not None:
-                    hand = landmarks(step.pose, tuple(zone_centre(step.zone, width, height)), step.distance,
-                                     width, height)
-                    hand = type(hand).from_arrays(hand.landmarks + rng.normal(0, JITTER, hand.landmarks.shape),
-                                                  hand.world, hand.handedness)
-                tick = loop.tick(HandFrame(hand, arm.time, width, height))
-                ticks.append(tick)
-                if on_tick:
-                    on_tick(tick)
-                if step.hand_over and ai.phase in (Phase.DONE, Phase.TIMED_OUT):
-                    break
+        for frame in scripted_frames(arm, loop, goal_deg, np.random.default_rng(seed)):
+            tick = loop.tick(frame)
+            ticks.append(tick)
+            if on_tick:
+                on_tick(tick, frame)
     finally:
         loop.stop()
-    final = arm.lever_angle()
-    summary = summarise(ticks, goal_deg, final, ai.success, agent_name)
+    summary = summarise(ticks, goal_deg, arm.lever_angle(), loop.ai.success, agent_name)
     summary["wall_time_s"] = round(time.perf_counter() - began, 2)
     arm.close()
     return summary

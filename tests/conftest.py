@@ -2,3 +2,4 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")

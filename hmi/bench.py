@@ -1,0 +1,79 @@
+"""`mimir bench hmi`: per-frame latency from a 640x480 image to the filtered `Command`.
+
+Each frame of the demo's cooperation challenge is timed in its parts: MediaPipe Hands on a
+640x480 image, the hand model (finger angles, gesture, zone), and the rest of the loop's tick
+(state machine, operator controller or AI control with the agent, safety filter), with the
+simulator's own time step left out. This machine has no camera and no photos of hands, so
+MediaPipe runs on camera-like noise images (its palm detector runs every frame, as it does when a
+hand is lost) while the hand poses come from the scripted operator; a frame with a tracked hand
+runs the landmark model instead of the detector, which MediaPipe documents as the cheaper of the two.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from hmi import demo
+from hmi.hand import classify
+from hmi.tracking import HandTracker
+from hmi.zones import zone_of
+
+
+def benchmark(frames: int = 300, seed: int = 0, agent: str = "auto") -> dict:
+    rng = np.random.default_rng(seed)
+    tracker = HandTracker(video=True)
+    arm, loop, agent_name = demo.build(agent=agent)
+    advance = loop.wait
+    stepped = {"time": 0.0}
+
+    def timed_wait(seconds: float) -> None:
+        began = time.perf_counter()
+        advance(seconds)
+        stepped["time"] += time.perf_counter() - began
+
+    loop.wait = timed_wait
+    parts = {"mediapipe": [], "hand_model": [], "loop": [], "filter": []}
+    base = rng.integers(40, 200, size=(480, 640, 3), dtype=np.uint8)
+    for i, frame in enumerate(demo.scripted_frames(arm, loop, -45.0, rng)):
+        if i >= frames:
+            break
+        image = np.roll(base, i, axis=1)
+        began = time.perf_counter()
+        tracker.track(image)
+        parts["mediapipe"].append(time.perf_counter() - began)
+        began = time.perf_counter()
+        classify(frame.hand)
+        if frame.hand is not None:
+            zone_of(frame.hand.palm(), frame.width, frame.height)
+        parts["hand_model"].append(time.perf_counter() - began)
+        stepped["time"] = 0.0
+        began = time.perf_counter()
+        tick = loop.tick(frame)  # classifies again inside: the hand model is counted in both
+        parts["loop"].append(time.perf_counter() - began - stepped["time"])
+        parts["filter"].append(tick.report.solve_time)
+    loop.stop()
+    arm.close()
+    tracker.close()
+    ms = {k: np.array(v) * 1e3 for k, v in parts.items()}
+    total = ms["mediapipe"] + ms["loop"]
+    return {
+        "frames": len(total),
+        "image_size": [640, 480],
+        "agent": agent_name,
+        "total_ms": {"p50": float(np.percentile(total, 50)), "p95": float(np.percentile(total, 95))},
+        **{f"{k}_ms": {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))} for k, v in ms.items()},
+        "mediapipe_share": float(ms["mediapipe"].sum() / total.sum()),
+    }
+
+
+def format_table(figures: dict) -> str:
+    rows = [("image -> filtered Command", figures["total_ms"]), ("  MediaPipe Hands", figures["mediapipe_ms"]),
+            ("  loop tick (hand model, FSM, controller/agent, filter)", figures["loop_ms"]),
+            ("    of which hand model", figures["hand_model_ms"]), ("    of which safety filter", figures["filter_ms"])]
+    lines = [f"{figures['frames']} frames at {figures['image_size'][0]}x{figures['image_size'][1]}, "
+             f"agent: {figures['agent']}", f"{'part':56s} {'p50 ms':>8s} {'p95 ms':>8s}"]
+    lines += [f"{name:56s} {v['p50']:8.2f} {v['p95']:8.2f}" for name, v in rows]
+    lines.append(f"MediaPipe's share of the total: {figures['mediapipe_share']:.0%}")
+    return "\n".join(lines)

@@ -1,0 +1,54 @@
+"""Hand tracking over MediaPipe Hands (the legacy solution of mediapipe 0.10.21, whose models ship
+inside the wheel, so it runs offline)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hmi.hand import Hand
+
+CONFIDENCE = 0.5  # detection and tracking confidence (FACTS §5)
+
+
+class HandTracker:
+    def __init__(self, video: bool = True, confidence: float = CONFIDENCE):
+        """`video`: frames of one stream (track between frames); False treats each as a still photo."""
+        import mediapipe as mp
+
+        self._hands = mp.solutions.hands.Hands(static_image_mode=not video, max_num_hands=1,
+                                               min_detection_confidence=confidence,
+                                               min_tracking_confidence=confidence)
+
+    def track(self, rgb: np.ndarray) -> Hand | None:
+        """The most confident hand in an RGB image (uint8, height x width x 3), or None."""
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"track() needs an RGB uint8 image of shape (height, width, 3), got "
+                             f"{rgb.dtype} {rgb.shape}")
+        result = self._hands.process(np.ascontiguousarray(rgb))
+        if not result.multi_hand_landmarks:
+            return None
+        points = np.array([[p.x, p.y, p.z] for p in result.multi_hand_landmarks[0].landmark])
+        world = None
+        if result.multi_hand_world_landmarks:
+            world = np.array([[p.x, p.y, p.z] for p in result.multi_hand_world_landmarks[0].landmark])
+        label = result.multi_handedness[0].classification[0]
+        return Hand.from_arrays(points, world, label.label, label.score)
+
+    def close(self) -> None:
+        self._hands.close()
+
+
+def hand_frame(frame, tracker: HandTracker):
+    """Track the hand in a camera frame; with depth, the hand's distance is the median depth under
+    its landmarks (FACTS §5)."""
+    from hmi.loop import HandFrame
+
+    width, height = frame.size
+    hand = tracker.track(frame.rgb)
+    depth = None
+    if hand is not None and frame.depth is not None:
+        pixels = np.clip((hand.landmarks[:, :2] * [width, height]).astype(int), 0, [width - 1, height - 1])
+        values = frame.depth[pixels[:, 1], pixels[:, 0]]
+        values = values[values > 0]  # 0: no depth measured there
+        depth = float(np.median(values)) if values.size else None
+    return HandFrame(hand, frame.timestamp, width, height, depth)
