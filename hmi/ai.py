@@ -1,8 +1,9 @@
 """AI control: what the loop does while the operator shows FLIP_HAND (thesis §4.5.4, FACTS §7).
 
-Align: turn joint 1 until the tool is in the lever's plane (|y_EF - y_lever| < 5 mm; slow within
-5 cm). To start: if the arm is not in a pose the policy was trained from (home with the training
-noise, gripper open), move there first. Run: the policy on the live lever reading, every action
+To start: if joints 2-4 are not in a pose the policy was trained from (home within the training
+noise, gripper open), move them there first, so the arm leaves the floor or the housing before it
+turns. Align: turn joint 1 until the tool is in the lever's plane (|y_EF - y_lever| < 5 mm; slow
+within 5 cm). Run: the policy on the live lever reading, every action
 through the safety filter; a reading older than 0.5 s pauses it. Success (the lever within the
 threshold, held for `settle_time`): the bulb lights for 3 s while the arm lets go and retracts.
 Leaving FLIP_HAND suspends all of this at once; flipping again resumes where it stopped.
@@ -25,15 +26,23 @@ PRECISION_RANGE = 0.05  # m: within this, align at the slow rate
 SLOW_SHARE = 0.2
 STALE_READING = 0.5  # s: an older lever reading pauses the agent
 BULB_TIME = 3.0  # s the success bulb stays lit
-START_SPREAD = 2.0  # the trained starts: home plus this many sigmas of the training noise
+START_SPREAD = 1.0  # the trained starts: home plus this many sigmas of the training noise
 START_SPEED = 1.0  # rad/s of each joint on the way to a trained start
 RETRACT_DISTANCE = 0.05  # m the tool backs away from the handle before going home
 OPEN_TIME = 0.4  # s to open the gripper (Table 4.2's gripper path time)
 
 
+ALIGNED_BEARING = 0.05  # rad of joint 1 from the lever's bearing that counts as aligned
+
+
+def _bearing(position: np.ndarray) -> float:
+    """Joint 1's angle that puts the lever in the arm's plane."""
+    return math.atan2(position[1], position[0] - omx.BASE_X)
+
+
 class Phase(enum.Enum):
-    ALIGN = "align"
     TO_START = "to_start"
+    ALIGN = "align"
     RUN = "run"
     PAUSED = "paused"
     RELEASE = "release"
@@ -62,7 +71,7 @@ class AiControl:
         self.reset()
 
     def reset(self) -> None:
-        self.phase = Phase.ALIGN
+        self.phase = Phase.TO_START
         self.bulb_until = -math.inf
         self.success = False
         self._gripper = omx.GRIPPER_RANGE[1]
@@ -97,10 +106,10 @@ class AiControl:
             return self._hold(state)
         if self.phase is Phase.PAUSED:
             self.phase = Phase.RUN
-        if self.phase is Phase.ALIGN:
-            return self._align(state, reading, now)
         if self.phase is Phase.TO_START:
             return self._to_start(state, reading, goal, now)
+        if self.phase is Phase.ALIGN:
+            return self._align(state, reading, goal, now)
         return self._run(state, reading, goal, now)
 
     def applied(self, command: Command) -> None:
@@ -112,22 +121,37 @@ class AiControl:
     def _enter(self, phase: Phase, now: float) -> None:
         self.phase, self._phase_since = phase, now
 
-    def _align(self, state: ArmState, reading: LeverReading, now: float) -> Command:
+    def _to_start(self, state: ArmState, reading: LeverReading, goal: float, now: float) -> Command:
+        """Joints 2-4 (and the gripper) to the nearest trained start first, joint 1 as it is: the
+        arm leaves wherever the operator put it (close to the floor, reaching over the housing)
+        before it turns."""
+        start = self.trained_start(state.q, reading.position)
+        start[0] = self._reference[0]
+        self._gripper = omx.GRIPPER_RANGE[1]
+        opened = state.gripper > omx.GRIPPER_RANGE[1] - 0.004
+        if np.max(np.abs(start - state.q)) < 0.02 and opened:
+            self._enter(Phase.ALIGN, now)
+            return self._align(state, reading, goal, now)
+        return self._move_toward(start)
+
+    def _align(self, state: ArmState, reading: LeverReading, goal: float, now: float) -> Command:
+        """Turn joint 1 toward the lever's bearing (in joint space, so a tool folded back behind the
+        base turns the right way too), slowly once the tool is within 5 cm of the lever's plane;
+        then hand over to the policy."""
         tool = omx.forward_kinematics(state.q)[:3, 3]
-        error = float(tool[1] - reading.position[1])
-        if abs(error) < ALIGNED:
-            self._enter(Phase.TO_START, now)
-            return self._to_start(state, reading, None, now)
-        rate = FASTEST.bearing * (SLOW_SHARE if abs(error) < PRECISION_RANGE else 1.0)
-        bearing = -math.copysign(rate, error)  # turning +joint 1 moves the tool toward +y
-        radius = math.hypot(tool[0] - omx.BASE_X, tool[1])
-        step = abs(error) / max(radius, 1e-3)  # rad of joint 1 that would close the gap
-        rates = OperatorRates(bearing=math.copysign(min(abs(bearing), step / self.period), bearing))
-        try:
-            return operator_command(state.q, rates, self._gripper, self.period)
-        except omx.UnreachableError:
-            dq = np.array([rates.bearing * self.period, 0.0, 0.0, 0.0])
-            return Command(dq=dq, gripper=self._gripper, source=CommandSource.AGENT, duration=self.period)
+        error = abs(float(tool[1] - reading.position[1]))
+        bearing = _bearing(reading.position)
+        if error < ALIGNED and abs(state.q[0] - bearing) < ALIGNED_BEARING:
+            self._enter(Phase.RUN, now)
+            self._started = now
+            self._settled_since = None
+            if hasattr(self.agent, "reset"):
+                self.agent.reset(self._observe(state, reading, goal))
+            return self._run(state, reading, goal, now)
+        rate = FASTEST.bearing * (SLOW_SHARE if error < PRECISION_RANGE else 1.0)
+        step = float(np.clip(bearing - self._reference[0], -rate * self.period, rate * self.period))
+        return Command(dq=np.array([step, 0.0, 0.0, 0.0]), gripper=self._gripper, source=CommandSource.AGENT,
+                       duration=self.period)
 
     def trained_start(self, q: np.ndarray, lever_position: np.ndarray) -> np.ndarray:
         """The nearest pose the policy was trained to start from: joint 1 facing the lever exactly
@@ -135,24 +159,9 @@ class AiControl:
         of home."""
         spread = START_SPREAD * self.env_config.home_noise
         start = np.asarray(q, dtype=float).copy()
-        start[0] = math.atan2(lever_position[1], lever_position[0] - omx.BASE_X)
+        start[0] = _bearing(lever_position)
         start[1:] = np.clip(start[1:], omx.HOME[1:] - spread, omx.HOME[1:] + spread)
         return start
-
-    def _to_start(self, state: ArmState, reading: LeverReading, goal: float | None, now: float) -> Command:
-        start = self.trained_start(state.q, reading.position)
-        self._gripper = omx.GRIPPER_RANGE[1]
-        opened = state.gripper > omx.GRIPPER_RANGE[1] - 0.004
-        if np.max(np.abs(start - state.q)) < 0.02 and opened:
-            if goal is None:
-                return self._hold(state)
-            self._enter(Phase.RUN, now)
-            self._started = now
-            self._settled_since = None
-            if hasattr(self.agent, "reset"):
-                self.agent.reset(self._observe(state, reading, goal))
-            return self._run(state, reading, goal, now)
-        return self._move_toward(start)
 
     def _move_toward(self, target: np.ndarray) -> Command:
         dq = np.clip(target - self._reference, -START_SPEED * self.period, START_SPEED * self.period)

@@ -77,3 +77,45 @@ def format_table(figures: dict) -> str:
     lines += [f"{name:56s} {v['p50']:8.2f} {v['p95']:8.2f}" for name, v in rows]
     lines.append(f"MediaPipe's share of the total: {figures['mediapipe_share']:.0%}")
     return "\n".join(lines)
+
+
+def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tuple[float, float] = (-1.0, 1.0)) -> dict:
+    """AI control from poses an operator may leave the arm in: random joints within the limits
+    with the tool clear of the floor and the lever, random goals; FLIP_HAND until done."""
+    from hmi.fsm import State
+    from hmi.hand import Gesture
+    from hmi.loop import HandFrame
+    from hmi.synthetic import POSES, landmarks
+    from hmi.zones import Zone, zone_centre
+    from models import omx
+    from safety.model import SafetyModel
+
+    rng = np.random.default_rng(seed)
+    width, height = demo.CAMERA_SIZE
+    flip = landmarks(POSES[Gesture.FLIP_HAND], tuple(zone_centre(Zone.MISC, width, height)), 0.6, width, height)
+    results = []
+    while len(results) < poses:
+        arm, loop, agent_name = demo.build(agent=agent)
+        clearance = SafetyModel(float(arm.lever_base[0]))
+        q = rng.uniform(omx.LOWER + 0.1, omx.UPPER - 0.1)
+        clearance.set_configuration(q, omx.GRIPPER_RANGE[1], 0.0)
+        if omx.forward_kinematics(q)[2, 3] < 0.05 or clearance.clearances().closest()[0] < 0.03:
+            arm.close()
+            continue
+        arm.reset(q, omx.GRIPPER_RANGE[1], 0.0)
+        arm.advance(0.3)
+        goal = float(rng.uniform(*goal_range))
+        loop.set_goal(goal)
+        collisions = 0
+        for _ in range(int(60 / loop.settings.period)):
+            tick = loop.tick(HandFrame(flip, arm.time, width, height))
+            collisions += tick.collisions > 0
+            if tick.state is State.AI_CONTROL and loop.ai.phase.value in ("done", "timed_out"):
+                break
+        results.append({"q": q.round(3).tolist(), "goal": goal, "success": loop.ai.success,
+                        "final_error_deg": abs(float(np.degrees(arm.lever_angle() - goal))), "collision_ticks": collisions,
+                        "phase": loop.ai.phase.value})
+        loop.stop()
+        arm.close()
+    return {"poses": poses, "agent": agent_name, "successes": int(sum(r["success"] for r in results)),
+            "collision_ticks": int(sum(r["collision_ticks"] for r in results)), "results": results}

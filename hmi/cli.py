@@ -28,6 +28,11 @@ def _headless() -> None:
 def _demo(args: argparse.Namespace) -> int:
     from hmi import demo
 
+    if args.gui:
+        from hmi.panel import run_panel
+
+        return run_panel("scripted", goal_deg=args.goal_deg, agent=args.agent)
+
     summary = demo.run(goal_deg=args.goal_deg, lever_x=args.lever_x, agent=args.agent, policy=args.policy,
                        seed=args.seed)
     print(f"cooperation challenge on the simulated rig ({summary['agent']}):")
@@ -52,6 +57,20 @@ def _bench_hmi(args: argparse.Namespace) -> int:
 
     figures = benchmark(frames=args.frames, seed=args.seed, agent=args.agent)
     print(format_table(figures))
+    _write_json(args.json, figures)
+    return 0
+
+
+def _bench_handover(args: argparse.Namespace) -> int:
+    from hmi.bench import handover
+
+    figures = handover(poses=args.poses, seed=args.seed, agent=args.agent)
+    for i, r in enumerate(figures["results"]):
+        print(f"pose {i}: q {r['q']}, goal {math.degrees(r['goal']):+.1f} deg: "
+              f"{'SUCCESS' if r['success'] else 'FAILED (' + r['phase'] + ')'}, final error {r['final_error_deg']:.2f} deg, "
+              f"collision ticks {r['collision_ticks']}")
+    print(f"{figures['successes']}/{figures['poses']} hand-overs succeeded ({figures['agent']}); "
+          f"collision ticks {figures['collision_ticks']}")
     _write_json(args.json, figures)
     return 0
 
@@ -263,6 +282,7 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--policy", type=Path, help="a saved policy to use instead of the shipped one")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--json", type=Path, help="write the summary here")
+    demo.add_argument("--gui", action="store_true", help="show the run in the operator panel (needs a display)")
     demo.set_defaults(run=_demo)
 
     panel = commands.add_parser("panel", help="the operator panel on the simulated rig")
@@ -290,6 +310,12 @@ def _parser() -> argparse.ArgumentParser:
     bench_hmi.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
     bench_hmi.add_argument("--json", type=Path)
     bench_hmi.set_defaults(run=_bench_hmi)
+    bench_handover = benches.add_parser("handover", help="AI control from random poses an operator leaves")
+    bench_handover.add_argument("--poses", type=_positive_int, default=20)
+    bench_handover.add_argument("--seed", type=int, default=0)
+    bench_handover.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
+    bench_handover.add_argument("--json", type=Path)
+    bench_handover.set_defaults(run=_bench_handover)
     bench_expert = benches.add_parser("expert", help="the scripted expert on LeverPull episodes")
     bench_expert.add_argument("--episodes", type=_positive_int, default=10)
     bench_expert.add_argument("--seed", type=int, default=0)

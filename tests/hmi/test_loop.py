@@ -93,7 +93,7 @@ def test_a_hand_over_from_an_untrained_pose_first_moves_to_a_trained_start():
     lever = np.array([0.245, 0.0, 0.04])
     far = np.array([0.3, 0.2, -0.6, 1.5])
     start = control.trained_start(far, lever)
-    spread = 2 * control.env_config.home_noise
+    spread = control.env_config.home_noise  # one sigma of the training noise
     assert start[0] == pytest.approx(0.0)
     assert np.all(np.abs(start[1:] - omx.HOME[1:]) <= spread + 1e-12)
     state = ArmState(q=far, dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=0.0)
@@ -109,3 +109,13 @@ def test_a_goal_outside_the_levers_range_is_refused():
     with pytest.raises(ValueError, match="outside the lever's range"):
         loop.set_goal(math.radians(120))
     arm.close()
+
+
+def test_handover_bench_reports_each_pose():
+    from hmi.bench import handover
+
+    figures = handover(poses=2, seed=3, agent="expert")
+    assert figures["poses"] == 2 and len(figures["results"]) == 2
+    for result in figures["results"]:
+        assert result["phase"] in {p.value for p in Phase}
+        assert result["success"] == (result["phase"] == "done")
