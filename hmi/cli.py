@@ -1,6 +1,7 @@
 """The `mimir` command.
 
   mimir demo            the cooperation challenge on the simulated rig with a scripted operator
+  mimir report LOG      the figures of a run from its log
   mimir panel           the operator panel (PySide6) on the simulated rig
   mimir bench sim       env steps per second and the ratio to raw MuJoCo
   mimir bench expert    the scripted expert on LeverPull episodes
@@ -18,6 +19,7 @@ import json
 import math
 import os
 import sys
+import time
 from pathlib import Path
 
 
@@ -33,8 +35,9 @@ def _demo(args: argparse.Namespace) -> int:
 
         return run_panel("scripted", goal_deg=args.goal_deg, agent=args.agent)
 
+    run_dir = args.run_dir or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     summary = demo.run(goal_deg=args.goal_deg, lever_x=args.lever_x, agent=args.agent, policy=args.policy,
-                       seed=args.seed)
+                       seed=args.seed, log_path=run_dir / "run.mcap")
     print(f"cooperation challenge on the simulated rig ({summary['agent']}):")
     print(f"  goal {summary['goal_deg']:+.1f} deg, final lever angle {summary['final_angle_deg']:+.2f} deg: "
           f"{'SUCCESS' if summary['success'] else 'FAILED'}; bulb {'lit' if summary['bulb_lit'] else 'never lit'}")
@@ -42,8 +45,22 @@ def _demo(args: argparse.Namespace) -> int:
     print(f"  {summary['duration_s']:.1f} s simulated in {summary['wall_time_s']:.1f} s; collisions "
           f"{summary['collisions']}; filter interventions {summary['interventions']} of {summary['ticks']} ticks, "
           f"backup plan {summary['backup_used']}, closest approach {summary['min_clearance_m'] * 1e3:.1f} mm")
+    from hmi.report import report
+
+    page = report(run_dir / "run.mcap", run_dir / "report")
+    print(f"  run log {run_dir / 'run.mcap'} (open it in Foxglove); report {page}")
     _write_json(args.json, summary)
     return 0 if summary["success"] else 1
+
+
+def _report(args: argparse.Namespace) -> int:
+    from hmi.report import report
+
+    if not args.log.is_file():
+        raise ValueError(f"no run log {args.log}; give the run.mcap a `mimir demo` run wrote")
+    page = report(args.log, args.out or args.log.parent / "report")
+    print(f"wrote {page} and its figures")
+    return 0
 
 
 def _panel(args: argparse.Namespace) -> int:
@@ -162,7 +179,6 @@ def _lever_send(args: argparse.Namespace) -> int:
 
 
 def _lever_listen(args: argparse.Namespace) -> int:
-    import time
 
     from rig.lever_link import LeverReceiver
 
@@ -215,7 +231,6 @@ def _options(pairs: list[str] | None) -> dict:
 
 
 def _train(args: argparse.Namespace) -> int:
-    import time
 
     from agent.her import HerConfig
     from agent.train import plot_history, train
@@ -282,8 +297,14 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--policy", type=Path, help="a saved policy to use instead of the shipped one")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--json", type=Path, help="write the summary here")
+    demo.add_argument("--run-dir", type=Path, help="where the run log and report go (default runs/demo-TIME)")
     demo.add_argument("--gui", action="store_true", help="show the run in the operator panel (needs a display)")
     demo.set_defaults(run=_demo)
+
+    report_cmd = commands.add_parser("report", help="the figures of a run from its log")
+    report_cmd.add_argument("log", type=Path, help="a run log (run.mcap)")
+    report_cmd.add_argument("--out", type=Path, help="folder for the PNGs and index.html (default: beside the log)")
+    report_cmd.set_defaults(run=_report)
 
     panel = commands.add_parser("panel", help="the operator panel on the simulated rig")
     panel.add_argument("--camera", default="scripted",

@@ -19,6 +19,7 @@ import numpy as np
 from hmi.ai import AiControl, Phase
 from hmi.hand import Gesture
 from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick
+from hmi.runlog import RunLog
 from hmi.synthetic import POSES, HandPose, landmarks
 from hmi.zones import Zone, zone_centre
 from models import LeverSource, lever, omx
@@ -102,18 +103,24 @@ def scripted_frames(arm: SimArm, loop: CooperationLoop, goal_deg: float, rng: np
 
 
 def run(goal_deg: float = -45.0, lever_x: float | None = None, agent: str = "auto", policy: Path | None = None,
-        seed: int = 0, on_tick=None) -> dict:
+        seed: int = 0, on_tick=None, log_path: Path | None = None) -> dict:
+    """The challenge; with `log_path`, every tick goes to that run log (MCAP) as it happens."""
     arm, loop, agent_name = build(lever_x, agent, policy)
     began = time.perf_counter()
     ticks: list[Tick] = []
+    log = RunLog(log_path) if log_path is not None else None
     try:
         for frame in scripted_frames(arm, loop, goal_deg, np.random.default_rng(seed)):
             tick = loop.tick(frame)
             ticks.append(tick)
+            if log is not None:
+                log.write(tick, loop.ai.success)
             if on_tick:
                 on_tick(tick, frame)
     finally:
         loop.stop()
+        if log is not None:
+            log.close()
     summary = summarise(ticks, goal_deg, arm.lever_angle(), loop.ai.success, agent_name)
     summary["wall_time_s"] = round(time.perf_counter() - began, 2)
     arm.close()

@@ -1,0 +1,145 @@
+"""The run log: every tick of the cooperation loop as MCAP records with JSON-schema messages, one
+topic per kind of record, which Foxglove opens as it is (File > Open local file).
+
+The writer writes unchunked and uncompressed and flushes after every tick, so a killed process
+loses at most the tick it was writing; `read_log` reads a log with or without its footer and
+drops a torn last record.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Message, Schema
+from mcap.writer import CompressionType, Writer
+
+from hmi.loop import Tick
+from models import lever, omx, scene
+
+_NUMBER = {"type": ["number", "null"]}
+_VECTOR = {"type": ["array", "null"], "items": {"type": "number"}}
+_TEXT = {"type": ["string", "null"]}
+_FLAG = {"type": "boolean"}
+_PAIR = {"type": ["array", "null"], "items": {"type": "string"}}
+_COMMAND = {"dq": _VECTOR, "gripper": _NUMBER, "source": _TEXT, "duration": _NUMBER}
+TOPICS = {
+    "/tick": {"time": _NUMBER, "state": _TEXT, "gesture": _TEXT, "zone": _TEXT, "ai_phase": _TEXT, "goal": _NUMBER,
+              "bulb": _FLAG, "success": _FLAG, "reward": _NUMBER, "collisions": _NUMBER},
+    "/command/nominal": _COMMAND,
+    "/command/filtered": _COMMAND,
+    "/safety": {"intervened": _FLAG, "delta_norm": _NUMBER, "min_clearance": _NUMBER, "closest_pair": _PAIR, "solve_time": _NUMBER, "backup_used": _FLAG, "infeasible": _FLAG},
+    "/arm": {"q": _VECTOR, "dq": _VECTOR, "gripper": _NUMBER, "tool": _VECTOR, "pitch": _NUMBER},
+    "/lever": {"angle_measured": _NUMBER, "position_measured": _VECTOR, "angle_estimated": _NUMBER,
+               "position_estimated": _VECTOR, "tip": _VECTOR, "age": _NUMBER},
+}
+HANDLE_LENGTH = float(scene.site_offset("lever_tip")[1][2])  # m from the hinge to the handle's tip
+
+
+def lever_tip(angle: float, hinge: np.ndarray) -> np.ndarray:
+    """The handle's tip: the hinge axis is -Y, so a positive angle leans the tip toward the arm (-X)."""
+    return np.asarray(hinge, dtype=float) + HANDLE_LENGTH * np.array([-math.sin(angle), 0.0, math.cos(angle)])
+
+
+def _plain(value):
+    """JSON-ready: arrays to lists, enums to their values, inf and nan to null."""
+    if isinstance(value, np.ndarray):
+        return [_plain(v) for v in value.tolist()]
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, (np.integer, np.bool_)):
+        return value.item()
+    if hasattr(value, "value") and not isinstance(value, (int, bool)):
+        return value.value
+    return value
+
+
+def tick_messages(tick: Tick, success: bool, estimate=None) -> dict[str, dict]:
+    """The records of one tick by topic. `estimate`: (angle, position) from a second lever source."""
+    reading = tick.lever
+    reward = None
+    if reading is not None:
+        reward = 0.0 if abs(reading.angle - tick.goal) <= lever.SUCCESS_THRESHOLD else -1.0  # thesis eq. 3.3
+    command = lambda c: {"dq": c.dq, "gripper": c.gripper, "source": c.source, "duration": c.duration}  # noqa: E731
+    report = tick.report
+    return {
+        "/tick": {"time": tick.time, "state": tick.state, "gesture": tick.gesture, "zone": tick.zone,
+                  "ai_phase": tick.ai_phase, "goal": tick.goal, "bulb": tick.bulb, "success": success,
+                  "reward": reward, "collisions": tick.collisions},
+        "/command/nominal": command(tick.nominal),
+        "/command/filtered": command(tick.safe),
+        "/safety": {"intervened": report.intervened, "delta_norm": report.delta_norm,
+                    "min_clearance": report.min_clearance, "closest_pair": report.closest_pair,
+                    "solve_time": report.solve_time, "backup_used": report.backup_used,
+                    "infeasible": report.infeasible},
+        "/arm": {"q": tick.arm.q, "dq": tick.arm.dq, "gripper": tick.arm.gripper, "tool": tick.tool,
+                 "pitch": omx.tool_pitch(tick.arm.q)},
+        "/lever": {"angle_measured": reading.angle if reading else None,
+                   "position_measured": reading.position if reading else None,
+                   "angle_estimated": estimate[0] if estimate else None,
+                   "position_estimated": estimate[1] if estimate else None,
+                   "tip": lever_tip(reading.angle, reading.position) if reading else None,
+                   "age": reading.age(tick.time) if reading else None},
+    }
+
+
+class RunLog:
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE)
+        self._writer.start(profile="", library="mimir")
+        self._channels = {}
+        for topic, properties in TOPICS.items():
+            schema = {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties}
+            schema_id = self._writer.register_schema(topic.strip("/").replace("/", "."), "jsonschema",
+                                                     json.dumps(schema).encode())
+            self._channels[topic] = self._writer.register_channel(topic, "json", schema_id)
+        self._file.flush()
+        self._sequence = 0
+
+    def write(self, tick: Tick, success: bool = False, estimate=None) -> None:
+        stamp = int(round(tick.time * 1e9))
+        for topic, message in tick_messages(tick, success, estimate).items():
+            data = json.dumps({k: _plain(v) for k, v in message.items()}, allow_nan=False).encode()
+            self._writer.add_message(self._channels[topic], stamp, data, stamp, self._sequence)
+        self._sequence += 1
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._writer.finish()
+            self._file.close()
+
+    def __enter__(self) -> "RunLog":
+        return self
+
+    def __exit__(self, *_) -> None:
+        self.close()
+
+
+def read_log(path: str | Path) -> dict[str, list[dict]]:
+    """Every message by topic, in order; a log cut short (a killed writer) reads up to its last
+    whole record."""
+    topics: dict[int, str] = {}
+    messages: dict[str, list[dict]] = {topic: [] for topic in TOPICS}
+    with open(path, "rb") as file:
+        try:
+            for record in StreamReader(file).records:
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message) and record.channel_id in topics:
+                    messages.setdefault(topics[record.channel_id], []).append(json.loads(record.data))
+                elif isinstance(record, Schema):
+                    continue
+        except (McapError, EOFError, ValueError, struct.error, json.JSONDecodeError):
+            pass  # a torn last record: everything before it is whole
+    return messages

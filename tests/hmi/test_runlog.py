@@ -1,0 +1,73 @@
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from hmi import demo
+from hmi.report import FIGURES, load, report
+from hmi.runlog import TOPICS, read_log
+
+WRITER = """
+import sys
+from hmi.ai import AiControl
+from hmi.loop import CooperationLoop, HandFrame
+from hmi.runlog import RunLog
+from models import LeverSource, omx
+from safety.filter import SafetyFilter
+from sim.arm import SimArm
+
+class Idle:
+    def act(self, obs):
+        return [0.0, 0.0, 0.0, 0.0]
+
+arm = SimArm()
+arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
+x = float(arm.lever_base[0])
+loop = CooperationLoop(arm, lambda: arm.lever_reading(LeverSource.MEASURED), AiControl(Idle()),
+                       SafetyFilter(lever_base_x=x), SafetyFilter(lever_base_x=x, movable=(False, True, True, True)),
+                       clock=lambda: arm.time, wait=arm.advance)
+log = RunLog(sys.argv[1])
+while True:
+    log.write(loop.tick(HandFrame(None, arm.time, 640, 480)))
+    print("tick", flush=True)
+"""
+
+
+def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(tmp_path):
+    summary = demo.run(agent="expert", log_path=tmp_path / "run.mcap")
+    log = read_log(tmp_path / "run.mcap")
+    assert set(log) == set(TOPICS)
+    assert all(len(messages) == summary["ticks"] for messages in log.values())
+    assert log["/tick"][-1]["success"] is True
+    states = [m["state"] for m in log["/tick"]]
+    assert "ai_control" in states and "tilt_down" in states
+    page = report(tmp_path / "run.mcap", tmp_path / "report")
+    for name in FIGURES:
+        figure = tmp_path / "report" / name
+        assert figure.read_bytes()[:4] == b"\x89PNG" and figure.stat().st_size > 10_000
+        assert name in page.read_text()
+    facts = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert facts["ticks"] == summary["ticks"] and facts["success"]
+    assert abs(facts["final_angle_deg"] - summary["final_angle_deg"]) < 1e-6
+
+
+def test_a_killed_writer_loses_at_most_the_tick_it_was_writing(tmp_path):
+    path = tmp_path / "killed.mcap"
+    writer = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True,
+                              cwd=Path(__file__).resolve().parents[2])
+    written = 0
+    deadline = time.monotonic() + 120
+    while written < 30 and time.monotonic() < deadline:
+        if writer.stdout.readline().startswith("tick"):
+            written += 1
+    writer.send_signal(signal.SIGKILL)
+    writer.wait()
+    assert written == 30
+    log = load(path)  # cut to the ticks every topic has
+    assert len(log["/tick"]) >= written  # every tick reported as written is whole in the file
+    times = [m["time"] for m in log["/tick"]]
+    assert times == sorted(times) and len(set(times)) == len(times)
+    report(path, tmp_path / "report")
+    assert (tmp_path / "report" / "index.html").exists()
