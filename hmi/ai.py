@@ -169,7 +169,7 @@ class AiControl:
 
     def _observe(self, state: ArmState, reading: LeverReading, goal: float) -> dict:
         tool = omx.forward_kinematics(state.q)[:3, 3]
-        return observe(state, reading.angle, reading.position, tool, goal)
+        return observe(state, reading.angle, reading.position, tool, goal, self._reference)
 
     def _run(self, state: ArmState, reading: LeverReading, goal: float, now: float) -> Command:
         if abs(reading.angle - goal) <= lever.SUCCESS_THRESHOLD:

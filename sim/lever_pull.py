@@ -1,12 +1,14 @@
 """`mimir/LeverPull-v0`: pull the lever to a goal angle (thesis §3.5), a gymnasium goal environment.
 
 Observation (dict, as Gymnasium-Robotics' goal environments):
-  observation   (7) gripper finger position (m), joints 2-4 (rad), lever angle (rad),
-                    lever hinge minus tool point along X^W and Z^W (m)
+  observation   (10) gripper finger position (m), joints 2-4 (rad), lever angle (rad),
+                    lever hinge minus tool point along X^W and Z^W (m), joint 2-4 targets minus
+                    the measured joints (rad)
   achieved_goal (1) the lever angle as the agent sees it (measured or estimated)
   desired_goal  (1) the goal angle
 Action (4, in [-1, 1]): gripper, joints 2-4. Each step the joint targets move by
-action * action_scale rad and the finger target by action * gripper_action_scale * stroke (the
+action * action_scale rad (never more than max_target_lead from the measured joints) and the
+finger target by action * gripper_action_scale * stroke (the
 stroke is 0.029 m, so 0.2 moves a finger 5.8 mm a step); joint 1 stays at 0, aligned with the
 lever. One step is one control period (default 0.05 s, 20 Hz); an episode is max_episode_steps
 steps (default 400 = 20 s, the thesis's length).
@@ -50,6 +52,10 @@ class LeverPullConfig:
     control_period: float = 0.05
     max_episode_steps: int = 400
     action_scale: float = 0.2
+    # rad the joint targets may lead the measured joints by: an arm held back (by the lever, the floor)
+    # does not wind its targets up without bound (unbounded, the lead reached 2.3 rad under random
+    # actions); 0.6 still leaves the push the scripted expert needs against the lever's friction
+    max_target_lead: float = 0.6
     gripper_action_scale: float = 0.2
     grip_chance: float = 0.5
     grip_lock_steps: int = 75
@@ -73,7 +79,7 @@ class LeverPullConfig:
             raise ValueError(f"goal_range {self.goal_range} must lie within the lever's range [-1.57, 1.57] rad")
         for x in self.lever_base_x_range:
             scene.check_lever_base_x(x)
-        for name in ("control_period", "action_scale", "gripper_action_scale"):
+        for name in ("control_period", "action_scale", "gripper_action_scale", "max_target_lead"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.max_episode_steps < 1 or self.grip_lock_steps < 0 or self.home_noise < 0:
@@ -119,7 +125,8 @@ def _box(n: int, bound: float) -> spaces.Box:
 
 class LeverPullEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
-    observation_names = ("gripper", "joint2", "joint3", "joint4", "lever_angle", "lever_dx", "lever_dz")
+    observation_names = ("gripper", "joint2", "joint3", "joint4", "lever_angle", "lever_dx", "lever_dz",
+                         "joint2_lead", "joint3_lead", "joint4_lead")
 
     def __init__(self, config: LeverPullConfig | None = None, render_mode: str | None = None, **overrides):
         self.config = (config or LeverPullConfig()).with_overrides(**overrides)
@@ -129,7 +136,7 @@ class LeverPullEnv(gym.Env):
         self.arm = SimArm()
         self.grasps = GraspPlanner(self.arm.model)
         self.observation_space = spaces.Dict({
-            "observation": _box(7, 10.0),  # metres and radians: all far inside
+            "observation": _box(len(self.observation_names), 10.0),  # metres and radians: all far inside
             "achieved_goal": _box(1, math.pi),
             "desired_goal": _box(1, math.pi),
         })
@@ -189,7 +196,10 @@ class LeverPullEnv(gym.Env):
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(4), -1.0, 1.0)
         cfg = self.config
-        self._target[1:] = np.clip(self._target[1:] + action[1:] * cfg.action_scale, omx.LOWER[1:], omx.UPPER[1:])
+        measured = self.arm.state().q[1:]
+        target = np.clip(self._target[1:] + action[1:] * cfg.action_scale,
+                         measured - cfg.max_target_lead, measured + cfg.max_target_lead)
+        self._target[1:] = np.clip(target, omx.LOWER[1:], omx.UPPER[1:])
         if self._steps >= self._gripper_locked_until:
             self._gripper_target = float(np.clip(self._gripper_target + action[0] * self._gripper_step,
                                                  *omx.GRIPPER_RANGE))
@@ -256,7 +266,7 @@ class LeverPullEnv(gym.Env):
 
     def _observation(self) -> dict:
         self._seen = self._lever_seen()
-        return observe(self.arm.state(), *self._seen, self.arm.tool_position(), self._goal)
+        return observe(self.arm.state(), *self._seen, self.arm.tool_position(), self._goal, self._target)
 
     def _info(self, **extra) -> dict:
         true_angle = self.arm.lever_angle()
@@ -271,12 +281,16 @@ class LeverPullEnv(gym.Env):
 
 
 def observe(state: ArmState, lever_angle: float, lever_position: np.ndarray, tool_position: np.ndarray,
-            goal: float) -> dict:
-    """LeverPull's observation from the arm's state and the lever as seen: the one layout the env,
-    and the cooperation loop feeding a policy on the live rig, both use."""
+            goal: float, joint_targets: np.ndarray) -> dict:
+    """LeverPull's observation from the arm's state, the lever as seen and the joint targets the arm
+    is being sent to: the one layout the env, and the cooperation loop feeding a policy on the live
+    rig, both use. The targets' lead over the measured joints is part of it: an arm held back by the
+    lever or the floor has targets ahead of it, and an agent that could not see them would act on a
+    state it only half knows."""
     relative = np.asarray(lever_position, dtype=float) - np.asarray(tool_position, dtype=float)
+    lead = np.asarray(joint_targets, dtype=float)[1:] - state.q[1:]
     return {
-        "observation": np.array([state.gripper, *state.q[1:], lever_angle, relative[0], relative[2]]),
+        "observation": np.array([state.gripper, *state.q[1:], lever_angle, relative[0], relative[2], *lead]),
         "achieved_goal": np.array([lever_angle]),
         "desired_goal": np.array([goal]),
     }

@@ -38,7 +38,7 @@ def test_relabelled_rewards_match_compute_reward():
         episode["info"]["ee_lever_distance"].append(info["ee_lever_distance"])
     batch_episode = {k: np.asarray(v)[None] for k, v in episode.items() if k != "info"}
     batch_episode["info"] = {k: np.asarray(v)[None] for k, v in episode["info"].items()}
-    dims = {"observation": 7, "goal": 1, "action": 4}
+    dims = {"observation": len(LeverPullEnv.observation_names), "goal": 1, "action": 4}
     buffer = EpisodeBuffer(4, 6, dims, ["ee_lever_distance"])
     buffer.store(batch_episode)
     batch = buffer.sample(500, replay_k=4, compute_reward=env.compute_reward, rng=np.random.default_rng(1))
@@ -82,7 +82,7 @@ def test_training_improves_on_a_generic_goal_environment(tmp_path):
 def test_a_policy_refuses_an_environment_with_another_layout(tmp_path):
     config = HerConfig(epochs=1, cycles=1, batches=1, num_envs=1, test_episodes=1, buffer_episodes=10)
     policy, _ = train("test/PointReach-v0", config, env_module="point_env")
-    with pytest.raises(ValueError, match="observation: policy 2, environment 7"):
+    with pytest.raises(ValueError, match="observation: policy 2, environment 10"):
         policy.check_env(LeverPullEnv())
 
 

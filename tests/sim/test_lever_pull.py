@@ -23,7 +23,7 @@ def test_registered_and_passes_the_gymnasium_checker():
 
 def test_observation_layout(env):
     obs, info = env.reset(seed=1, options={"start_on_lever": False, "lever_base_x": 0.26})
-    assert obs["observation"].shape == (7,) and obs["achieved_goal"].shape == (1,)
+    assert obs["observation"].shape == (10,) and obs["achieved_goal"].shape == (1,)
     q = np.array([0.0, *obs["observation"][1:4]])
     tool = omx.forward_kinematics(q)[:3, 3]
     hinge = np.array([0.26, 0.0, 0.04])
@@ -32,6 +32,17 @@ def test_observation_layout(env):
     assert obs["observation"][4] == pytest.approx(info["lever_angle"], abs=lever.RAD_PER_COUNT)
     assert obs["achieved_goal"][0] == obs["observation"][4]
     assert obs["desired_goal"][0] == info["goal"]
+    np.testing.assert_allclose(obs["observation"][7:], env.unwrapped._target[1:] - q[1:], atol=1e-12)
+
+
+def test_joint_targets_never_wind_up_past_the_lead(env):
+    obs, _ = env.reset(seed=3, options={"start_on_lever": False})
+    lead = env.unwrapped.config.max_target_lead
+    for _ in range(30):  # joints 2-4 forward and down until the arm meets the floor, and on
+        before = obs["observation"][1:4].copy()
+        obs, *_ = env.step(np.array([0.0, 1.0, 1.0, 1.0]))
+        assert np.all(np.abs(env.unwrapped._target[1:] - before) <= lead + 1e-9)
+    assert np.max(np.abs(obs["observation"][7:])) > 0.5 * lead  # held back by the floor: the lead shows
 
 
 def test_action_moves_the_joints_by_the_scale(env):
