@@ -2,6 +2,8 @@
 
   mimir demo            the cooperation challenge on the simulated rig with a scripted operator
   mimir report LOG      the figures of a run from its log
+  mimir vision calibrate  camera intrinsics and mount from views of the lever's markers
+  mimir bench vision    the lever estimator against the simulator's ground truth
   mimir panel           the operator panel (PySide6) on the simulated rig
   mimir bench sim       env steps per second and the ratio to raw MuJoCo
   mimir bench expert    the scripted expert on LeverPull episodes
@@ -92,11 +94,70 @@ def _bench_handover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_vision(args: argparse.Namespace) -> int:
+    from vision.bench import benchmark, format_table, plot
+
+    figures = benchmark(frames=args.frames, seed=args.seed)
+    print(format_table(figures))
+    if args.png:
+        plot(figures, args.png)
+        print(f"wrote {args.png}")
+    if args.write_config:
+        fit = figures["estimate_noise_fit"]
+        args.write_config.parent.mkdir(parents=True, exist_ok=True)
+        args.write_config.write_text("# LeverPull's `estimated` lever source fitted by `mimir bench vision`\n"
+                                     "[lever_pull.estimate]\n" + "".join(f"{k} = {v:.6f}\n" for k, v in fit.items()))
+        print(f"wrote {args.write_config} (use it with --config)")
+    _write_json(args.json, figures)
+    return 0
+
+
+def _vision_calibrate(args: argparse.Namespace) -> int:
+    from vision import calibration
+    from vision.estimator import Intrinsics, LeverEstimator
+
+    if (args.views is None) == (args.sim_views is None):
+        raise ValueError("give --views DIR (images and poses.json from the rig) or --sim-views N (rendered)")
+    if args.views is not None:
+        views, (width, height) = calibration.load_views(args.views, LeverEstimator(Intrinsics.d435(640, 480)))
+    else:
+        views, (width, height) = _rendered_views(args.sim_views, args.seed), (640, 480)
+    intrinsics = calibration.calibrate_intrinsics(views, width, height)
+    mount = calibration.calibrate_mount(views, intrinsics)
+    print(f"{len(views)} views: fx {intrinsics.fx:.1f} fy {intrinsics.fy:.1f} cx {intrinsics.cx:.1f} "
+          f"cy {intrinsics.cy:.1f} px, distortion {', '.join(f'{d:.4f}' for d in intrinsics.distortion)}")
+    print(f"camera in the tool frame: translation {', '.join(f'{v * 1e3:.1f}' for v in mount[:3, 3])} mm")
+    calibration.save(args.out, intrinsics, mount)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _rendered_views(count: int, seed: int):
+    import numpy as np
+
+    from models import scene
+    from sim.arm import SimArm
+    from vision.bench import place_in_view
+    from vision.calibration import views_from_images
+    from vision.estimator import Intrinsics, LeverEstimator
+
+    arm, rng, truth = SimArm(), np.random.default_rng(seed), Intrinsics.simulated()
+    images, joints = [], []
+    for _ in range(count):
+        place_in_view(arm, rng, truth.matrix(), -0.4, 0.25)
+        images.append(arm.render(scene.EE_CAMERA, 640, 480))
+        joints.append(arm.state().q.copy())
+    arm.close()
+    return views_from_images(images, joints, LeverEstimator())
+
+
 def _bench_expert(args: argparse.Namespace) -> int:
     import sim
     from sim.expert import run_episode
 
-    config = sim.LeverPullConfig.from_toml(args.config) if args.config else None
+    config = sim.LeverPullConfig.from_toml(args.config) if args.config else sim.LeverPullConfig()
+    if args.lever_source:
+        config = config.with_overrides(lever_source=args.lever_source)
     env = sim.LeverPullEnv(config)
     options = {}
     if args.goal_deg is not None:
@@ -301,6 +362,15 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--gui", action="store_true", help="show the run in the operator panel (needs a display)")
     demo.set_defaults(run=_demo)
 
+    vision_cmd = commands.add_parser("vision", help="the end-effector camera")
+    vision_commands = vision_cmd.add_subparsers(dest="vision", required=True)
+    calibrate = vision_commands.add_parser("calibrate", help="camera intrinsics and the camera mount (hand-eye)")
+    calibrate.add_argument("--views", type=Path, help="folder of images with poses.json (joint angles per image)")
+    calibrate.add_argument("--sim-views", type=_positive_int, help="render this many views in the simulator instead")
+    calibrate.add_argument("--seed", type=int, default=0)
+    calibrate.add_argument("--out", type=Path, default=Path("runs/camera_calibration.json"))
+    calibrate.set_defaults(run=_vision_calibrate)
+
     report_cmd = commands.add_parser("report", help="the figures of a run from its log")
     report_cmd.add_argument("log", type=Path, help="a run log (run.mcap)")
     report_cmd.add_argument("--out", type=Path, help="folder for the PNGs and index.html (default: beside the log)")
@@ -337,6 +407,13 @@ def _parser() -> argparse.ArgumentParser:
     bench_handover.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
     bench_handover.add_argument("--json", type=Path)
     bench_handover.set_defaults(run=_bench_handover)
+    bench_vision = benches.add_parser("vision", help="the lever estimator against the simulator's truth")
+    bench_vision.add_argument("--frames", type=_positive_int, default=300)
+    bench_vision.add_argument("--seed", type=int, default=0)
+    bench_vision.add_argument("--json", type=Path)
+    bench_vision.add_argument("--png", type=Path, help="errors against lever angle and camera distance")
+    bench_vision.add_argument("--write-config", type=Path, help="write the fitted [lever_pull.estimate] table here")
+    bench_vision.set_defaults(run=_bench_vision)
     bench_expert = benches.add_parser("expert", help="the scripted expert on LeverPull episodes")
     bench_expert.add_argument("--episodes", type=_positive_int, default=10)
     bench_expert.add_argument("--seed", type=int, default=0)
@@ -344,6 +421,8 @@ def _parser() -> argparse.ArgumentParser:
     bench_expert.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
     bench_expert.add_argument("--config", type=Path,
                               help="TOML file with a [lever_pull] table (see sim/lever_pull.toml)")
+    bench_expert.add_argument("--lever-source", choices=["measured", "estimated", "vision"],
+                              help="what the expert sees of the lever (default: the config's, measured)")
     bench_expert.set_defaults(run=_bench_expert)
     bench_safety = benches.add_parser("safety", help="raw against filtered on the expert and adversarial streams")
     bench_safety.add_argument("--episodes", type=_positive_int, default=5, help="episodes per scenario and mode")
@@ -368,7 +447,7 @@ def _parser() -> argparse.ArgumentParser:
     eval_cmd = commands.add_parser("eval", help="success rate of a saved policy on its environment")
     eval_cmd.add_argument("--policy", type=Path, required=True)
     eval_cmd.add_argument("--episodes", type=_positive_int, default=100)
-    eval_cmd.add_argument("--lever-source", choices=["measured", "estimated"])
+    eval_cmd.add_argument("--lever-source", choices=["measured", "estimated", "vision"])
     eval_cmd.add_argument("--env-module", help="module that registers the policy's environment")
     eval_cmd.add_argument("--env-option", action="append", help="KEY=VALUE overriding the recorded options")
     eval_cmd.add_argument("--seed", type=int, default=0)

@@ -121,6 +121,35 @@ def site_offset(name: str) -> tuple[str, np.ndarray]:
     raise KeyError(f"no site named {name!r} in {RIG_XML}")
 
 
+def frame_of(kind: str, name: str) -> tuple[str, np.ndarray, np.ndarray]:
+    """(body name, position, rotation matrix) of a site, camera or geom in its body's frame; the
+    rotation's columns are the element's axes (MJCF `xyaxes`; identity when it has none)."""
+    for body, _ in _bodies_with_parents():
+        element = body.find(f"{kind}[@name='{name}']")
+        if element is None:
+            continue
+        rotation = np.eye(3)
+        if element.get("xyaxes"):
+            axes = _floats(element.get("xyaxes"))
+            x, y = axes[:3] / np.linalg.norm(axes[:3]), axes[3:] / np.linalg.norm(axes[3:])
+            rotation = np.column_stack([x, y, np.cross(x, y)])
+        return body.get("name"), _floats(element.get("pos", "0 0 0")), rotation
+    raise KeyError(f"no {kind} named {name!r} in {RIG_XML}")
+
+
+def geom_half_size(name: str) -> np.ndarray:
+    """A geom's `size` (half extents for a box), falling back on its default class."""
+    for body, _ in _bodies_with_parents():
+        geom = body.find(f"geom[@name='{name}']")
+        if geom is None:
+            continue
+        if geom.get("size"):
+            return _floats(geom.get("size"))
+        default = _tree().find(f".//default[@class='{geom.get('class')}']/geom")
+        return _floats(default.get("size"))
+    raise KeyError(f"no geom named {name!r} in {RIG_XML}")
+
+
 def lever_base_position() -> np.ndarray:
     """The lever hinge as the model file places it (sim/ moves it along X per episode)."""
     for body, _ in _bodies_with_parents():

@@ -60,6 +60,8 @@ class SimArm:
         self._geom_kind = self._classify_geoms()
         self._profile: _Profile | None = None
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._camera_view = mujoco.MjvOption()
+        self._camera_view.sitegroup[:] = 0  # sites mark frames for code; a camera does not see them
         self.reset(omx.HOME, gripper=omx.GRIPPER_RANGE[1], lever_angle=0.0, lever_base_x=lever_base_x)
 
     # --- setting the scene -------------------------------------------------------------
@@ -196,7 +198,7 @@ class SimArm:
         if key not in self._renderers:
             self._renderers[key] = mujoco.Renderer(self.model, height, width)
         renderer = self._renderers[key]
-        renderer.update_scene(self.data, camera=camera)
+        renderer.update_scene(self.data, camera=camera, scene_option=self._camera_view)
         return renderer.render()
 
     def camera_vertical_fov(self, camera: str = scene.EE_CAMERA) -> float:

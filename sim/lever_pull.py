@@ -4,7 +4,7 @@ Observation (dict, as Gymnasium-Robotics' goal environments):
   observation   (10) gripper finger position (m), joints 2-4 (rad), lever angle (rad),
                     lever hinge minus tool point along X^W and Z^W (m), joint 2-4 targets minus
                     the measured joints (rad)
-  achieved_goal (1) the lever angle as the agent sees it (measured or estimated)
+  achieved_goal (1) the lever angle as the agent sees it (measured, estimated or by vision)
   desired_goal  (1) the goal angle
 Action (4, in [-1, 1]): gripper, joints 2-4. Each step the joint targets move by
 action * action_scale rad (never more than max_target_lead from the measured joints) and the
@@ -32,7 +32,8 @@ from sim.arm import SimArm
 from sim.grasp import CLAMPED_FINGERS, GraspPlanner, perpendicular_pitch
 
 REWARDS = ("sparse", "dense")
-LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value)
+VISION = "vision"  # each observation's lever from a rendered end-effector frame through vision.LeverEstimator
+LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, VISION)
 SETTLE_TIME = 0.3  # s the rig rests after a reset, so episodes start still
 
 
@@ -149,6 +150,7 @@ class LeverPullEnv(gym.Env):
         self._gripper_locked_until = 0
         self._goal = 0.0
         self._seen: tuple[float, np.ndarray] | None = None
+        self._eyes = None  # the vision source's estimator, made on first use
         self._angle_bias = 0.0
         self._position_bias = np.zeros(3)
 
@@ -188,6 +190,8 @@ class LeverPullEnv(gym.Env):
         self._gripper_locked_until = cfg.grip_lock_steps if start_on_lever else 0
         self._steps = 0
         self._seen = None
+        if self._eyes is not None:
+            self._eyes.last = None  # a new episode: nothing seen yet
         est = cfg.estimate
         self._angle_bias = float(rng.normal(0.0, est.angle_bias_sigma))
         self._position_bias = rng.normal(0.0, est.position_bias_sigma, size=3)
@@ -257,12 +261,27 @@ class LeverPullEnv(gym.Env):
         reading = self.arm.lever_reading(LeverSource.MEASURED)
         if self.config.lever_source == LeverSource.MEASURED.value:
             return reading.angle, reading.position
+        if self.config.lever_source == VISION:
+            return self._lever_by_vision()
         est, rng = self.config.estimate, self.np_random
         if self._seen is not None and rng.random() < est.dropout:
             return self._seen
         angle = self.arm.lever_angle() + self._angle_bias + rng.normal(0.0, est.angle_sigma)
         position = reading.position + self._position_bias + rng.normal(0.0, est.position_sigma, size=3)
         return float(angle), position
+
+    def _lever_by_vision(self) -> tuple[float, np.ndarray]:
+        """What the end-effector camera makes of the lever this step; before it has seen the
+        markers at all this episode, the model's nominal lever (upright, at the model's hinge)."""
+        if self._eyes is None:
+            from vision.estimator import LeverEstimator  # only this source needs OpenCV's ArUco and rendering
+
+            self._eyes = LeverEstimator()
+        image = self.arm.render(scene.EE_CAMERA, self._eyes.intrinsics.width, self._eyes.intrinsics.height)
+        seen = self._eyes.estimate(image, self.arm.state())
+        if seen is None:
+            return 0.0, scene.lever_base_position()
+        return seen.angle, seen.position
 
     def _observation(self) -> dict:
         self._seen = self._lever_seen()

@@ -1,0 +1,147 @@
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from models import omx, scene
+from sim.arm import SimArm
+from vision.bench import place_in_view
+from vision.calibration import calibrate_intrinsics, calibrate_mount, views_from_images
+from vision.estimator import Intrinsics, LeverEstimator, column_angle, model_mount
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """A few rendered end-effector frames of the lever with their truth (MuJoCo's)."""
+    arm = SimArm()
+    rng = np.random.default_rng(4)
+    estimator = LeverEstimator()
+    frames = []
+    for angle in (-0.9, -0.3, 0.2, 0.5):
+        place_in_view(arm, rng, estimator.intrinsics.matrix(), angle, 0.25)
+        frames.append((arm.render(scene.EE_CAMERA, 640, 480), arm.state(), arm.lever_angle(), arm.lever_base.copy()))
+    arm.close()
+    return frames
+
+
+def test_rendered_frames_give_the_true_lever(rendered):
+    estimator = LeverEstimator()
+    for image, state, angle, hinge in rendered:
+        reading = estimator.estimate(image, state)
+        assert reading is not None and reading.timestamp == state.timestamp
+        assert abs(math.degrees(reading.angle - angle)) < 1.5
+        assert np.linalg.norm(reading.position - hinge) < 0.005
+
+
+def test_one_marker_is_enough(rendered):
+    image, state, angle, _ = rendered[1]
+    estimator = LeverEstimator()
+    estimator.estimate(image, state)
+    keep = estimator.last_detection
+    # paint over everything but marker 0
+    corners, ids, _ = estimator._detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
+    masked = image.copy()
+    for i, c in zip(ids.ravel(), corners):
+        if int(i) != 0:
+            cv2.fillConvexPoly(masked, c.reshape(4, 2).astype(np.int32), (255, 255, 255))
+    reading = LeverEstimator().estimate(masked, state)
+    assert reading is not None and keep is not None
+    assert abs(math.degrees(reading.angle - angle)) < 5.0
+
+
+def test_nothing_seen_keeps_the_last_estimate_with_its_age(rendered):
+    image, state, _, _ = rendered[0]
+    estimator = LeverEstimator()
+    assert estimator.estimate(np.full_like(image, 128), state) is None  # nothing seen yet
+    first = estimator.estimate(image, state)
+    later = type(state)(state.q, state.dq, state.gripper, state.timestamp + 2.0)
+    stale = estimator.estimate(np.full_like(image, 128), later)
+    assert stale is first and stale.age(later.timestamp) == pytest.approx(2.0)
+
+
+def test_a_corrupted_detection_is_refused(rendered):
+    image, state, _, _ = rendered[2]
+    estimator = LeverEstimator()
+    good = estimator.estimate(image, state)
+    corners, _, _ = estimator._detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
+    # stretch and shear the image right of the first marker: the markers are still found, but no
+    # one pose of the board fits them all
+    centres = sorted(c.reshape(4, 2)[:, 0].mean() for c in corners)
+    split = 0.5 * (centres[0] + centres[1])
+    height, width = image.shape[:2]
+    map_x, map_y = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    right = map_x > split
+    map_x[right] = split + (map_x[right] - split) / 1.3
+    map_y[right] -= (map_x[right] - split) * 0.25
+    corrupted = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR)
+    assert estimator.detect(corrupted).reprojection_px > estimator.max_reprojection_px
+    later = type(state)(state.q, state.dq, state.gripper, state.timestamp + 1.0)
+    assert estimator.estimate(corrupted, later) is good  # refused: the last good one, with its age
+    assert estimator.rejected == 1
+
+
+def test_wrong_image_size_names_the_fix(rendered):
+    with pytest.raises(ValueError, match="calibrate for this resolution"):
+        LeverEstimator().detect(np.zeros((100, 100, 3), np.uint8))
+
+
+def test_column_slopes_give_the_angle():
+    for angle in (-1.0, 0.0, 0.6):
+        direction = np.array([-math.sin(angle), 0.0, math.cos(angle)])
+        left = np.outer(np.arange(4), direction) * 0.02
+        assert column_angle(left, left + [0.0, 0.02, 0.0]) == pytest.approx(angle)
+
+
+@pytest.fixture(scope="module")
+def calibration_views():
+    """Sixteen rendered views of one still lever from different arm poses."""
+    arm = SimArm()
+    rng = np.random.default_rng(11)
+    truth = Intrinsics.simulated()
+    images, joints = [], []
+    for _ in range(16):
+        place_in_view(arm, rng, truth.matrix(), -0.4, 0.25)
+        images.append(arm.render(scene.EE_CAMERA, 640, 480))
+        joints.append(arm.state().q.copy())
+    arm.close()
+    return views_from_images(images, joints, LeverEstimator()), truth
+
+
+def test_calibration_recovers_the_intrinsics(calibration_views):
+    views, truth = calibration_views
+    found = calibrate_intrinsics(views, 640, 480)
+    assert abs(found.fx / truth.fx - 1) < 0.01 and abs(found.fy / truth.fy - 1) < 0.01
+    assert abs(found.cx - truth.cx) < 10 and abs(found.cy - truth.cy) < 10
+
+
+def test_hand_eye_recovers_the_mount(calibration_views):
+    views, truth = calibration_views
+    mount = calibrate_mount(views, truth)
+    expected = model_mount()
+    angle = math.degrees(np.arccos(np.clip((np.trace(mount[:3, :3].T @ expected[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 0.5
+    assert np.linalg.norm(mount[:3, 3] - expected[:3, 3]) < 0.002
+
+
+def test_calibrate_and_bench_commands_write_their_files(tmp_path):
+    import json
+
+    from hmi.cli import main
+    from vision.estimator import LeverEstimator
+
+    calibration = tmp_path / "camera.json"
+    assert main(["vision", "calibrate", "--sim-views", "6", "--out", str(calibration)]) == 0
+    estimator = LeverEstimator.from_calibration(calibration)
+    assert estimator.intrinsics.width == 640 and estimator.mount.shape == (4, 4)
+    figures_path, config = tmp_path / "vision.json", tmp_path / "fit.toml"
+    assert main(["bench", "vision", "--frames", "6", "--json", str(figures_path), "--png", str(tmp_path / "v.png"),
+                 "--write-config", str(config)]) == 0
+    figures = json.loads(figures_path.read_text())
+    for key in ("detection_rate", "angle_err_deg", "position_err_mm", "ms_per_frame"):
+        assert key in figures
+    assert set(figures["angle_err_deg"]) >= {"median", "p95", "max"}
+    from sim.lever_pull import LeverPullConfig
+
+    fitted = LeverPullConfig.from_toml(config).estimate
+    assert fitted.angle_sigma == pytest.approx(figures["estimate_noise_fit"]["angle_sigma"], abs=1e-6)

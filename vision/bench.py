@@ -1,0 +1,186 @@
+"""`mimir bench vision`: the estimator against the simulator's ground truth.
+
+Random arm poses, lever angles and lever positions from which all three markers are in the
+end-effector camera's view and face it, rendered by MuJoCo at 640x480 with variations (light
+strength, sensor noise, blur; the distance and viewing angle vary with the pose), each frame
+through `LeverEstimator`. Reports detection rate, angle and position errors, time per frame, a
+PNG of the errors against lever angle and camera distance, and the `estimated` noise model of
+LeverPull fitted to these errors.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import mujoco
+import numpy as np
+
+from models import omx, scene
+from sim.arm import SimArm
+from vision.estimator import LeverEstimator, marker_layout
+
+WIDTH, HEIGHT = 640, 480
+MARGIN_PX = 15  # every marker corner this far inside the image
+MIN_FACING = 0.3  # cosine between a marker's normal and the direction to the camera
+POSE_LOW = np.array([-0.2, -1.3, -0.6, -0.9])  # where arm poses are drawn from (rad)
+POSE_HIGH = np.array([0.9, 0.3, 1.0, 1.2])
+
+
+def camera_pose(arm: SimArm) -> tuple[np.ndarray, np.ndarray]:
+    """The true OpenCV-frame camera pose (rotation, position) in the world, from MuJoCo."""
+    cam = arm.model.cam(scene.EE_CAMERA).id
+    return arm.data.cam_xmat[cam].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]), arm.data.cam_xpos[cam].copy()
+
+
+def markers_in_view(arm: SimArm, matrix: np.ndarray) -> tuple[bool, float]:
+    """(all corners inside the image and every marker facing the camera, camera distance to the hinge)."""
+    rotation, position = camera_pose(arm)
+    site = arm.model.site("marker_frame").id
+    frame_rotation, frame_origin = arm.data.site_xmat[site].reshape(3, 3), arm.data.site_xpos[site]
+    for corners in marker_layout().values():
+        world = corners @ frame_rotation.T + frame_origin
+        seen = (world - position) @ rotation
+        if np.any(seen[:, 2] < 0.05):
+            return False, 0.0
+        pixels = seen @ matrix.T
+        pixels = pixels[:, :2] / pixels[:, 2:]
+        if np.any(pixels < MARGIN_PX) or np.any(pixels[:, 0] > WIDTH - MARGIN_PX) or \
+                np.any(pixels[:, 1] > HEIGHT - MARGIN_PX):
+            return False, 0.0
+        towards = position - world.mean(axis=0)
+        if frame_rotation[:, 0] @ towards / np.linalg.norm(towards) < MIN_FACING:
+            return False, 0.0
+    return True, float(np.linalg.norm(position - arm.lever_base))
+
+
+def place_in_view(arm: SimArm, rng: np.random.Generator, matrix: np.ndarray, lever_angle: float,
+                  lever_x: float, tries: int = 5000) -> float | None:
+    """Put the arm in a random pose from which all markers are in view (the lever as given);
+    returns the camera's distance to the hinge, or None when `tries` poses found none (a handle
+    leaning far toward the arm faces the floor)."""
+    for _ in range(tries):
+        arm.reset(rng.uniform(POSE_LOW, POSE_HIGH), omx.GRIPPER_RANGE[1], lever_angle, lever_base_x=lever_x)
+        visible, distance = markers_in_view(arm, matrix)
+        if visible:
+            return distance
+    return None
+
+
+def vary(image: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """Sensor noise and blur on a rendered frame."""
+    noise = float(rng.uniform(0.0, 6.0))
+    blur = int(rng.choice([0, 3, 5]))
+    out = image.astype(np.float32) + rng.normal(0.0, noise, image.shape)
+    out = np.clip(out, 0, 255).astype(np.uint8)
+    if blur:
+        out = cv2.GaussianBlur(out, (blur, blur), 0)
+    return out, {"noise": noise, "blur": blur}
+
+
+def benchmark(frames: int = 300, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    arm = SimArm()
+    estimator = LeverEstimator()
+    matrix = estimator.intrinsics.matrix()
+    base_light = arm.model.light_diffuse.copy()
+    records = []
+    while len(records) < frames:
+        angle = float(rng.uniform(-1.2, 1.2))
+        distance = place_in_view(arm, rng, matrix, angle, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), tries=200)
+        if distance is None:
+            continue
+        light = float(rng.uniform(0.4, 1.2))
+        arm.model.light_diffuse[:] = base_light * light
+        image, variation = vary(arm.render(scene.EE_CAMERA, WIDTH, HEIGHT), rng)
+        estimator.last = None
+        began = time.perf_counter()
+        reading = estimator.estimate(image, arm.state())
+        elapsed = time.perf_counter() - began
+        record = {"lever_angle": angle, "distance": distance, "light": light, **variation, "ms": elapsed * 1e3,
+                  "detected": reading is not None}
+        if reading is not None:
+            record["angle_err"] = reading.angle - arm.lever_angle()
+            record["position_err"] = (reading.position - arm.lever_base).tolist()
+            record["markers"] = len(estimator.last_detection.ids)
+        records.append(record)
+    arm.model.light_diffuse[:] = base_light
+    arm.close()
+    return summarise(records)
+
+
+def summarise(records: list[dict]) -> dict:
+    found = [r for r in records if r["detected"]]
+    angle = np.degrees(np.abs([r["angle_err"] for r in found])) if found else np.array([np.nan])
+    position = np.array([r["position_err"] for r in found]) if found else np.full((1, 3), np.nan)
+    distance_mm = np.linalg.norm(position, axis=1) * 1e3
+    ms = np.array([r["ms"] for r in records])
+    return {
+        "frames": len(records),
+        "detection_rate": len(found) / len(records),
+        "angle_err_deg": {"median": float(np.median(angle)), "p95": float(np.percentile(angle, 95)),
+                          "max": float(np.max(angle))},
+        "position_err_mm": {"median": float(np.median(distance_mm)), "p95": float(np.percentile(distance_mm, 95))},
+        "ms_per_frame": float(np.median(ms)),
+        "ms_per_frame_p95": float(np.percentile(ms, 95)),
+        "lever_angle_deg": [float(np.degrees(min(r["lever_angle"] for r in records))),
+                            float(np.degrees(max(r["lever_angle"] for r in records)))],
+        "camera_distance_m": [float(min(r["distance"] for r in records)), float(max(r["distance"] for r in records))],
+        "estimate_noise_fit": fit_noise(found, len(records)),
+        "records": records,
+    }
+
+
+def fit_noise(found: list[dict], frames: int) -> dict:
+    """LeverPull's `estimated` source fitted to these errors: spread per reading, the mean as bias,
+    the missed frames as dropout (sim/lever_pull.toml's [lever_pull.estimate])."""
+    if not found:
+        return {}
+    angle = np.array([r["angle_err"] for r in found])
+    position = np.array([r["position_err"] for r in found])
+    return {"angle_sigma": float(np.std(angle)), "angle_bias_sigma": float(abs(np.mean(angle))),
+            "position_sigma": float(np.std(position, axis=0).mean()),
+            "position_bias_sigma": float(np.abs(position.mean(axis=0)).mean()),
+            "dropout": float(1.0 - len(found) / frames)}
+
+
+def plot(figures: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    found = [r for r in figures["records"] if r["detected"]]
+    lever = np.degrees([r["lever_angle"] for r in found])
+    distance = np.array([r["distance"] for r in found])
+    angle = np.degrees(np.abs([r["angle_err"] for r in found]))
+    position = np.linalg.norm([r["position_err"] for r in found], axis=1) * 1e3
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    for row, (values, label) in enumerate(((angle, "|angle error| (deg)"), (position, "position error (mm)"))):
+        axes[row, 0].scatter(lever, values, s=6)
+        axes[row, 0].set_xlabel("lever angle (deg)")
+        axes[row, 1].scatter(distance, values, s=6, color="tab:orange")
+        axes[row, 1].set_xlabel("camera to hinge (m)")
+        for axis in axes[row]:
+            axis.set_ylabel(label)
+    fig.suptitle(f"{figures['frames']} rendered frames, detection {figures['detection_rate']:.1%}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def format_table(figures: dict) -> str:
+    a, p = figures["angle_err_deg"], figures["position_err_mm"]
+    fit = figures["estimate_noise_fit"]
+    lines = [
+        f"{figures['frames']} frames at {WIDTH}x{HEIGHT}, all markers in view, camera "
+        f"{figures['camera_distance_m'][0]:.2f}-{figures['camera_distance_m'][1]:.2f} m from the hinge, lever "
+        f"{figures['lever_angle_deg'][0]:+.0f} to {figures['lever_angle_deg'][1]:+.0f} deg",
+        f"detection rate          {figures['detection_rate']:.1%}",
+        f"angle error (deg)       median {a['median']:.2f}  p95 {a['p95']:.2f}  max {a['max']:.2f}",
+        f"position error (mm)     median {p['median']:.2f}  p95 {p['p95']:.2f}",
+        f"time per frame (ms)     median {figures['ms_per_frame']:.2f}  p95 {figures['ms_per_frame_p95']:.2f}",
+        "fitted [lever_pull.estimate]: " + ", ".join(f"{k} = {v:.4f}" for k, v in fit.items()),
+    ]
+    return "\n".join(lines)
+

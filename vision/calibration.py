@@ -1,0 +1,143 @@
+"""Calibration for the real rig: the camera's intrinsics (Zhang's method, cv2.calibrateCamera) and
+the camera-to-end-effector mount (hand-eye, cv2.calibrateHandEye), both from views of the lever's
+own marker board taken from several arm poses, so no extra target is needed. The thesis measured
+the mount with a ruler and blamed its ~5 cm position errors on that.
+
+A set of views is a folder of images with a `poses.json` beside them: {"image name": [q1, q2, q3, q4]}
+(joint angles in radians when the image was taken; the lever must not move between views).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from models import omx
+from vision.estimator import Intrinsics, LeverEstimator, marker_layout
+
+
+@dataclass(frozen=True)
+class View:
+    q: np.ndarray  # joint angles when the image was taken
+    objects: np.ndarray  # (n, 3) marker corners in the marker frame
+    pixels: np.ndarray  # (n, 2) where they were seen
+
+
+def views_from_images(images: list[np.ndarray], joints: list[np.ndarray], estimator: LeverEstimator) -> list[View]:
+    """The marker corners seen in each image (views with fewer than two markers are skipped)."""
+    layout = marker_layout()
+    views = []
+    for image, q in zip(images, joints):
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        corners, ids, _ = estimator._detector.detectMarkers(gray)
+        if ids is None:
+            continue
+        found = [(int(i), c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners) if int(i) in layout]
+        if len(found) < 2:
+            continue
+        views.append(View(np.asarray(q, dtype=float), np.concatenate([layout[i] for i, _ in found]),
+                          np.concatenate([c for _, c in found]).astype(np.float64)))
+    return views
+
+
+def calibrate_intrinsics(views: list[View], width: int, height: int, guess: Intrinsics | None = None) -> Intrinsics:
+    """Zhang's method over the views: focal length, principal point, radial distortion (k1, k2)."""
+    if len(views) < 3:
+        raise ValueError(f"intrinsics need at least 3 views of the markers from different poses, got {len(views)}")
+    guess = guess or Intrinsics.pinhole(np.radians(60.0), width, height)
+    objects = [v.objects.astype(np.float32) for v in views]
+    pixels = [v.pixels.astype(np.float32) for v in views]
+    # a board of 7.7 x 2.5 cm seen from a few poses does not pin down tangential distortion or a
+    # second focal length; fixing them keeps the rest honest
+    flags = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_ASPECT_RATIO
+    rms, matrix, distortion, _, _ = cv2.calibrateCamera(objects, pixels, (width, height), guess.matrix(),
+                                                        np.zeros(5), flags=flags)
+    d = tuple(float(x) for x in distortion.ravel()[:5])
+    return Intrinsics(float(matrix[0, 0]), float(matrix[1, 1]), float(matrix[0, 2]), float(matrix[1, 2]),
+                      width, height, d)
+
+
+def calibrate_mount(views: list[View], intrinsics: Intrinsics) -> np.ndarray:
+    """H_EF^C: hand-eye calibration (Daniilidis) from the arm's tool poses (kinematics) and the
+    board's pose in each view (PnP), then refined by least squares on every corner's reprojection
+    with the mount and the board's world pose as the unknowns: views taken from a small range of
+    orientations leave AX = XB alone centimetres off, the reprojections pin it down."""
+    if len(views) < 3:
+        raise ValueError(f"hand-eye calibration needs at least 3 views from different poses, got {len(views)}")
+    matrix, distortion = intrinsics.matrix(), np.array(intrinsics.distortion)
+    tools, boards = [], []
+    for view in views:
+        ok, rvec, tvec = cv2.solvePnP(view.objects, view.pixels, matrix, distortion, flags=cv2.SOLVEPNP_IPPE)
+        rvec, tvec = cv2.solvePnPRefineLM(view.objects, view.pixels, matrix, distortion, rvec, tvec)
+        tools.append(omx.forward_kinematics(view.q))
+        boards.append(_frame(cv2.Rodrigues(rvec)[0], tvec.ravel()))
+    rotation, translation = cv2.calibrateHandEye([t[:3, :3] for t in tools], [t[:3, 3] for t in tools],
+                                                 [b[:3, :3] for b in boards], [b[:3, 3] for b in boards],
+                                                 method=cv2.CALIB_HAND_EYE_DANIILIDIS)
+    mount = _frame(rotation, translation.ravel())
+    board_in_world = tools[0] @ mount @ boards[0]
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        mount_x, board_x = _from_vector(x[:6]), _from_vector(x[6:])
+        errors = []
+        for view, tool in zip(views, tools):
+            camera_to_board = np.linalg.inv(tool @ mount_x) @ board_x
+            rvec, _ = cv2.Rodrigues(camera_to_board[:3, :3])
+            projected, _ = cv2.projectPoints(view.objects, rvec, camera_to_board[:3, 3], matrix, distortion)
+            errors.append((projected.reshape(-1, 2) - view.pixels).ravel())
+        return np.concatenate(errors)
+
+    from scipy.optimize import least_squares
+
+    fitted = least_squares(residuals, np.concatenate([_to_vector(mount), _to_vector(board_in_world)]), method="lm")
+    return _from_vector(fitted.x[:6])
+
+
+def _frame(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    frame = np.eye(4)
+    frame[:3, :3], frame[:3, 3] = rotation, translation
+    return frame
+
+
+def _to_vector(frame: np.ndarray) -> np.ndarray:
+    return np.concatenate([cv2.Rodrigues(frame[:3, :3])[0].ravel(), frame[:3, 3]])
+
+
+def _from_vector(x: np.ndarray) -> np.ndarray:
+    return _frame(cv2.Rodrigues(np.asarray(x[:3], dtype=float))[0], x[3:])
+
+
+def load_views(folder: Path, estimator: LeverEstimator) -> tuple[list[View], tuple[int, int]]:
+    folder = Path(folder)
+    poses_file = folder / "poses.json"
+    if not poses_file.exists():
+        raise ValueError(f"{poses_file} is missing: give a folder of images with poses.json "
+                         f"({{\"image name\": [q1, q2, q3, q4]}})")
+    poses = json.loads(poses_file.read_text())
+    images, joints = [], []
+    for name, q in sorted(poses.items()):
+        image = cv2.imread(str(folder / name))
+        if image is None:
+            raise ValueError(f"{folder / name} (named in poses.json) is not an image OpenCV can read")
+        images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+        joints.append(np.asarray(q, dtype=float))
+    if not images:
+        raise ValueError(f"{poses_file} names no images")
+    return views_from_images(images, joints, estimator), (images[0].shape[1], images[0].shape[0])
+
+
+def save(path: Path, intrinsics: Intrinsics, mount: np.ndarray) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"intrinsics": asdict(intrinsics), "mount": mount.tolist()}, indent=2) + "\n")
+
+
+def load(path: Path) -> tuple[Intrinsics, np.ndarray]:
+    data = json.loads(Path(path).read_text())
+    values = dict(data["intrinsics"])
+    values["distortion"] = tuple(values["distortion"])
+    return Intrinsics(**values), np.array(data["mount"])
