@@ -36,7 +36,7 @@ def benchmark(frames: int = 300, seed: int = 0, agent: str = "auto") -> dict:
     loop.wait = timed_wait
     parts = {"mediapipe": [], "hand_model": [], "loop": [], "filter": []}
     base = rng.integers(40, 200, size=(480, 640, 3), dtype=np.uint8)
-    for i, frame in enumerate(demo.scripted_frames(arm, loop, -45.0, rng)):
+    for i, frame in enumerate(demo.scripted_frames(lambda: arm.time, loop, -45.0, rng)):
         if i >= frames:
             break
         image = np.roll(base, i, axis=1)

@@ -68,7 +68,13 @@ def _report(args: argparse.Namespace) -> int:
 def _panel(args: argparse.Namespace) -> int:
     from hmi.panel import run_panel
 
-    return run_panel(args.camera, args.screenshot, args.ticks, args.goal_deg, args.agent)
+    from hmi.rigs import omx_rig, sim_rig
+
+    if args.rig == "omx" and not args.port:
+        raise ValueError("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
+    rig = (omx_rig(args.port, args.baudrate, args.lever_port, args.lever_x) if args.rig == "omx"
+           else sim_rig(args.lever_x))
+    return run_panel(args.camera, args.screenshot, args.ticks, args.goal_deg, args.agent, rig)
 
 
 def _bench_hmi(args: argparse.Namespace) -> int:
@@ -384,6 +390,11 @@ def _parser() -> argparse.ArgumentParser:
     panel.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
     panel.add_argument("--screenshot", type=Path, help="run --ticks ticks, save the panel as a PNG and exit")
     panel.add_argument("--ticks", type=_positive_int, default=260)
+    panel.add_argument("--rig", choices=("sim", "omx"), default="sim", help="the simulated rig or the real arm")
+    panel.add_argument("--port", help="the real arm's serial port (with --rig omx)")
+    panel.add_argument("--baudrate", type=_positive_int, default=1_000_000)
+    panel.add_argument("--lever-port", type=int, help="UDP port the lever sensor sends to (default: the link's)")
+    panel.add_argument("--lever-x", type=float, help="the lever hinge's x in metres, within [0.23, 0.28]")
     panel.set_defaults(run=_panel)
 
     bench = commands.add_parser("bench", help="benchmarks that print figures")

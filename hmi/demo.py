@@ -19,10 +19,11 @@ import numpy as np
 from hmi.ai import AiControl, Phase
 from hmi.hand import Gesture
 from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick
+from hmi.rigs import Rig, sim_rig
 from hmi.runlog import RunLog
 from hmi.synthetic import POSES, HandPose, landmarks
 from hmi.zones import Zone, zone_centre
-from models import LeverSource, lever, omx
+from models import lever
 from safety.filter import SafetyFilter
 from sim.arm import SimArm
 from sim.lever_pull import LeverPullConfig
@@ -55,8 +56,9 @@ def challenge() -> list[OperatorStep]:
     ]
 
 
-def make_agent(arm: SimArm, choice: str, policy_path: Path | None):
-    """The policy (shipped or given), or the scripted expert; returns (agent, its name)."""
+def make_agent(model, choice: str, policy_path: Path | None):
+    """The policy (shipped or given), or the scripted expert (planning with the rig's MuJoCo
+    `model`); returns (agent, its name)."""
     from agent.policy import Policy
     from sim.expert import ScriptedExpert
 
@@ -66,38 +68,42 @@ def make_agent(arm: SimArm, choice: str, policy_path: Path | None):
         raise ValueError(f"no policy at {path}.pt; train one with `mimir train` or use --agent expert")
     if choice == "policy" or (choice == "auto" and have_policy):
         return Policy.load(path), f"policy {path}"
-    return ScriptedExpert(model=arm.model, action_scale=LeverPullConfig().action_scale), "scripted expert"
+    return ScriptedExpert(model=model, action_scale=LeverPullConfig().action_scale), "scripted expert"
+
+
+def build_loop(rig: Rig, agent: str = "auto", policy: Path | None = None) -> tuple[CooperationLoop, str]:
+    """The cooperation loop on a rig, with the one safety filter configuration for both sources."""
+    model = getattr(rig.arm, "model", None) or SimArm().model
+    actor, agent_name = make_agent(model, agent, policy)
+    safety = SafetyFilter(lever_base_x=rig.lever_x)
+    agent_safety = SafetyFilter(safety.config, lever_base_x=rig.lever_x, movable=(False, True, True, True))
+    loop = CooperationLoop(rig.arm, rig.read_lever, AiControl(actor), safety, agent_safety,
+                           clock=rig.clock, wait=rig.wait, settings=LoopSettings())
+    return loop, agent_name
 
 
 def build(lever_x: float | None = None, agent: str = "auto", policy: Path | None = None):
     """The simulated rig at home with the lever upright, and the cooperation loop driving it."""
-    arm = SimArm(lever_base_x=lever_x)
-    arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
-    arm.advance(0.3)
-    actor, agent_name = make_agent(arm, agent, policy)
-    lever_x = float(arm.lever_base[0])
-    safety = SafetyFilter(lever_base_x=lever_x)
-    agent_safety = SafetyFilter(safety.config, lever_base_x=lever_x, movable=(False, True, True, True))
-    loop = CooperationLoop(arm, lambda: arm.lever_reading(LeverSource.MEASURED), AiControl(actor), safety,
-                           agent_safety, clock=lambda: arm.time, wait=arm.advance, settings=LoopSettings())
-    return arm, loop, agent_name
+    rig = sim_rig(lever_x)
+    loop, agent_name = build_loop(rig, agent, policy)
+    return rig.arm, loop, agent_name
 
 
-def scripted_frames(arm: SimArm, loop: CooperationLoop, goal_deg: float, rng: np.random.Generator):
+def scripted_frames(clock, loop: CooperationLoop, goal_deg: float, rng: np.random.Generator):
     """The scripted operator, one camera frame per tick; sets the goal before the hand-over and
     ends the hand-over when AI control is done."""
     width, height = CAMERA_SIZE
     for step in challenge():
         if step.hand_over:
             loop.set_goal(math.radians(goal_deg))
-        end = arm.time + step.duration
-        while arm.time < end - 1e-9:
+        end = clock() + step.duration
+        while clock() < end - 1e-9:
             hand = None
             if step.pose is not None:
                 hand = landmarks(step.pose, tuple(zone_centre(step.zone, width, height)), step.distance, width, height)
                 hand = type(hand).from_arrays(hand.landmarks + rng.normal(0, JITTER, hand.landmarks.shape),
                                               hand.world, hand.handedness)
-            yield HandFrame(hand, arm.time, width, height)
+            yield HandFrame(hand, clock(), width, height)
             if step.hand_over and loop.ai.phase in (Phase.DONE, Phase.TIMED_OUT):
                 break
 
@@ -110,7 +116,7 @@ def run(goal_deg: float = -45.0, lever_x: float | None = None, agent: str = "aut
     ticks: list[Tick] = []
     log = RunLog(log_path) if log_path is not None else None
     try:
-        for frame in scripted_frames(arm, loop, goal_deg, np.random.default_rng(seed)):
+        for frame in scripted_frames(lambda: arm.time, loop, goal_deg, np.random.default_rng(seed)):
             tick = loop.tick(frame)
             ticks.append(tick)
             if log is not None:

@@ -132,5 +132,9 @@ class CooperationLoop:
         return guard.setpoint if guard.setpoint is not None else arm.q.copy()
 
     def stop(self) -> None:
-        """Hold the arm where it is (on any error, and at the end of a run)."""
-        self.arm.stop()
+        """Hold the arm where it is (on any error, and at the end of a run). An arm whose driver
+        already stopped it after a fault has nothing more to be told."""
+        try:
+            self.arm.stop()
+        except RuntimeError:
+            pass

@@ -140,26 +140,27 @@ class Panel(QtWidgets.QWidget):
 
 
 def run_panel(camera: str = "scripted", screenshot=None, ticks: int = 200, goal_deg: float = -45.0,
-              agent: str = "auto") -> int:
-    """`mimir panel`: the loop on the simulated rig shown in the panel. `camera` "scripted" is the
-    demo's scripted operator (drawn on a plain background); otherwise a camera (hmi.camera) and
-    MediaPipe. With `screenshot`, run `ticks` ticks offscreen-capable, save a PNG and return."""
+              agent: str = "auto", rig=None) -> int:
+    """`mimir panel`: the loop shown in the panel, on `rig` (hmi.rigs; default the simulated one).
+    `camera` "scripted" is the demo's scripted operator (drawn on a plain background); otherwise a
+    camera (hmi.camera) and MediaPipe. With `screenshot`, run `ticks` ticks, save a PNG and return."""
     from hmi import demo
     from hmi.camera import open_camera
+    from hmi.rigs import sim_rig
     from hmi.tracking import HandTracker, hand_frame
-    from models import scene
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
-    arm, loop, _ = demo.build(agent=agent)
+    rig = rig or sim_rig()
+    loop, _ = demo.build_loop(rig, agent=agent)
     panel = Panel(loop.settings.thresholds)
     panel.goal_changed.connect(loop.set_goal)
     loop.set_goal(math.radians(goal_deg))
     if camera == "scripted":
-        frames = demo.scripted_frames(arm, loop, goal_deg, np.random.default_rng(0))
+        frames = demo.scripted_frames(rig.clock, loop, goal_deg, np.random.default_rng(0))
         background = np.full((demo.CAMERA_SIZE[1], demo.CAMERA_SIZE[0], 3), 48, np.uint8)
         source = lambda: (next(frames), background)  # noqa: E731
     else:
-        device, tracker = open_camera(camera, clock=lambda: arm.time), HandTracker()
+        device, tracker = open_camera(camera, clock=rig.clock), HandTracker()
 
         def source():
             frame = device.read()
@@ -173,8 +174,13 @@ def run_panel(camera: str = "scripted", screenshot=None, ticks: int = 200, goal_
         if panel.stopped:
             frame = type(frame)(None, frame.timestamp, frame.width, frame.height)  # the stop key: no hand, STOP
         loop.settings.thresholds = panel.thresholds
-        result = loop.tick(frame)
-        panel.show_tick(result, rgb, frame.hand, arm.render(scene.OPERATOR_CAMERA, 320, 240))
+        try:
+            result = loop.tick(frame)
+        except RuntimeError as error:  # a bus or camera fault: the arm is held, the operator told
+            loop.stop()
+            panel.state.setText(f"STOPPED: {error}")
+            return False
+        panel.show_tick(result, rgb, frame.hand, rig.view())
         return True
 
     panel.show()
@@ -193,4 +199,4 @@ def run_panel(camera: str = "scripted", screenshot=None, ticks: int = 200, goal_
         return app.exec()
     finally:
         loop.stop()
-        arm.close()
+        rig.close()

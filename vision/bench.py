@@ -13,7 +13,6 @@ from __future__ import annotations
 import time
 
 import cv2
-import mujoco
 import numpy as np
 
 from models import omx, scene

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from models import omx, scene
+from models import scene
 from sim.arm import SimArm
 from vision.bench import place_in_view
 from vision.calibration import calibrate_intrinsics, calibrate_mount, views_from_images

@@ -1,0 +1,74 @@
+"""The two rigs the cooperation loop drives: the simulated one (time moves when the loop waits) and
+the real OpenManipulator-X (Dynamixel bus, potentiometer over UDP, wall-clock time)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from models import Arm, LeverReading, LeverSource, omx, scene
+
+
+@dataclass
+class Rig:
+    arm: Arm
+    read_lever: Callable[[], LeverReading | None]
+    clock: Callable[[], float]
+    wait: Callable[[float], None]
+    lever_x: float  # m, the lever hinge's x (the filter's model needs it)
+    view: Callable[[], np.ndarray | None]  # an image of the rig for the panel (the simulator's), or None
+    close: Callable[[], None]
+
+
+def sim_rig(lever_x: float | None = None) -> Rig:
+    from sim.arm import SimArm
+
+    arm = SimArm(lever_base_x=lever_x)
+    arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
+    arm.advance(0.3)
+    return Rig(arm, lambda: arm.lever_reading(LeverSource.MEASURED), lambda: arm.time, arm.advance,
+               float(arm.lever_base[0]), lambda: arm.render(scene.OPERATOR_CAMERA, 320, 240), arm.close)
+
+
+class Pacer:
+    """Waits out the rest of each control period on the wall clock (a late tick is not made up)."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic):
+        self.clock = clock
+        self._next: float | None = None
+
+    def __call__(self, period: float) -> None:
+        now = self.clock()
+        self._next = now + period if self._next is None or self._next < now else self._next + period
+        time.sleep(max(0.0, self._next - now))
+
+
+def omx_rig(port: str, baudrate: int = 1_000_000, lever_port: int | None = None,
+            lever_x: float | None = None) -> Rig:
+    """The real arm on `port`, the lever potentiometer heard on UDP `lever_port`. The potentiometer
+    gives the angle only; the hinge's position is where the rig's lever stands (`lever_x`)."""
+    from rig.dynamixel import DynamixelArm
+    from rig.lever_link import PORT, LeverReceiver
+
+    hinge = scene.lever_base_position().copy()
+    if lever_x is not None:
+        hinge[0] = scene.check_lever_base_x(lever_x)
+    arm = DynamixelArm(port, baudrate)
+    try:
+        receiver = LeverReceiver(("0.0.0.0", lever_port or PORT))
+    except RuntimeError:
+        arm.close()
+        raise
+
+    def read_lever() -> LeverReading | None:
+        reading = receiver.latest()
+        return None if reading is None else replace(reading, position=hinge.copy())
+
+    def close() -> None:
+        receiver.close()
+        arm.close()
+
+    return Rig(arm, read_lever, time.monotonic, Pacer(), float(hinge[0]), lambda: None, close)

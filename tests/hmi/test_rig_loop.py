@@ -1,0 +1,67 @@
+"""The cooperation loop on the real arm's driver, against the Dynamixel bus emulator on a pty."""
+
+import numpy as np
+import pytest
+
+from hmi import demo
+from hmi.hand import Gesture
+from hmi.loop import HandFrame
+from hmi.rigs import omx_rig
+from hmi.synthetic import POSES, landmarks
+from hmi.zones import Zone, zone_centre
+from rig.dynamixel import DynamixelError
+from rig.emulator import BusEmulator, Servo
+from rig.dynamixel import ALL_IDS, ticks_to_rad
+from rig import emulator as table
+
+
+@pytest.fixture()
+def rig():
+    bus = BusEmulator([Servo(i) for i in ALL_IDS])
+    made = omx_rig(bus.port, lever_port=0)
+    yield bus, made
+    made.close()
+    bus.close()
+
+
+def frame(rig, gesture, zone):
+    hand = landmarks(POSES[gesture], zone_centre(zone, 640, 480), 0.6, 640, 480)
+    return HandFrame(hand, rig.clock(), 640, 480)
+
+
+def test_the_loop_turns_the_real_arm_and_stops_it_on_a_bus_fault(rig):
+    bus, made = rig
+    loop, _ = demo.build_loop(made, agent="expert")
+    start = made.arm.state().q.copy()
+    for _ in range(12):
+        tick = loop.tick(frame(made, Gesture.UNGRIP, Zone.TURN_LEFT))
+    assert tick.state.value == "turn_left"
+    goal = ticks_to_rad(bus.servos[11].get(table.GOAL_POSITION, 4, signed=True))
+    assert goal > start[0] + 0.05  # joint 1's goal went left, through the filter, on the bus
+    bus.servos[12].silent = True
+    with pytest.raises(DynamixelError, match="servo 12"):
+        for _ in range(3):
+            loop.tick(frame(made, Gesture.UNGRIP, Zone.TURN_LEFT))
+    loop.stop()  # the driver already stopped the arm: nothing more is sent, nothing raised
+    with pytest.raises(DynamixelError, match="stopped after a fault"):
+        made.arm.move(np.zeros(4), 1.0)
+
+
+def test_the_panel_on_the_real_arm_needs_its_port(capsys, tmp_path):
+    from hmi.cli import main
+
+    assert main(["panel", "--rig", "omx", "--screenshot", str(tmp_path / "p.png")]) == 2
+    assert "--port" in capsys.readouterr().err
+
+
+def test_the_panel_runs_on_the_emulated_arm(tmp_path):
+    from hmi.cli import main
+
+    bus = BusEmulator([Servo(i) for i in ALL_IDS])
+    try:
+        path = tmp_path / "panel.png"
+        assert main(["panel", "--rig", "omx", "--port", bus.port, "--lever-port", "0", "--agent", "expert",
+                     "--screenshot", str(path), "--ticks", "4"]) == 0
+        assert path.read_bytes()[:4] == b"\x89PNG"
+    finally:
+        bus.close()
