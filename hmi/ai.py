@@ -80,11 +80,12 @@ class AiControl:
         self._phase_since = 0.0
         self._last_action: np.ndarray | None = None
         self._reference = omx.HOME.copy()
+        self._resume = Phase.TO_START  # the phase a stale lever reading interrupted
 
     @property
     def policy_acting(self) -> bool:
         """The policy drives (joint 1 must then stay where alignment left it)."""
-        return self.phase in (Phase.RUN, Phase.PAUSED)
+        return self.phase is Phase.RUN or (self.phase is Phase.PAUSED and self._resume is Phase.RUN)
 
     def bulb(self, now: float) -> bool:
         return now < self.bulb_until
@@ -101,11 +102,11 @@ class AiControl:
         if self.phase in (Phase.RELEASE, Phase.RETRACT, Phase.HOME):
             return self._retract(state, now)
         if reading is None or reading.age(now) > STALE_READING:
-            if self.phase is Phase.RUN:
-                self.phase = Phase.PAUSED
+            if self.phase is not Phase.PAUSED:
+                self._resume, self.phase = self.phase, Phase.PAUSED
             return self._hold(state)
         if self.phase is Phase.PAUSED:
-            self.phase = Phase.RUN
+            self.phase = self._resume
         if self.phase is Phase.TO_START:
             return self._to_start(state, reading, goal, now)
         if self.phase is Phase.ALIGN:

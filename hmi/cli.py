@@ -39,12 +39,14 @@ def _demo(args: argparse.Namespace) -> int:
 
     run_dir = args.run_dir or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     summary = demo.run(goal_deg=args.goal_deg, lever_x=args.lever_x, agent=args.agent, policy=args.policy,
-                       seed=args.seed, log_path=run_dir / "run.mcap")
-    print(f"cooperation challenge on the simulated rig ({summary['agent']}):")
-    print(f"  goal {summary['goal_deg']:+.1f} deg, final lever angle {summary['final_angle_deg']:+.2f} deg: "
+                       seed=args.seed, log_path=run_dir / "run.mcap", rig=_rig(args))
+    print(f"cooperation challenge on the {'real' if args.rig == 'omx' else 'simulated'} rig ({summary['agent']}):")
+    final = summary["final_angle_deg"]
+    final = "no lever reading" if final is None or math.isnan(final) else f"final lever angle {final:+.2f} deg"
+    print(f"  goal {summary['goal_deg']:+.1f} deg, {final}: "
           f"{'SUCCESS' if summary['success'] else 'FAILED'}; bulb {'lit' if summary['bulb_lit'] else 'never lit'}")
     print(f"  states: {' -> '.join(summary['states_visited'])}")
-    print(f"  {summary['duration_s']:.1f} s simulated in {summary['wall_time_s']:.1f} s; collisions "
+    print(f"  {summary['duration_s']:.1f} s of rig time in {summary['wall_time_s']:.1f} s; collisions "
           f"{summary['collisions']}; filter interventions {summary['interventions']} of {summary['ticks']} ticks, "
           f"backup plan {summary['backup_used']}, closest approach {summary['min_clearance_m'] * 1e3:.1f} mm")
     from hmi.report import report
@@ -68,13 +70,18 @@ def _report(args: argparse.Namespace) -> int:
 def _panel(args: argparse.Namespace) -> int:
     from hmi.panel import run_panel
 
+    return run_panel(args.camera, args.screenshot, args.ticks, args.goal_deg, args.agent, _rig(args))
+
+
+def _rig(args: argparse.Namespace):
+    """--rig sim (the default) or --rig omx --port P: the simulated rig or the real arm."""
     from hmi.rigs import omx_rig, sim_rig
 
     if args.rig == "omx" and not args.port:
         raise ValueError("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
-    rig = (omx_rig(args.port, args.baudrate, args.lever_port, args.lever_x) if args.rig == "omx"
-           else sim_rig(args.lever_x))
-    return run_panel(args.camera, args.screenshot, args.ticks, args.goal_deg, args.agent, rig)
+    if args.rig == "omx":
+        return omx_rig(args.port, args.baudrate, args.lever_port, args.lever_x)
+    return sim_rig(args.lever_x)
 
 
 def _bench_hmi(args: argparse.Namespace) -> int:
@@ -351,6 +358,13 @@ def _write_json(path: Path | None, figures: dict) -> None:
     print(f"wrote {path}")
 
 
+def _rig_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rig", choices=("sim", "omx"), default="sim", help="the simulated rig or the real arm")
+    parser.add_argument("--port", help="the real arm's serial port (with --rig omx)")
+    parser.add_argument("--baudrate", type=_positive_int, default=1_000_000)
+    parser.add_argument("--lever-port", type=int, help="UDP port the lever sensor sends to (default: the link's)")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mimir", description="Human-machine cooperation on an OpenManipulator-X.")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -364,6 +378,7 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--policy", type=Path, help="a saved policy to use instead of the shipped one")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--json", type=Path, help="write the summary here")
+    _rig_options(demo)
     demo.add_argument("--run-dir", type=Path, help="where the run log and report go (default runs/demo-TIME)")
     demo.add_argument("--gui", action="store_true", help="show the run in the operator panel (needs a display)")
     demo.set_defaults(run=_demo)
@@ -390,10 +405,7 @@ def _parser() -> argparse.ArgumentParser:
     panel.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
     panel.add_argument("--screenshot", type=Path, help="run --ticks ticks, save the panel as a PNG and exit")
     panel.add_argument("--ticks", type=_positive_int, default=260)
-    panel.add_argument("--rig", choices=("sim", "omx"), default="sim", help="the simulated rig or the real arm")
-    panel.add_argument("--port", help="the real arm's serial port (with --rig omx)")
-    panel.add_argument("--baudrate", type=_positive_int, default=1_000_000)
-    panel.add_argument("--lever-port", type=int, help="UDP port the lever sensor sends to (default: the link's)")
+    _rig_options(panel)
     panel.add_argument("--lever-x", type=float, help="the lever hinge's x in metres, within [0.23, 0.28]")
     panel.set_defaults(run=_panel)
 

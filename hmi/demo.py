@@ -109,14 +109,16 @@ def scripted_frames(clock, loop: CooperationLoop, goal_deg: float, rng: np.rando
 
 
 def run(goal_deg: float = -45.0, lever_x: float | None = None, agent: str = "auto", policy: Path | None = None,
-        seed: int = 0, on_tick=None, log_path: Path | None = None) -> dict:
-    """The challenge; with `log_path`, every tick goes to that run log (MCAP) as it happens."""
-    arm, loop, agent_name = build(lever_x, agent, policy)
+        seed: int = 0, on_tick=None, log_path: Path | None = None, rig: Rig | None = None) -> dict:
+    """The challenge on `rig` (default: the simulated one); with `log_path`, every tick goes to that
+    run log (MCAP) as it happens."""
+    rig = rig or sim_rig(lever_x)
+    loop, agent_name = build_loop(rig, agent, policy)
     began = time.perf_counter()
     ticks: list[Tick] = []
     log = RunLog(log_path) if log_path is not None else None
     try:
-        for frame in scripted_frames(lambda: arm.time, loop, goal_deg, np.random.default_rng(seed)):
+        for frame in scripted_frames(rig.clock, loop, goal_deg, np.random.default_rng(seed)):
             tick = loop.tick(frame)
             ticks.append(tick)
             if log is not None:
@@ -127,10 +129,19 @@ def run(goal_deg: float = -45.0, lever_x: float | None = None, agent: str = "aut
         loop.stop()
         if log is not None:
             log.close()
-    summary = summarise(ticks, goal_deg, arm.lever_angle(), loop.ai.success, agent_name)
+        final = _final_angle(rig, ticks)
+        rig.close()
+    summary = summarise(ticks, goal_deg, final, loop.ai.success, agent_name)
     summary["wall_time_s"] = round(time.perf_counter() - began, 2)
-    arm.close()
     return summary
+
+
+def _final_angle(rig: Rig, ticks: list[Tick]) -> float:
+    """The lever's true angle on the simulated rig; on the real one, its last reading."""
+    if hasattr(rig.arm, "lever_angle"):
+        return float(rig.arm.lever_angle())
+    readings = [t.lever.angle for t in ticks if t.lever is not None]
+    return readings[-1] if readings else math.nan
 
 
 def summarise(ticks: list[Tick], goal_deg: float, final_angle: float, success: bool, agent_name: str) -> dict:
@@ -143,7 +154,7 @@ def summarise(ticks: list[Tick], goal_deg: float, final_angle: float, success: b
     return {
         "success": bool(success and abs(final_angle - math.radians(goal_deg)) <= lever.SUCCESS_THRESHOLD),
         "goal_deg": goal_deg,
-        "final_angle_deg": round(math.degrees(final_angle), 2),
+        "final_angle_deg": None if math.isnan(final_angle) else round(math.degrees(final_angle), 2),
         "states_visited": states,
         "collisions": int(sum(t.collisions > 0 for t in ticks)),
         "interventions": int(sum(t.report.intervened for t in ticks)),

@@ -88,6 +88,16 @@ def test_a_stale_lever_reading_pauses_the_agent():
     assert control.phase is Phase.RUN and agent.acted == acted + 1
 
 
+def test_no_lever_reading_holds_ai_control_before_it_starts():
+    control = AiControl(Recorder())
+    state = ArmState(q=np.array([0.3, 0.2, -0.5, 1.2]), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=1.0)
+    command = control.command(state, None, -0.5, 1.0)
+    assert control.phase is Phase.PAUSED and np.all(command.dq == 0) and not control.policy_acting
+    reading = LeverReading(0.0, np.array([0.245, 0.0, 0.04]), LeverSource.MEASURED, timestamp=1.0)
+    assert np.any(control.command(state, reading, -0.5, 1.0).dq != 0)
+    assert control.phase is Phase.TO_START  # resumed where it was
+
+
 def test_a_hand_over_from_an_untrained_pose_first_moves_to_a_trained_start():
     control = AiControl(Recorder())
     lever = np.array([0.245, 0.0, 0.04])
