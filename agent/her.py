@@ -80,6 +80,15 @@ class Normalizer:
     def state(self) -> dict[str, np.ndarray]:
         return {"mean": self.mean, "std": self.std}
 
+    def sums(self) -> dict[str, np.ndarray]:
+        """What a resumed run needs to keep counting from where this one stopped."""
+        return {"total": self.total, "total_sq": self.total_sq, "count": np.array(self.count)}
+
+    def load_sums(self, sums: dict[str, np.ndarray]) -> None:
+        self.total, self.total_sq, self.count = np.array(sums["total"]), np.array(sums["total_sq"]), int(sums["count"])
+        self.mean = self.total / max(self.count, 1)
+        self.std = np.sqrt(np.maximum(self.std_floor ** 2, self.total_sq / max(self.count, 1) - self.mean ** 2))
+
 
 def mlp(inputs: int, outputs: int, hidden: int, layers: int) -> nn.Sequential:
     modules: list[nn.Module] = []
@@ -130,6 +139,25 @@ class EpisodeBuffer:
                 self.info[key][i] = episode["info"][key][e]
             self.next = (self.next + 1) % self.capacity
             self.size = min(self.size + 1, self.capacity)
+
+    def save(self, path) -> None:
+        arrays = {"obs": self.obs[:self.size], "achieved": self.achieved[:self.size], "goal": self.goal[:self.size],
+                  "action": self.action[:self.size], "next": np.array(self.next)}
+        arrays.update({f"info_{k}": v[:self.size] for k, v in self.info.items()})
+        np.savez(path, **arrays)
+
+    @classmethod
+    def load(cls, path, capacity: int, dims: dict[str, int]) -> "EpisodeBuffer":
+        with np.load(path) as saved:
+            info_keys = [k[len("info_"):] for k in saved.files if k.startswith("info_")]
+            buffer = cls(capacity, saved["action"].shape[1], dims, info_keys)
+            size = len(saved["obs"])
+            buffer.obs[:size], buffer.achieved[:size] = saved["obs"], saved["achieved"]
+            buffer.goal[:size], buffer.action[:size] = saved["goal"], saved["action"]
+            for key in info_keys:
+                buffer.info[key][:size] = saved[f"info_{key}"]
+            buffer.size, buffer.next = size, int(saved["next"])
+        return buffer
 
     def sample(self, count: int, replay_k: int, compute_reward, rng: np.random.Generator) -> dict:
         episode = rng.integers(0, self.size, count)
@@ -191,6 +219,21 @@ class DDPG:
         self.critic.requires_grad_(True)
         self.actor_optimiser.step()
         return float(critic_loss.detach()), float(actor_loss.detach()), float(q.detach().mean())
+
+    def training_state(self) -> dict:
+        """Everything a resumed run needs: the four networks, both optimisers, the normalizers' sums."""
+        nets = {name: getattr(self, name).state_dict() for name in
+                ("actor", "critic", "actor_target", "critic_target", "actor_optimiser", "critic_optimiser")}
+        sums = {f"{norm}.{k}": torch.as_tensor(v) for norm in ("obs_norm", "goal_norm")
+                for k, v in getattr(self, norm).sums().items()}
+        return {**nets, "normalizers": sums}
+
+    def load_training_state(self, state: dict) -> None:
+        for name in ("actor", "critic", "actor_target", "critic_target", "actor_optimiser", "critic_optimiser"):
+            getattr(self, name).load_state_dict(state[name])
+        for norm in ("obs_norm", "goal_norm"):
+            getattr(self, norm).load_sums({k: state["normalizers"][f"{norm}.{k}"].numpy()
+                                           for k in ("total", "total_sq", "count")})
 
     @torch.no_grad()
     def update_targets(self) -> None:

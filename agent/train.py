@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import importlib
+import json
 import time
 from dataclasses import asdict
+from pathlib import Path
 from typing import Callable
 
 import gymnasium as gym
@@ -68,9 +70,12 @@ def rollout(envs, agent: DDPG, rng: np.random.Generator, noise: float = 0.0, ran
 
 def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_module: str | None = None,
           progress: Callable[[dict], None] | None = None,
-          on_epoch: Callable[[Policy, list[dict]], None] | None = None) -> tuple[Policy, list[dict]]:
+          on_epoch: Callable[[Policy, list[dict]], None] | None = None,
+          state_dir: Path | None = None, resume: bool = False) -> tuple[Policy, list[dict]]:
     """Train DDPG + HER; `on_epoch(policy, history)` runs after every test epoch (the CLI saves a
-    checkpoint there, so a stopped run keeps its latest policy)."""
+    checkpoint there, so a stopped run keeps its latest policy). With `state_dir`, the whole
+    training state (networks, optimisers, normalizers, replay buffer, random state, history) is
+    written there after every epoch; `resume` continues from it up to `config.epochs` in all."""
     # these networks are small: one thread is faster than two fighting the env workers for the cores
     torch.set_num_threads(1)
     env_kwargs = dict(env_kwargs or {})
@@ -83,10 +88,15 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     agent = DDPG(dims, config)
     envs = make_envs(env_id, env_kwargs, config.num_envs)
     buffer = None
-    history = []
-    began = time.perf_counter()
+    history: list[dict] = []
+    first_epoch = 0
+    if resume:
+        if state_dir is None or not (Path(state_dir) / "progress.json").exists():
+            raise ValueError(f"nothing to resume in {state_dir}: train with a state folder first")
+        buffer, history, first_epoch = _load_state(Path(state_dir), agent, rng, config, dims)
+    began = time.perf_counter() - (history[-1]["elapsed"] if history else 0.0)
     try:
-        for epoch in range(config.epochs):
+        for epoch in range(first_epoch, config.epochs):
             noise = config.noise_eps / (epoch + 1)
             stats = []
             for cycle in range(config.cycles):
@@ -114,6 +124,8 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                             "elapsed": time.perf_counter() - began})
             if progress:
                 progress(history[-1])
+            if state_dir is not None:
+                _save_state(Path(state_dir), agent, buffer, rng, history)
             if on_epoch:
                 on_epoch(_policy(agent, env_id, env_module, env_kwargs, layout, history), history)
     finally:
@@ -130,6 +142,26 @@ def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, 
     normalizers = {"obs_mean": agent.obs_norm.mean, "obs_std": agent.obs_norm.std,
                    "goal_mean": agent.goal_norm.mean, "goal_std": agent.goal_norm.std}
     return Policy(agent.actor, normalizers, meta)
+
+
+def _save_state(folder: Path, agent: DDPG, buffer: EpisodeBuffer, rng: np.random.Generator,
+                history: list[dict]) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save(agent.training_state(), folder / "agent.pt.tmp")
+    buffer.save(folder / "buffer.tmp.npz")
+    progress = {"epoch": history[-1]["epoch"], "history": history, "rng": rng.bit_generator.state}
+    (folder / "progress.json.tmp").write_text(json.dumps(progress))
+    for name in ("agent.pt", "buffer.npz", "progress.json"):  # replace all three only once all are written
+        tmp = folder / (name.replace(".npz", ".tmp.npz") if name.endswith(".npz") else name + ".tmp")
+        tmp.replace(folder / name)
+
+
+def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: HerConfig, dims: dict):
+    progress = json.loads((folder / "progress.json").read_text())
+    agent.load_training_state(torch.load(folder / "agent.pt", weights_only=True))
+    rng.bit_generator.state = progress["rng"]
+    buffer = EpisodeBuffer.load(folder / "buffer.npz", config.buffer_episodes, dims)
+    return buffer, progress["history"], int(progress["epoch"])
 
 
 def evaluate_agent(envs, agent: DDPG, episodes: int, rng: np.random.Generator) -> float:

@@ -324,7 +324,9 @@ def _train(args: argparse.Namespace) -> int:
     def checkpoint(policy, history: list[dict]) -> None:
         policy.save(args.out)
 
-    policy, history = train(args.env, config, _options(args.env_option), args.env_module, progress, checkpoint)
+    state_dir = Path(str(args.out) + ".state")
+    policy, history = train(args.env, config, _options(args.env_option), args.env_module, progress, checkpoint,
+                            state_dir=state_dir, resume=args.resume)
     print(file=sys.stderr)
     weights, meta = policy.save(args.out)
     plot = weights.with_suffix(".png")
@@ -465,6 +467,8 @@ def _parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--cycles", type=_positive_int)
     train_cmd.add_argument("--seed", type=int)
     train_cmd.add_argument("--out", type=Path, default=Path("runs/policy"), help="policy path, without suffix")
+    train_cmd.add_argument("--resume", action="store_true",
+                           help="continue the run saved in OUT.state (to --epochs in all)")
     train_cmd.set_defaults(run=_train)
 
     eval_cmd = commands.add_parser("eval", help="success rate of a saved policy on its environment")

@@ -3,6 +3,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # point_env, the tests' own goal environment
 
@@ -95,3 +96,20 @@ def test_wilson_interval():
     low, high = wilson_interval(29, 30)
     assert low == pytest.approx(0.833, abs=0.002) and high == pytest.approx(0.994, abs=0.002)
     assert wilson_interval(0, 10)[0] == 0.0
+
+
+def test_a_resumed_run_continues_exactly_where_it_stopped(tmp_path):
+    config = HerConfig(epochs=4, cycles=3, batches=5, num_envs=1, episodes_per_cycle=1, test_episodes=3,
+                       buffer_episodes=50, seed=3)
+    straight, straight_history = train("test/PointReach-v0", config, env_module="point_env")
+    from dataclasses import replace
+
+    train("test/PointReach-v0", replace(config, epochs=2), env_module="point_env", state_dir=tmp_path / "state")
+    resumed, resumed_history = train("test/PointReach-v0", config, env_module="point_env",
+                                     state_dir=tmp_path / "state", resume=True)
+    assert [h["test_success"] for h in resumed_history] == [h["test_success"] for h in straight_history]
+    assert [h["epoch"] for h in resumed_history] == [1, 2, 3, 4]
+    for a, b in zip(straight.actor.parameters(), resumed.actor.parameters()):
+        assert torch.allclose(a, b, atol=1e-6)
+    with pytest.raises(ValueError, match="nothing to resume"):
+        train("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "empty", resume=True)
