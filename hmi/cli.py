@@ -7,6 +7,7 @@
   mimir panel           the operator panel (PySide6) on the simulated rig
   mimir bench sim       env steps per second and the ratio to raw MuJoCo
   mimir bench expert    the scripted expert on LeverPull episodes
+  mimir bench rig       the bus cycle against the Dynamixel bus emulator
   mimir bench hmi       per-frame latency from a camera image to the filtered command
   mimir bench safety    raw against filtered commands in MuJoCo: collisions, limits, latency
   mimir lever-sensor    send (Raspberry Pi) / listen (host): the lever potentiometer over UDP
@@ -162,6 +163,15 @@ def _rendered_views(count: int, seed: int):
         joints.append(arm.state().q.copy())
     arm.close()
     return views_from_images(images, joints, LeverEstimator())
+
+
+def _bench_rig(args: argparse.Namespace) -> int:
+    from rig.bench import benchmark, format_table
+
+    figures = benchmark(cycles=args.cycles)
+    print(format_table(figures))
+    _write_json(args.json, figures)
+    return 0
 
 
 def _bench_expert(args: argparse.Namespace) -> int:
@@ -439,6 +449,10 @@ def _parser() -> argparse.ArgumentParser:
     bench_vision.add_argument("--png", type=Path, help="errors against lever angle and camera distance")
     bench_vision.add_argument("--write-config", type=Path, help="write the fitted [lever_pull.estimate] table here")
     bench_vision.set_defaults(run=_bench_vision)
+    bench_rig = benches.add_parser("rig", help="the bus cycle through dynamixel-sdk against the bus emulator")
+    bench_rig.add_argument("--cycles", type=_positive_int, default=500)
+    bench_rig.add_argument("--json", type=Path)
+    bench_rig.set_defaults(run=_bench_rig)
     bench_expert = benches.add_parser("expert", help="the scripted expert on LeverPull episodes")
     bench_expert.add_argument("--episodes", type=_positive_int, default=10)
     bench_expert.add_argument("--seed", type=int, default=0)

@@ -175,3 +175,12 @@ def test_ctrl_c_leaves_the_arm_in_its_configured_safe_state(bus):
     held = bus.servos[11].get(table.GOAL_POSITION, 4)
     assert held < rad_to_ticks(0.4) - 20  # it stopped where it was instead of finishing the move
     assert all(bus.servos[i].get(table.TORQUE_ENABLE, 1) == 1 for i in ALL_IDS)
+
+
+def test_bench_rig_times_the_bus_cycle(tmp_path):
+    import json
+
+    path = tmp_path / "rig.json"
+    assert main(["bench", "rig", "--cycles", "20", "--json", str(path)]) == 0
+    figures = json.loads(path.read_text())
+    assert figures["cycles"] == 20 and 0 < figures["cycle_ms"]["p50"] <= figures["cycle_ms"]["p99"]
