@@ -26,6 +26,10 @@ import time
 from pathlib import Path
 
 
+AGENTS = ("auto", "policy", "expert")  # who acts in AI control (hmi.demo.make_agent)
+LEVER_SOURCES = ("measured", "estimated", "vision")  # sim.lever_pull.LEVER_SOURCES, without importing MuJoCo
+
+
 def _headless() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -384,7 +388,7 @@ def _parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="the cooperation challenge on the simulated rig, scripted operator")
     demo.add_argument("--goal-deg", type=float, default=-45.0, help="goal lever angle in degrees (default -45)")
     demo.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
-    demo.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto",
+    demo.add_argument("--agent", choices=AGENTS, default="auto",
                       help="who acts in AI control: the policy (models/policies/lever_pull, or --policy), the "
                            "scripted expert, or auto: the policy when there is one")
     demo.add_argument("--policy", type=Path, help="a saved policy to use instead of the shipped one")
@@ -414,7 +418,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="'scripted' (the demo's scripted operator), a webcam index, 'realsense', a video "
                             "file or an image folder")
     panel.add_argument("--goal-deg", type=float, default=-45.0)
-    panel.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
+    panel.add_argument("--agent", choices=AGENTS, default="auto")
     panel.add_argument("--screenshot", type=Path, help="run --ticks ticks, save the panel as a PNG and exit")
     panel.add_argument("--ticks", type=_positive_int, default=260)
     _rig_options(panel)
@@ -433,13 +437,13 @@ def _parser() -> argparse.ArgumentParser:
     bench_hmi = benches.add_parser("hmi", help="per-frame latency from image to filtered command")
     bench_hmi.add_argument("--frames", type=_positive_int, default=300)
     bench_hmi.add_argument("--seed", type=int, default=0)
-    bench_hmi.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
+    bench_hmi.add_argument("--agent", choices=AGENTS, default="auto")
     bench_hmi.add_argument("--json", type=Path)
     bench_hmi.set_defaults(run=_bench_hmi)
     bench_handover = benches.add_parser("handover", help="AI control from random poses an operator leaves")
     bench_handover.add_argument("--poses", type=_positive_int, default=20)
     bench_handover.add_argument("--seed", type=int, default=0)
-    bench_handover.add_argument("--agent", choices=("auto", "policy", "expert"), default="auto")
+    bench_handover.add_argument("--agent", choices=AGENTS, default="auto")
     bench_handover.add_argument("--json", type=Path)
     bench_handover.set_defaults(run=_bench_handover)
     bench_vision = benches.add_parser("vision", help="the lever estimator against the simulator's truth")
@@ -460,7 +464,7 @@ def _parser() -> argparse.ArgumentParser:
     bench_expert.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
     bench_expert.add_argument("--config", type=Path,
                               help="TOML file with a [lever_pull] table (see sim/lever_pull.toml)")
-    bench_expert.add_argument("--lever-source", choices=["measured", "estimated", "vision"],
+    bench_expert.add_argument("--lever-source", choices=LEVER_SOURCES,
                               help="what the expert sees of the lever (default: the config's, measured)")
     bench_expert.set_defaults(run=_bench_expert)
     bench_safety = benches.add_parser("safety", help="raw against filtered on the expert and adversarial streams")
@@ -488,7 +492,7 @@ def _parser() -> argparse.ArgumentParser:
     eval_cmd = commands.add_parser("eval", help="success rate of a saved policy on its environment")
     eval_cmd.add_argument("--policy", type=Path, required=True)
     eval_cmd.add_argument("--episodes", type=_positive_int, default=100)
-    eval_cmd.add_argument("--lever-source", choices=["measured", "estimated", "vision"])
+    eval_cmd.add_argument("--lever-source", choices=LEVER_SOURCES)
     eval_cmd.add_argument("--env-module", help="module that registers the policy's environment")
     eval_cmd.add_argument("--env-option", action="append", help="KEY=VALUE overriding the recorded options")
     eval_cmd.add_argument("--seed", type=int, default=0)

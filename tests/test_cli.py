@@ -24,3 +24,10 @@ def test_bench_sim_writes_its_figures(tmp_path, capsys):
     assert figures["env_steps"] == 50
     assert figures["env_steps_per_s"] > 0 and 0 < figures["env_to_raw_ratio"] <= 1.5
     assert "env / raw" in capsys.readouterr().out
+
+
+def test_the_commands_lever_sources_are_the_environments():
+    from hmi import cli
+    from sim.lever_pull import LEVER_SOURCES
+
+    assert cli.LEVER_SOURCES == LEVER_SOURCES

@@ -32,11 +32,7 @@ def views_from_images(images: list[np.ndarray], joints: list[np.ndarray], estima
     layout = marker_layout()
     views = []
     for image, q in zip(images, joints):
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        corners, ids, _ = estimator._detector.detectMarkers(gray)
-        if ids is None:
-            continue
-        found = [(int(i), c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners) if int(i) in layout]
+        found = estimator.find_markers(image)
         if len(found) < 2:
             continue
         views.append(View(np.asarray(q, dtype=float), np.concatenate([layout[i] for i, _ in found]),

@@ -133,16 +133,20 @@ class LeverEstimator:
         self._layout = marker_layout()
         self._hinge = hinge_in_marker_frame()
 
-    def detect(self, image: np.ndarray) -> Detection | None:
-        """The markers' pose in the camera frame, or None (nothing seen, or a pose that does not fit)."""
+    def find_markers(self, image: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """The lever's markers in an image: (id, its four corners in px, ArUco's order)."""
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        if gray.shape != (self.intrinsics.height, self.intrinsics.width):
-            raise ValueError(f"image is {gray.shape[1]}x{gray.shape[0]}, the intrinsics are for "
-                             f"{self.intrinsics.width}x{self.intrinsics.height}; calibrate for this resolution")
         corners, ids, _ = self._detector.detectMarkers(gray)
         if ids is None:
-            return None
-        found = [(int(i), c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners) if int(i) in self._layout]
+            return []
+        return [(int(i), c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners) if int(i) in self._layout]
+
+    def detect(self, image: np.ndarray) -> Detection | None:
+        """The markers' pose in the camera frame, or None (nothing seen, or a pose that does not fit)."""
+        if image.shape[:2] != (self.intrinsics.height, self.intrinsics.width):
+            raise ValueError(f"image is {image.shape[1]}x{image.shape[0]}, the intrinsics are for "
+                             f"{self.intrinsics.width}x{self.intrinsics.height}; calibrate for this resolution")
+        found = self.find_markers(image)
         if not found:
             return None
         objects = np.concatenate([self._layout[i] for i, _ in found])

@@ -40,11 +40,10 @@ def test_one_marker_is_enough(rendered):
     estimator.estimate(image, state)
     keep = estimator.last_detection
     # paint over everything but marker 0
-    corners, ids, _ = estimator._detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
     masked = image.copy()
-    for i, c in zip(ids.ravel(), corners):
-        if int(i) != 0:
-            cv2.fillConvexPoly(masked, c.reshape(4, 2).astype(np.int32), (255, 255, 255))
+    for marker_id, corners in estimator.find_markers(image):
+        if marker_id != 0:
+            cv2.fillConvexPoly(masked, corners.astype(np.int32), (255, 255, 255))
     reading = LeverEstimator().estimate(masked, state)
     assert reading is not None and keep is not None
     assert abs(math.degrees(reading.angle - angle)) < 5.0
@@ -64,10 +63,10 @@ def test_a_corrupted_detection_is_refused(rendered):
     image, state, _, _ = rendered[2]
     estimator = LeverEstimator()
     good = estimator.estimate(image, state)
-    corners, _, _ = estimator._detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
+    corners = [c for _, c in estimator.find_markers(image)]
     # stretch and shear the image right of the first marker: the markers are still found, but no
     # one pose of the board fits them all
-    centres = sorted(c.reshape(4, 2)[:, 0].mean() for c in corners)
+    centres = sorted(c[:, 0].mean() for c in corners)
     split = 0.5 * (centres[0] + centres[1])
     height, width = image.shape[:2]
     map_x, map_y = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
