@@ -79,9 +79,14 @@ def format_table(figures: dict) -> str:
     return "\n".join(lines)
 
 
+OPERATOR_PITCH = np.pi / 2  # rad: the tool tilted at most straight up or down
+
+
 def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tuple[float, float] = (-1.0, 1.0)) -> dict:
     """AI control from poses an operator may leave the arm in: random joints within the limits
-    with the tool clear of the floor and the lever, random goals; FLIP_HAND until done."""
+    with the tool clear of the floor and the lever, pointing no further back than straight up or
+    down (|pitch| <= 90 deg: the operator's tilt gestures, not a gripper folded back over the
+    shoulder) and not inside the filter's inner cylinder; random goals; FLIP_HAND until done."""
     from hmi.fsm import State
     from hmi.hand import Gesture
     from hmi.loop import HandFrame
@@ -99,7 +104,9 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
         clearance = SafetyModel(float(arm.lever_base[0]))
         q = rng.uniform(omx.LOWER + 0.1, omx.UPPER - 0.1)
         clearance.set_configuration(q, omx.GRIPPER_RANGE[1], 0.0)
-        if omx.forward_kinematics(q)[2, 3] < 0.05 or clearance.clearances().closest()[0] < 0.03:
+        tool = omx.forward_kinematics(q)[:3, 3]
+        if (tool[2] < 0.05 or abs(omx.tool_pitch(q)) > OPERATOR_PITCH or np.hypot(tool[0] - omx.BASE_X, tool[1]) < 0.08
+                or clearance.clearances().closest()[0] < 0.03):
             arm.close()
             continue
         arm.reset(q, omx.GRIPPER_RANGE[1], 0.0)
