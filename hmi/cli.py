@@ -139,7 +139,9 @@ def _vision_calibrate(args: argparse.Namespace) -> int:
     if args.views is not None:
         views, (width, height) = calibration.load_views(args.views, LeverEstimator(Intrinsics.d435(640, 480)))
     else:
-        views, (width, height) = _rendered_views(args.sim_views, args.seed), (640, 480)
+        from vision.bench import HEIGHT, WIDTH, rendered_views
+
+        views, (width, height) = rendered_views(args.sim_views, args.seed), (WIDTH, HEIGHT)
     intrinsics = calibration.calibrate_intrinsics(views, width, height)
     mount = calibration.calibrate_mount(views, intrinsics)
     print(f"{len(views)} views: fx {intrinsics.fx:.1f} fy {intrinsics.fy:.1f} cx {intrinsics.cx:.1f} "
@@ -148,25 +150,6 @@ def _vision_calibrate(args: argparse.Namespace) -> int:
     calibration.save(args.out, intrinsics, mount)
     print(f"wrote {args.out}")
     return 0
-
-
-def _rendered_views(count: int, seed: int):
-    import numpy as np
-
-    from models import scene
-    from sim.arm import SimArm
-    from vision.bench import place_in_view
-    from vision.calibration import views_from_images
-    from vision.estimator import Intrinsics, LeverEstimator
-
-    arm, rng, truth = SimArm(), np.random.default_rng(seed), Intrinsics.simulated()
-    images, joints = [], []
-    for _ in range(count):
-        place_in_view(arm, rng, truth.matrix(), -0.4, 0.25)
-        images.append(arm.render(scene.EE_CAMERA, 640, 480))
-        joints.append(arm.state().q.copy())
-    arm.close()
-    return views_from_images(images, joints, LeverEstimator())
 
 
 def _bench_rig(args: argparse.Namespace) -> int:

@@ -18,7 +18,7 @@ import numpy as np
 
 from hmi.ai import AiControl, Phase
 from hmi.hand import Gesture
-from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick
+from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick, state_name, visited
 from hmi.rigs import Rig, sim_rig
 from hmi.runlog import RunLog
 from hmi.synthetic import POSES, HandPose, landmarks
@@ -145,11 +145,7 @@ def _final_angle(rig: Rig, ticks: list[Tick]) -> float:
 
 
 def summarise(ticks: list[Tick], goal_deg: float, final_angle: float, success: bool, agent_name: str) -> dict:
-    states: list[str] = []
-    for tick in ticks:
-        name = tick.state.value if tick.ai_phase is None else f"{tick.state.value}:{tick.ai_phase.value}"
-        if not states or states[-1] != name:
-            states.append(name)
+    states = visited(state_name(t.state.value, t.ai_phase.value if t.ai_phase else None) for t in ticks)
     latency = np.array([t.report.solve_time for t in ticks]) * 1e3
     return {
         "success": bool(success and abs(final_angle - math.radians(goal_deg)) <= lever.SUCCESS_THRESHOLD),

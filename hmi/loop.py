@@ -56,6 +56,20 @@ class Tick:
     collisions: int  # arm parts touching what they may not (simulated rig only)
 
 
+def state_name(state: str, ai_phase: str | None) -> str:
+    """"ai_control:run" and the like: the state, with AI control's phase when there is one."""
+    return state if ai_phase is None else f"{state}:{ai_phase}"
+
+
+def visited(names) -> list[str]:
+    """The names in order with consecutive repeats dropped: the states a run went through."""
+    runs: list[str] = []
+    for name in names:
+        if not runs or runs[-1] != name:
+            runs.append(name)
+    return runs
+
+
 @dataclass
 class LoopSettings:
     period: float = 0.05  # s, one tick (20 Hz, the agent's rate)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hmi.loop import state_name, visited
 from hmi.runlog import read_log
 from models import lever, omx
 
@@ -41,11 +42,7 @@ def load(path: Path) -> dict:
 def summary(log: dict) -> dict:
     ticks, lever_messages = log["/tick"], log["/lever"]
     angles = _series(lever_messages, "angle_measured")
-    states = []
-    for t in ticks:
-        name = t["state"] if t["ai_phase"] is None else f"{t['state']}:{t['ai_phase']}"
-        if not states or states[-1] != name:
-            states.append(name)
+    states = visited(state_name(t["state"], t["ai_phase"]) for t in ticks)
     safety = log["/safety"]
     clearance = _series(safety, "min_clearance")
     return {

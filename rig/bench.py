@@ -21,10 +21,9 @@ def benchmark(cycles: int = 500) -> dict:
         q = arm.state().q
         for k in range(cycles):
             began = time.perf_counter()
-            state = arm.state()
+            arm.state()
             arm.move(q + 0.05 * np.sin(0.1 * k), 0.05)
             times.append(time.perf_counter() - began)
-        del state
     finally:
         arm.close()
         bus.close()

@@ -17,7 +17,7 @@ import numpy as np
 
 from models import omx, scene
 from sim.arm import SimArm
-from vision.estimator import LeverEstimator, marker_layout
+from vision.estimator import Intrinsics, LeverEstimator, marker_layout
 
 WIDTH, HEIGHT = 640, 480
 MARGIN_PX = 15  # every marker corner this far inside the image
@@ -64,6 +64,21 @@ def place_in_view(arm: SimArm, rng: np.random.Generator, matrix: np.ndarray, lev
         if visible:
             return distance
     return None
+
+
+def rendered_views(count: int, seed: int, lever_angle: float = -0.4, lever_x: float = 0.25):
+    """`count` rendered views of one still lever from random arm poses that see all its markers,
+    as calibration views (the simulator's answer to a folder of images with poses.json)."""
+    from vision.calibration import views_from_images
+
+    arm, rng, truth = SimArm(), np.random.default_rng(seed), Intrinsics.simulated()
+    images, joints = [], []
+    for _ in range(count):
+        place_in_view(arm, rng, truth.matrix(), lever_angle, lever_x)
+        images.append(arm.render(scene.EE_CAMERA, WIDTH, HEIGHT))
+        joints.append(arm.state().q.copy())
+    arm.close()
+    return views_from_images(images, joints, LeverEstimator())
 
 
 def vary(image: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, dict]:

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from models import omx
-from vision.estimator import Intrinsics, LeverEstimator, marker_layout
+from vision.estimator import Intrinsics, LeverEstimator, marker_layout, transform
 
 
 @dataclass(frozen=True)
@@ -70,11 +70,11 @@ def calibrate_mount(views: list[View], intrinsics: Intrinsics) -> np.ndarray:
         ok, rvec, tvec = cv2.solvePnP(view.objects, view.pixels, matrix, distortion, flags=cv2.SOLVEPNP_IPPE)
         rvec, tvec = cv2.solvePnPRefineLM(view.objects, view.pixels, matrix, distortion, rvec, tvec)
         tools.append(omx.forward_kinematics(view.q))
-        boards.append(_frame(cv2.Rodrigues(rvec)[0], tvec.ravel()))
+        boards.append(transform(cv2.Rodrigues(rvec)[0], tvec.ravel()))
     rotation, translation = cv2.calibrateHandEye([t[:3, :3] for t in tools], [t[:3, 3] for t in tools],
                                                  [b[:3, :3] for b in boards], [b[:3, 3] for b in boards],
                                                  method=cv2.CALIB_HAND_EYE_DANIILIDIS)
-    mount = _frame(rotation, translation.ravel())
+    mount = transform(rotation, translation.ravel())
     board_in_world = tools[0] @ mount @ boards[0]
 
     def residuals(x: np.ndarray) -> np.ndarray:
@@ -93,18 +93,12 @@ def calibrate_mount(views: list[View], intrinsics: Intrinsics) -> np.ndarray:
     return _from_vector(fitted.x[:6])
 
 
-def _frame(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
-    frame = np.eye(4)
-    frame[:3, :3], frame[:3, 3] = rotation, translation
-    return frame
-
-
 def _to_vector(frame: np.ndarray) -> np.ndarray:
     return np.concatenate([cv2.Rodrigues(frame[:3, :3])[0].ravel(), frame[:3, 3]])
 
 
 def _from_vector(x: np.ndarray) -> np.ndarray:
-    return _frame(cv2.Rodrigues(np.asarray(x[:3], dtype=float))[0], x[3:])
+    return transform(cv2.Rodrigues(np.asarray(x[:3], dtype=float))[0], x[3:])
 
 
 def load_views(folder: Path, estimator: LeverEstimator) -> tuple[list[View], tuple[int, int]]:

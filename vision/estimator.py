@@ -55,7 +55,8 @@ class Intrinsics:
         return cls.pinhole(math.radians(fovy), width, height)
 
 
-def _transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+def transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """A 4x4 homogeneous transform."""
     frame = np.eye(4)
     frame[:3, :3], frame[:3, 3] = rotation, translation
     return frame
@@ -66,7 +67,7 @@ def model_mount() -> np.ndarray:
     frame. MuJoCo's camera looks along -Z with Y up: OpenCV's turned half a turn about X."""
     _, camera_pos, camera_axes = scene.frame_of("camera", scene.EE_CAMERA)
     _, tool_pos, _ = scene.frame_of("site", "tool")
-    return _transform(camera_axes @ np.diag([1.0, -1.0, -1.0]), camera_pos - tool_pos)
+    return transform(camera_axes @ np.diag([1.0, -1.0, -1.0]), camera_pos - tool_pos)
 
 
 def marker_layout() -> dict[int, np.ndarray]:
@@ -172,7 +173,7 @@ class LeverEstimator:
         rvec, tvec = cv2.solvePnPRefineLM(objects, pixels, matrix, distortion, rvec, tvec)
         projected, _ = cv2.projectPoints(objects, rvec, tvec, matrix, distortion)
         residuals = np.linalg.norm(projected.reshape(-1, 2) - pixels, axis=1)
-        return residuals, _transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
+        return residuals, transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
 
     def world_to_object(self, detection: Detection, q: np.ndarray) -> np.ndarray:
         """H_W^O = H_W^EF(q) . H_EF^C . H_C^O (eqs. 3.6-3.10)."""

@@ -6,8 +6,8 @@ import pytest
 
 from models import scene
 from sim.arm import SimArm
-from vision.bench import place_in_view
-from vision.calibration import calibrate_intrinsics, calibrate_mount, views_from_images
+from vision.bench import place_in_view, rendered_views
+from vision.calibration import calibrate_intrinsics, calibrate_mount
 from vision.estimator import Intrinsics, LeverEstimator, column_angle, model_mount
 
 
@@ -95,16 +95,7 @@ def test_column_slopes_give_the_angle():
 @pytest.fixture(scope="module")
 def calibration_views():
     """Sixteen rendered views of one still lever from different arm poses."""
-    arm = SimArm()
-    rng = np.random.default_rng(11)
-    truth = Intrinsics.simulated()
-    images, joints = [], []
-    for _ in range(16):
-        place_in_view(arm, rng, truth.matrix(), -0.4, 0.25)
-        images.append(arm.render(scene.EE_CAMERA, 640, 480))
-        joints.append(arm.state().q.copy())
-    arm.close()
-    return views_from_images(images, joints, LeverEstimator()), truth
+    return rendered_views(16, seed=11), Intrinsics.simulated()
 
 
 def test_calibration_recovers_the_intrinsics(calibration_views):
