@@ -41,12 +41,20 @@ class HerConfig:
     test_episodes: int = 30
     num_envs: int = 2
     seed: int = 0
+    # demonstrations (Nair et al. 2018, not in the thesis): episodes of an expert kept in their own
+    # buffer; each update adds demo_batch_size of them to the batch, and the actor is pulled toward
+    # the expert's action where the critic rates it above the actor's own (the Q-filter)
+    demo_episodes: int = 0
+    demo_batch_size: int = 128
+    bc_weight: float = 8.0
 
     def __post_init__(self) -> None:
         for name in ("epochs", "cycles", "episodes_per_cycle", "batches", "batch_size", "buffer_episodes",
-                     "hidden", "layers", "test_episodes", "num_envs"):
+                     "hidden", "layers", "test_episodes", "num_envs", "demo_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HER setting {name} must be at least 1, got {getattr(self, name)}")
+        if self.demo_episodes < 0 or self.bc_weight < 0:
+            raise ValueError("demo_episodes and bc_weight must not be negative")
         if not 0 < self.gamma < 1 or not 0 <= self.polyak < 1:
             raise ValueError("gamma must be in (0, 1) and polyak in [0, 1)")
         if self.episodes_per_cycle % self.num_envs:
@@ -196,9 +204,12 @@ class DDPG:
     def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         return self.actor(self.inputs(obs, goal)).numpy()
 
-    def update(self, batch: dict) -> tuple[float, float, float]:
-        """One gradient step of critic and actor; (critic loss, actor loss, mean Q)."""
+    def update(self, batch: dict, demo: dict | None = None) -> tuple[float, float, float, float]:
+        """One gradient step of critic and actor on `batch` (and the demonstration batch `demo`, if
+        any); (critic loss, actor loss, mean Q, share of demo actions the Q-filter kept)."""
         cfg = self.config
+        if demo is not None:
+            batch = {key: np.concatenate([batch[key], demo[key]]) for key in ("obs", "next_obs", "goal", "action", "reward")}
         x = self.inputs(batch["obs"], batch["goal"])
         x_next = self.inputs(batch["next_obs"], batch["goal"])
         action = torch.as_tensor(batch["action"], dtype=torch.float32)
@@ -213,12 +224,21 @@ class DDPG:
         self.critic_optimiser.step()
         chosen = self.actor(x)
         self.critic.requires_grad_(False)  # the actor's loss needs no gradients of the critic's weights
-        actor_loss = -self.critic(x, chosen).mean() + cfg.action_l2 * chosen.pow(2).mean()
+        q_chosen = self.critic(x, chosen)
+        actor_loss = -q_chosen.mean() + cfg.action_l2 * chosen.pow(2).mean()
+        kept = 0.0
+        if demo is not None:
+            n = len(demo["obs"])
+            with torch.no_grad():
+                better = (self.critic(x[-n:], action[-n:]) > q_chosen[-n:]).float()
+            imitation = (better * (chosen[-n:] - action[-n:]).pow(2).sum(-1, keepdim=True)).mean()
+            actor_loss = actor_loss + cfg.bc_weight * imitation
+            kept = float(better.mean())
         self.actor_optimiser.zero_grad()
         actor_loss.backward()
         self.critic.requires_grad_(True)
         self.actor_optimiser.step()
-        return float(critic_loss.detach()), float(actor_loss.detach()), float(q.detach().mean())
+        return float(critic_loss.detach()), float(actor_loss.detach()), float(q.detach().mean()), kept
 
     def training_state(self) -> dict:
         """Everything a resumed run needs: the four networks, both optimisers, the normalizers' sums."""

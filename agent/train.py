@@ -39,17 +39,28 @@ def make_envs(env_id: str, env_kwargs: dict, count: int):
     return gym.vector.AsyncVectorEnv(factories) if count > 1 else gym.vector.SyncVectorEnv(factories)
 
 
-def rollout(envs, agent: DDPG, rng: np.random.Generator, noise: float = 0.0, random_eps: float = 0.0,
-            seed: int | None = None) -> dict:
-    """One episode in every env of the vector env; arrays shaped (envs, steps, ...)."""
-    obs, _ = envs.reset(seed=seed)
-    observations, achieved, goals, actions, infos, success = [obs["observation"]], [obs["achieved_goal"]], [], [], [], None
-    while True:
+def explore(agent: DDPG, rng: np.random.Generator, noise: float = 0.0, random_eps: float = 0.0):
+    """The agent's actions for a vector env's observations, with Gaussian noise and random actions."""
+    def act(obs: dict) -> np.ndarray:
         action = agent.act(obs["observation"], obs["desired_goal"])
         if noise or random_eps:
             action = np.clip(action + noise * rng.standard_normal(action.shape), -1.0, 1.0)
             random = rng.random(len(action)) < random_eps
             action[random] = rng.uniform(-1.0, 1.0, (random.sum(), action.shape[1]))
+        return action
+    return act
+
+
+def rollout(envs, act: Callable[[dict], np.ndarray], seed: int | None = None,
+            start: Callable[[dict], None] | None = None) -> dict:
+    """One episode in every env of the vector env, actions from `act(observations)` (`start` sees
+    the first observations); arrays shaped (envs, steps, ...)."""
+    obs, _ = envs.reset(seed=seed)
+    if start:
+        start(obs)
+    observations, achieved, goals, actions, infos, success = [obs["observation"]], [obs["achieved_goal"]], [], [], [], None
+    while True:
+        action = np.asarray(act(obs), dtype=np.float64)
         goals.append(obs["desired_goal"])
         obs, _, terminated, truncated, info = envs.step(action.astype(np.float32))
         observations.append(obs["observation"])
@@ -68,14 +79,48 @@ def rollout(envs, agent: DDPG, rng: np.random.Generator, noise: float = 0.0, ran
             "info": {k: np.stack([i[k] for i in infos], axis=1) for k in sorted(keys)}, "success": success}
 
 
+def load_expert(spec: str) -> Callable:
+    """MODULE:NAME of an expert class or factory: called with an env, it gives an object with
+    `reset(observation)` and `act(observation) -> action` (sim.expert:ScriptedExpert for LeverPull)."""
+    module, _, name = spec.partition(":")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError) as error:
+        raise ValueError(f"cannot load the expert {spec!r} ({error}); give MODULE:NAME, "
+                         f"e.g. sim.expert:ScriptedExpert") from None
+
+
+def demonstrations(env_id: str, env_kwargs: dict, make_expert: Callable, episodes: int, seed: int) -> list[dict]:
+    """`episodes` successful episodes of the expert, recorded as `rollout` records them; failed
+    attempts are dropped (at most as many again are tried)."""
+    envs = gym.vector.SyncVectorEnv([lambda: make_env(env_id, env_kwargs)])
+    expert = make_expert(envs.envs[0])
+    single = lambda obs: {k: v[0] for k, v in obs.items()}  # noqa: E731
+    kept = []
+    try:
+        for attempt in range(2 * episodes):
+            episode = rollout(envs, lambda obs: np.asarray(expert.act(single(obs)))[None], seed=seed + attempt,
+                              start=lambda obs: expert.reset(single(obs)))
+            if episode["success"][0]:
+                kept.append(episode)
+            if len(kept) == episodes:
+                return kept
+    finally:
+        envs.close()
+    raise ValueError(f"the expert succeeded in {len(kept)} of {2 * episodes} episodes, fewer than the "
+                     f"{episodes} demonstrations asked for; ask for fewer or use a better expert")
+
+
 def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_module: str | None = None,
           progress: Callable[[dict], None] | None = None,
           on_epoch: Callable[[Policy, list[dict]], None] | None = None,
-          state_dir: Path | None = None, resume: bool = False) -> tuple[Policy, list[dict]]:
+          state_dir: Path | None = None, resume: bool = False, expert: str | None = None) -> tuple[Policy, list[dict]]:
     """Train DDPG + HER; `on_epoch(policy, history)` runs after every test epoch (the CLI saves a
     checkpoint there, so a stopped run keeps its latest policy). With `state_dir`, the whole
     training state (networks, optimisers, normalizers, replay buffer, random state, history) is
-    written there after every epoch; `resume` continues from it up to `config.epochs` in all."""
+    written there after every epoch; `resume` continues from it up to `config.epochs` in all.
+    With `config.demo_episodes`, `expert` (MODULE:NAME, see load_expert) records them first; they
+    are recorded again, identically, on resume."""
     # these networks are small: one thread is faster than two fighting the env workers for the cores
     torch.set_num_threads(1)
     env_kwargs = dict(env_kwargs or {})
@@ -86,6 +131,16 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     dims = {"observation": layout["observation"], "goal": layout["desired_goal"], "action": layout["action"]}
     rng = np.random.default_rng(config.seed)
     agent = DDPG(dims, config)
+    demo_buffer = None
+    if config.demo_episodes:
+        if not expert:
+            raise ValueError("demo_episodes needs an expert (MODULE:NAME, e.g. sim.expert:ScriptedExpert)")
+        demos = demonstrations(env_id, env_kwargs, load_expert(expert), config.demo_episodes,
+                               seed=10_000_000 + 1000 * config.seed)
+        demo_buffer = EpisodeBuffer(len(demos), demos[0]["action"].shape[1], dims, list(demos[0]["info"]))
+        for episode in demos:
+            demo_buffer.store(episode)
+            agent.obs_norm.update(episode["obs"])
     envs = make_envs(env_id, env_kwargs, config.num_envs)
     buffer = None
     history: list[dict] = []
@@ -101,7 +156,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
             stats = []
             for cycle in range(config.cycles):
                 for _ in range(config.episodes_per_cycle // config.num_envs):
-                    episode = rollout(envs, agent, rng, noise, config.random_eps,
+                    episode = rollout(envs, explore(agent, rng, noise, config.random_eps),
                                       seed=int(rng.integers(2 ** 31)))
                     if buffer is None:
                         horizon = episode["action"].shape[1]
@@ -112,33 +167,37 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                                                            episode["achieved"].reshape(-1, dims["goal"])]))
                 for _ in range(config.batches):
                     batch = buffer.sample(config.batch_size, config.replay_k, compute_reward, rng)
-                    stats.append(agent.update(batch) + (float(batch["reward"].mean()),))
+                    demo = None if demo_buffer is None else demo_buffer.sample(
+                        config.demo_batch_size, config.replay_k, compute_reward, rng)
+                    stats.append(agent.update(batch, demo) + (float(batch["reward"].mean()),))
                 agent.update_targets()
                 if progress:
                     progress({**(history[-1] if history else {}), "epoch": epoch + 1, "cycle": cycle + 1,
                               "elapsed": time.perf_counter() - began})
             success = evaluate_agent(envs, agent, config.test_episodes, rng)
             history.append({"epoch": epoch + 1, "test_success": success,
-                            "mean_reward": float(np.mean([s[3] for s in stats])),
+                            "mean_reward": float(np.mean([s[4] for s in stats])),
                             "mean_q": float(np.mean([s[2] for s in stats])),
+                            "demo_kept": float(np.mean([s[3] for s in stats])),
                             "elapsed": time.perf_counter() - began})
             if progress:
                 progress(history[-1])
             if state_dir is not None:
                 _save_state(Path(state_dir), agent, buffer, rng, history)
             if on_epoch:
-                on_epoch(_policy(agent, env_id, env_module, env_kwargs, layout, history), history)
+                on_epoch(_policy(agent, env_id, env_module, env_kwargs, layout, history, expert), history)
     finally:
         envs.close()
-    return _policy(agent, env_id, env_module, env_kwargs, layout, history), history
+    return _policy(agent, env_id, env_module, env_kwargs, layout, history, expert), history
 
 
 def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, layout: dict,
-            history: list[dict]) -> Policy:
+            history: list[dict], expert: str | None) -> Policy:
     config = agent.config
     meta = {"env_id": env_id, "env_module": env_module, "env_kwargs": env_kwargs, "layout": layout,
             "hidden": config.hidden, "layers": config.layers, "clip_obs": config.clip_obs,
-            "clip_range": config.clip_range, "config": asdict(config), "history": list(history)}
+            "clip_range": config.clip_range, "config": asdict(config),
+            "expert": expert if config.demo_episodes else None, "history": list(history)}
     normalizers = {"obs_mean": agent.obs_norm.mean, "obs_std": agent.obs_norm.std,
                    "goal_mean": agent.goal_norm.mean, "goal_std": agent.goal_norm.std}
     return Policy(agent.actor, normalizers, meta)
@@ -167,7 +226,7 @@ def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: Her
 def evaluate_agent(envs, agent: DDPG, episodes: int, rng: np.random.Generator) -> float:
     outcomes = []
     while len(outcomes) < episodes:
-        outcomes.extend(rollout(envs, agent, rng, seed=int(rng.integers(2 ** 31)))["success"])
+        outcomes.extend(rollout(envs, explore(agent, rng), seed=int(rng.integers(2 ** 31)))["success"])
     return float(np.mean(outcomes[:episodes]))
 
 

@@ -306,8 +306,8 @@ def _train(args: argparse.Namespace) -> int:
     from agent.her import HerConfig
     from agent.train import plot_history, train
 
-    overrides = {k: v for k, v in (("epochs", args.epochs), ("cycles", args.cycles), ("seed", args.seed))
-                 if v is not None}
+    overrides = {k: v for k, v in (("epochs", args.epochs), ("cycles", args.cycles), ("seed", args.seed),
+                                   ("demo_episodes", args.demos)) if v is not None}
     config = HerConfig(**overrides)
     began = time.perf_counter()
 
@@ -323,7 +323,7 @@ def _train(args: argparse.Namespace) -> int:
 
     state_dir = Path(str(args.out) + ".state")
     policy, history = train(args.env, config, _options(args.env_option), args.env_module, progress, checkpoint,
-                            state_dir=state_dir, resume=args.resume)
+                            state_dir=state_dir, resume=args.resume, expert=args.expert)
     print(file=sys.stderr)
     weights, meta = policy.save(args.out)
     plot = weights.with_suffix(".png")
@@ -468,6 +468,11 @@ def _parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--cycles", type=_positive_int)
     train_cmd.add_argument("--seed", type=int)
     train_cmd.add_argument("--out", type=Path, default=Path("runs/policy"), help="policy path, without suffix")
+    train_cmd.add_argument("--demos", type=int, metavar="N",
+                           help="record N successful episodes of --expert first and learn from them too "
+                                "(DDPG + HER + demonstrations, Nair et al. 2018; default 0: the thesis's method)")
+    train_cmd.add_argument("--expert", default="sim.expert:ScriptedExpert",
+                           help="MODULE:NAME of the expert for --demos (default: LeverPull's scripted expert)")
     train_cmd.add_argument("--resume", action="store_true",
                            help="continue the run saved in OUT.state (to --epochs in all)")
     train_cmd.set_defaults(run=_train)

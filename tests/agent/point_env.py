@@ -42,3 +42,24 @@ class PointReach(gym.Env):
 
 if "test/PointReach-v0" not in gym.registry:
     gym.register("test/PointReach-v0", entry_point=PointReach)
+
+
+class StraightToGoal:
+    """The point env's expert: full speed straight at the goal (the demonstrations' tests)."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self, observation):
+        pass
+
+    def act(self, observation):
+        offset = observation["desired_goal"] - observation["observation"]
+        return np.clip(offset / 0.2, -1.0, 1.0)
+
+
+class StandStill(StraightToGoal):
+    """An expert that never gets there."""
+
+    def act(self, observation):
+        return np.zeros(2)

@@ -60,7 +60,7 @@ def test_targets_are_clipped_to_the_return_range():
     agent = DDPG({"observation": 2, "goal": 2, "action": 2}, HerConfig(clip_return=3.0))
     batch = {"obs": np.zeros((8, 2)), "next_obs": np.zeros((8, 2)), "goal": np.zeros((8, 2)),
              "action": np.zeros((8, 2)), "reward": np.full(8, -10.0)}
-    critic_loss, _, _ = agent.update(batch)
+    critic_loss, _, _, _ = agent.update(batch)
     # with the critic near 0 and targets clipped to -3, the loss is about 9, not 100
     assert 4.0 < critic_loss < 16.0
 
@@ -113,3 +113,57 @@ def test_a_resumed_run_continues_exactly_where_it_stopped(tmp_path):
         assert torch.allclose(a, b, atol=1e-6)
     with pytest.raises(ValueError, match="nothing to resume"):
         train("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "empty", resume=True)
+
+
+class PreferenceCritic(torch.nn.Module):
+    """A fixed critic that ranks actions by their distance to `best` but gives the actor no
+    gradient: whatever moves the actor is imitation."""
+
+    def __init__(self, best: float):
+        super().__init__()
+        self.best = best
+        self.offset = torch.nn.Parameter(torch.zeros(1))  # something for the critic's loss to differentiate
+
+    def forward(self, x, action):
+        return self.offset - (action.detach() - self.best).pow(2).sum(-1, keepdim=True)
+
+
+@pytest.mark.parametrize("critic_best, imitates", [(0.8, True), (-0.8, False)])
+def test_the_actor_imitates_demonstrations_only_where_the_critic_rates_them_higher(critic_best, imitates):
+    agent = DDPG({"observation": 2, "goal": 2, "action": 2}, HerConfig(action_l2=0.0, seed=1))
+    agent.critic = agent.critic_target = PreferenceCritic(critic_best)
+    obs = np.random.default_rng(0).normal(size=(64, 2))
+    batch = {"obs": obs, "next_obs": obs, "goal": np.zeros((64, 2)), "action": np.zeros((64, 2)),
+             "reward": np.zeros(64)}
+    demo = {**batch, "action": np.full((64, 2), 0.8)}
+    before = np.abs(agent.act(obs, batch["goal"]) - 0.8).mean()
+    kept = np.mean([agent.update(batch, demo)[3] for _ in range(60)])
+    after = np.abs(agent.act(obs, batch["goal"]) - 0.8).mean()
+    if imitates:  # the expert's 0.8 ranks above the actor's actions: the actor takes it up
+        assert kept > 0.9 and after < 0.2 < before
+    else:  # the critic ranks the expert's action below the actor's: imitation is filtered out
+        assert kept < 0.1 and abs(after - before) < 0.01
+
+
+def test_demonstrations_keep_only_the_experts_successes():
+    from point_env import StandStill, StraightToGoal
+
+    from agent.train import demonstrations
+
+    demos = demonstrations("test/PointReach-v0", {}, StraightToGoal, episodes=5, seed=3)
+    assert len(demos) == 5 and all(d["success"][0] == 1.0 for d in demos)
+    assert demos[0]["action"].shape == (1, 15, 2)
+    with pytest.raises(ValueError, match="the expert succeeded in 0 of 4 episodes"):
+        demonstrations("test/PointReach-v0", {}, StandStill, episodes=2, seed=3)
+
+
+def test_training_with_demonstrations_records_the_expert(tmp_path):
+    config = HerConfig(epochs=1, cycles=3, batches=5, batch_size=32, num_envs=1, test_episodes=4,
+                       buffer_episodes=50, demo_episodes=4, demo_batch_size=16, seed=2)
+    policy, history = train("test/PointReach-v0", config, env_module="point_env", expert="point_env:StraightToGoal")
+    assert policy.meta["expert"] == "point_env:StraightToGoal" and policy.meta["config"]["demo_episodes"] == 4
+    assert 0.0 <= history[-1]["demo_kept"] <= 1.0
+    with pytest.raises(ValueError, match="demo_episodes needs an expert"):
+        train("test/PointReach-v0", config, env_module="point_env")
+    with pytest.raises(ValueError, match="cannot load the expert 'point_env:Nobody'"):
+        train("test/PointReach-v0", config, env_module="point_env", expert="point_env:Nobody")
