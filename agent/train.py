@@ -114,13 +114,15 @@ def demonstrations(env_id: str, env_kwargs: dict, make_expert: Callable, episode
 def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_module: str | None = None,
           progress: Callable[[dict], None] | None = None,
           on_epoch: Callable[[Policy, list[dict]], None] | None = None,
-          state_dir: Path | None = None, resume: bool = False, expert: str | None = None) -> tuple[Policy, list[dict]]:
+          state_dir: Path | None = None, resume: bool = False, expert: str | None = None,
+          until: float | None = None) -> tuple[Policy, list[dict]]:
     """Train DDPG + HER; `on_epoch(policy, history)` runs after every test epoch (the CLI saves a
     checkpoint there, so a stopped run keeps its latest policy). With `state_dir`, the whole
     training state (networks, optimisers, normalizers, replay buffer, random state, history) is
     written there after every epoch; `resume` continues from it up to `config.epochs` in all.
     With `config.demo_episodes`, `expert` (MODULE:NAME, see load_expert) records them first; they
-    are recorded again, identically, on resume."""
+    are recorded again, identically, on resume. With `until`, training stops after the first epoch
+    whose test success reaches it. Each epoch's record counts the training env steps so far."""
     # these networks are small: one thread is faster than two fighting the env workers for the cores
     torch.set_num_threads(1)
     env_kwargs = dict(env_kwargs or {})
@@ -131,7 +133,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     dims = {"observation": layout["observation"], "goal": layout["desired_goal"], "action": layout["action"]}
     rng = np.random.default_rng(config.seed)
     agent = DDPG(dims, config)
-    demo_buffer = None
+    demo_buffer, recording_began = None, time.perf_counter()
     if config.demo_episodes:
         if not expert:
             raise ValueError("demo_episodes needs an expert (MODULE:NAME, e.g. sim.expert:ScriptedExpert)")
@@ -141,6 +143,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
         for episode in demos:
             demo_buffer.store(episode)
             agent.obs_norm.update(episode["obs"])
+    recording = time.perf_counter() - recording_began  # counted in the training time
     envs = make_envs(env_id, env_kwargs, config.num_envs)
     buffer = None
     history: list[dict] = []
@@ -149,7 +152,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
         if state_dir is None or not (Path(state_dir) / "progress.json").exists():
             raise ValueError(f"nothing to resume in {state_dir}: train with a state folder first")
         buffer, history, first_epoch = _load_state(Path(state_dir), agent, rng, config, dims)
-    began = time.perf_counter() - (history[-1]["elapsed"] if history else 0.0)
+    began = time.perf_counter() - (history[-1]["elapsed"] if history else recording)
     try:
         for epoch in range(first_epoch, config.epochs):
             noise = config.noise_eps / (epoch + 1)
@@ -179,6 +182,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                             "mean_reward": float(np.mean([s[4] for s in stats])),
                             "mean_q": float(np.mean([s[2] for s in stats])),
                             "demo_kept": float(np.mean([s[3] for s in stats])),
+                            "env_steps": (epoch + 1) * config.cycles * config.episodes_per_cycle * buffer.horizon,
                             "elapsed": time.perf_counter() - began})
             if progress:
                 progress(history[-1])
@@ -186,6 +190,8 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                 _save_state(Path(state_dir), agent, buffer, rng, history)
             if on_epoch:
                 on_epoch(_policy(agent, env_id, env_module, env_kwargs, layout, history, expert), history)
+            if until is not None and success >= until:
+                break
     finally:
         envs.close()
     return _policy(agent, env_id, env_module, env_kwargs, layout, history, expert), history

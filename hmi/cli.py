@@ -10,6 +10,7 @@
   mimir bench rig       the bus cycle against the Dynamixel bus emulator
   mimir bench hmi       per-frame latency from a camera image to the filtered command
   mimir bench safety    raw against filtered commands in MuJoCo: collisions, limits, latency
+  mimir bench agent     this DDPG + HER against Stable-Baselines3 to a test success: wall-clock, env steps
   mimir lever-sensor    send (Raspberry Pi) / listen (host): the lever potentiometer over UDP
   mimir rig check       what is on the Dynamixel bus, and its health
   mimir train / eval    DDPG + HER on a goal environment; a saved policy's success rate
@@ -301,14 +302,42 @@ def _options(pairs: list[str] | None) -> dict:
     return options
 
 
-def _train(args: argparse.Namespace) -> int:
+def _training_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--env", default="mimir/LeverPull-v0", help="gymnasium id of a goal environment")
+    parser.add_argument("--env-module", default="sim", help="module that registers it (default: sim)")
+    parser.add_argument("--env-option", action="append", help="KEY=VALUE passed to gymnasium.make (repeat)")
+    parser.add_argument("--epochs", type=_positive_int)
+    parser.add_argument("--cycles", type=_positive_int)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--demos", type=int, metavar="N",
+                        help="record N successful episodes of --expert first and learn from them too "
+                             "(DDPG + HER + demonstrations, Nair et al. 2018; default 0: the thesis's method)")
+    parser.add_argument("--expert", default="sim.expert:ScriptedExpert",
+                        help="MODULE:NAME of the expert for --demos (default: LeverPull's scripted expert)")
 
+
+def _her_config(args: argparse.Namespace):
     from agent.her import HerConfig
-    from agent.train import plot_history, train
 
     overrides = {k: v for k, v in (("epochs", args.epochs), ("cycles", args.cycles), ("seed", args.seed),
                                    ("demo_episodes", args.demos)) if v is not None}
-    config = HerConfig(**overrides)
+    return HerConfig(**overrides)
+
+
+def _bench_agent(args: argparse.Namespace) -> int:
+    from agent.bench import benchmark, format_table
+
+    figures = benchmark(args.env, _options(args.env_option), args.env_module, _her_config(args), args.target,
+                        args.expert, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    print(format_table(figures))
+    _write_json(args.json, figures)
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from agent.train import plot_history, train
+
+    config = _her_config(args)
     began = time.perf_counter()
 
     def progress(state: dict) -> None:
@@ -323,12 +352,12 @@ def _train(args: argparse.Namespace) -> int:
 
     state_dir = Path(str(args.out) + ".state")
     policy, history = train(args.env, config, _options(args.env_option), args.env_module, progress, checkpoint,
-                            state_dir=state_dir, resume=args.resume, expert=args.expert)
+                            state_dir=state_dir, resume=args.resume, expert=args.expert, until=args.until)
     print(file=sys.stderr)
     weights, meta = policy.save(args.out)
     plot = weights.with_suffix(".png")
     plot_history(history, plot)
-    print(f"trained {config.epochs} epochs in {time.perf_counter() - began:.0f} s; final test success "
+    print(f"trained {len(history)} epochs in {time.perf_counter() - began:.0f} s; final test success "
           f"{history[-1]['test_success']:.2f}; wrote {weights}, {meta}, {plot}")
     return 0
 
@@ -459,20 +488,17 @@ def _parser() -> argparse.ArgumentParser:
     bench_safety.add_argument("--png", type=Path, default=Path("runs/bench_safety.png"),
                               help="where to draw the distributions (default runs/bench_safety.png)")
     bench_safety.set_defaults(run=_bench_safety)
+    bench_agent = benches.add_parser("agent", help="this DDPG + HER against Stable-Baselines3's, to a test success")
+    _training_options(bench_agent)
+    bench_agent.add_argument("--target", type=float, default=0.9, help="test success to reach (default 0.9)")
+    bench_agent.add_argument("--json", type=Path, help="write the figures to this JSON file")
+    bench_agent.set_defaults(run=_bench_agent)
 
     train_cmd = commands.add_parser("train", help="train DDPG + HER on a goal environment")
-    train_cmd.add_argument("--env", default="mimir/LeverPull-v0", help="gymnasium id of a goal environment")
-    train_cmd.add_argument("--env-module", default="sim", help="module that registers it (default: sim)")
-    train_cmd.add_argument("--env-option", action="append", help="KEY=VALUE passed to gymnasium.make (repeat)")
-    train_cmd.add_argument("--epochs", type=_positive_int)
-    train_cmd.add_argument("--cycles", type=_positive_int)
-    train_cmd.add_argument("--seed", type=int)
+    _training_options(train_cmd)
     train_cmd.add_argument("--out", type=Path, default=Path("runs/policy"), help="policy path, without suffix")
-    train_cmd.add_argument("--demos", type=int, metavar="N",
-                           help="record N successful episodes of --expert first and learn from them too "
-                                "(DDPG + HER + demonstrations, Nair et al. 2018; default 0: the thesis's method)")
-    train_cmd.add_argument("--expert", default="sim.expert:ScriptedExpert",
-                           help="MODULE:NAME of the expert for --demos (default: LeverPull's scripted expert)")
+    train_cmd.add_argument("--until", type=float, metavar="RATE",
+                           help="stop after the first epoch whose test success reaches RATE (e.g. 0.97)")
     train_cmd.add_argument("--resume", action="store_true",
                            help="continue the run saved in OUT.state (to --epochs in all)")
     train_cmd.set_defaults(run=_train)

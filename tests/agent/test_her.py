@@ -167,3 +167,33 @@ def test_training_with_demonstrations_records_the_expert(tmp_path):
         train("test/PointReach-v0", config, env_module="point_env")
     with pytest.raises(ValueError, match="cannot load the expert 'point_env:Nobody'"):
         train("test/PointReach-v0", config, env_module="point_env", expert="point_env:Nobody")
+
+
+def test_bench_agent_runs_both_learners_to_the_target_on_a_generic_env():
+    from agent.bench import benchmark, format_table
+
+    config = HerConfig(epochs=4, cycles=10, batches=30, batch_size=64, num_envs=1, episodes_per_cycle=2,
+                       test_episodes=10, seed=4)
+    figures = benchmark("test/PointReach-v0", {}, "point_env", config, target=0.5)
+    for who in ("mimir", "sb3"):
+        run = figures[who]
+        assert 1 <= run["epochs"] <= 4
+        steps = [h["env_steps"] for h in run["history"]]
+        assert steps == sorted(steps) and steps[0] == 10 * 2 * 15  # one epoch: 10 cycles of 2 15-step episodes
+        assert run["reached"] == (run["history"][-1]["test_success"] >= 0.5)
+    if figures["mimir"]["reached"]:
+        assert figures["sb3_over_mimir"]["env_steps"] == figures["sb3"]["env_steps"] / figures["mimir"]["env_steps"]
+    expected = "SB3 / mimir" if figures["mimir"]["reached"] else "mimir did not reach 50% test success"
+    assert expected in format_table(figures)
+
+
+def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path):
+    from hmi.cli import main
+
+    out = tmp_path / "point"
+    assert main(["train", "--env", "test/PointReach-v0", "--env-module", "point_env", "--epochs", "5",
+                 "--cycles", "2", "--demos", "3", "--expert", "point_env:StraightToGoal", "--until", "0.0",
+                 "--out", str(out)]) == 0
+    policy = Policy.load(out)
+    assert policy.meta["expert"] == "point_env:StraightToGoal"
+    assert len(policy.meta["history"]) == 1  # any success reaches 0.0: one epoch

@@ -1,0 +1,135 @@
+"""`mimir bench agent`: this DDPG + HER against Stable-Baselines3's (DDPG + HerReplayBuffer) on the
+same environment with the same hyperparameters where SB3 has them, one after the other on this
+machine: wall-clock and training env steps until the test success first reaches the target.
+
+Both test every epoch (cycles x episodes_per_cycle training episodes) on test_episodes episodes
+without noise, and both run two environments in subprocesses. What SB3's DDPG does not have and
+therefore runs without: the random-action probability, the action L2 penalty, the observation
+normalizer, target clipping and the noise's decay over epochs. SB3 is a benchmark-only dependency
+(`pip install mimir[bench]`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Callable
+
+import numpy as np
+
+from agent.her import HerConfig
+from agent.train import import_env_module, make_env, train
+
+
+def run_ours(env_id: str, env_kwargs: dict, env_module: str | None, config: HerConfig, target: float,
+             expert: str | None = None, progress: Callable[[str], None] | None = None) -> dict:
+    began = time.perf_counter()
+    _, history = train(env_id, config, env_kwargs, env_module, expert=expert, until=target,
+                       on_epoch=lambda _, h: progress and progress(_epoch_line("mimir", h[-1])))
+    return _result(history, target, time.perf_counter() - began)
+
+
+def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerConfig, target: float,
+            progress: Callable[[str], None] | None = None) -> dict:
+    try:
+        from stable_baselines3 import DDPG, HerReplayBuffer
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.noise import NormalActionNoise
+        from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    except ImportError:
+        raise ValueError("mimir bench agent needs Stable-Baselines3: pip install 'mimir[bench]'") from None
+    import_env_module(env_module)
+    make = lambda: make_env(env_id, env_kwargs)  # noqa: E731
+    envs = (SubprocVecEnv if config.num_envs > 1 else DummyVecEnv)([make] * config.num_envs)
+    test_env = make()
+    episodes_per_epoch = config.cycles * config.episodes_per_cycle
+    history: list[dict] = []
+    began = time.perf_counter()
+
+    class TestEveryEpoch(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.episodes = 0
+
+        def _on_step(self) -> bool:
+            self.episodes += int(np.sum(self.locals["dones"]))
+            if self.episodes < episodes_per_epoch * (len(history) + 1):
+                return True
+            success = _test(self.model, test_env, config.test_episodes, seed=len(history))
+            history.append({"epoch": len(history) + 1, "test_success": success, "env_steps": self.num_timesteps,
+                            "elapsed": time.perf_counter() - began})
+            if progress:
+                progress(_epoch_line("sb3", history[-1]))
+            return success < target and len(history) < config.epochs
+
+    actions = envs.action_space.shape[0]
+    model = DDPG(
+        "MultiInputPolicy", envs, learning_rate=config.lr_actor, buffer_size=1_000_000,
+        batch_size=config.batch_size, tau=1.0 - config.polyak, gamma=config.gamma,
+        train_freq=(1, "episode"), gradient_steps=config.batches,
+        action_noise=NormalActionNoise(np.zeros(actions), config.noise_eps * np.ones(actions)),
+        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs={"n_sampled_goal": config.replay_k, "goal_selection_strategy": "future"},
+        policy_kwargs={"net_arch": [config.hidden] * config.layers}, seed=config.seed, device="cpu")
+    try:
+        model.learn(total_timesteps=10 ** 12, callback=TestEveryEpoch())
+    finally:
+        envs.close()
+        test_env.close()
+    return _result(history, target, time.perf_counter() - began)
+
+
+def _test(model, env, episodes: int, seed: int) -> float:
+    successes = 0
+    for episode in range(episodes):
+        obs, info = env.reset(seed=1_000_000 + 1000 * seed + episode)
+        done = False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        successes += bool(info.get("is_success", False))
+    return successes / episodes
+
+
+def _result(history: list[dict], target: float, wall: float) -> dict:
+    reached = next((h for h in history if h["test_success"] >= target), None)
+    return {"reached": reached is not None, "epochs": len(history),
+            "wall_s": reached["elapsed"] if reached else wall,
+            "env_steps": reached["env_steps"] if reached else (history[-1]["env_steps"] if history else 0),
+            "best_success": max((h["test_success"] for h in history), default=0.0),
+            "history": [{k: h[k] for k in ("epoch", "test_success", "env_steps", "elapsed")} for h in history]}
+
+
+def _epoch_line(who: str, record: dict) -> str:
+    return (f"{who:>5} epoch {record['epoch']:>3}: test success {record['test_success']:.2f}, "
+            f"{record['env_steps']:,} env steps, {record['elapsed']:.0f} s")
+
+
+def benchmark(env_id: str, env_kwargs: dict, env_module: str | None, config: HerConfig, target: float = 0.9,
+              expert: str | None = None, progress: Callable[[str], None] | None = None) -> dict:
+    """Both runs, and SB3's cost over ours (a lower bound when only ours reached the target)."""
+    ours = run_ours(env_id, env_kwargs, env_module, config, target, expert, progress)
+    sb3 = run_sb3(env_id, env_kwargs, env_module, replace(config, demo_episodes=0), target, progress)
+    ratio = {key: (sb3[key] / ours[key] if ours[key] else None) for key in ("wall_s", "env_steps")}
+    return {"env_id": env_id, "target": target, "epochs_budget": config.epochs,
+            "demo_episodes": config.demo_episodes, "mimir": ours, "sb3": sb3,
+            "sb3_over_mimir": ratio, "ratio_is_lower_bound": ours["reached"] and not sb3["reached"],
+            "both_reached": ours["reached"] and sb3["reached"]}
+
+
+def format_table(figures: dict) -> str:
+    lines = [f"{'':>6} {'reached':>8} {'epochs':>7} {'env steps':>12} {'wall s':>9} {'best':>6}"]
+    for who in ("mimir", "sb3"):
+        r = figures[who]
+        lines.append(f"{who:>6} {str(r['reached']):>8} {r['epochs']:>7} {r['env_steps']:>12,} "
+                     f"{r['wall_s']:>9.0f} {r['best_success']:>6.2f}")
+    ratio = figures["sb3_over_mimir"]
+    bound = " (at least: SB3 did not reach it)" if figures["ratio_is_lower_bound"] else ""
+    if not figures["mimir"]["reached"]:
+        lines.append(f"mimir did not reach {figures['target']:.0%} test success within "
+                     f"{figures['epochs_budget']} epochs: no ratio")
+    else:
+        lines.append(f"SB3 / mimir to {figures['target']:.0%} test success: wall-clock {ratio['wall_s']:.2f}x, "
+                     f"env steps {ratio['env_steps']:.2f}x{bound}")
+    return "\n".join(lines)
