@@ -32,7 +32,8 @@ from sim.arm import SimArm
 from sim.grasp import CLAMPED_FINGERS, GraspPlanner, perpendicular_pitch
 
 REWARDS = ("sparse", "dense")
-VISION = "vision"  # each observation's lever from a rendered end-effector frame through vision.LeverEstimator
+VISION = "vision"  # each observation's lever from a rendered end-effector frame through vision.LeverTracker
+LOOK_TRIES = 2000  # random poses tried for a view of the markers before a vision episode
 LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, VISION)
 SETTLE_TIME = 0.3  # s the rig rests after a reset, so episodes start still
 
@@ -172,6 +173,8 @@ class LeverPullEnv(gym.Env):
             start_on_lever = bool(rng.random() < cfg.grip_chance)
 
         self.arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], start_angle, lever_base_x=base_x)
+        if cfg.lever_source == VISION:
+            self._look(start_angle, base_x)
         q = self._grip_start(start_angle) if start_on_lever else None
         start_on_lever = q is not None  # no collision-free grasp at this angle: start from home
         if start_on_lever:
@@ -190,8 +193,6 @@ class LeverPullEnv(gym.Env):
         self._gripper_locked_until = cfg.grip_lock_steps if start_on_lever else 0
         self._steps = 0
         self._seen = None
-        if self._eyes is not None:
-            self._eyes.last = None  # a new episode: nothing seen yet
         est = cfg.estimate
         self._angle_bias = float(rng.normal(0.0, est.angle_bias_sigma))
         self._position_bias = rng.normal(0.0, est.position_bias_sigma, size=3)
@@ -270,15 +271,39 @@ class LeverPullEnv(gym.Env):
         position = reading.position + self._position_bias + rng.normal(0.0, est.position_sigma, size=3)
         return float(angle), position
 
-    def _lever_by_vision(self) -> tuple[float, np.ndarray]:
-        """What the end-effector camera makes of the lever this step; before it has seen the
-        markers at all this episode, the model's nominal lever (upright, at the model's hinge)."""
+    def _tracker(self):
         if self._eyes is None:
-            from vision.estimator import LeverEstimator  # only this source needs OpenCV's ArUco and rendering
+            from vision.tracker import LeverTracker  # only this source needs OpenCV's ArUco and rendering
 
-            self._eyes = LeverEstimator()
-        image = self.arm.render(scene.EE_CAMERA, self._eyes.intrinsics.width, self._eyes.intrinsics.height)
-        seen = self._eyes.estimate(image, self.arm.state())
+            self._eyes = LeverTracker()
+        return self._eyes
+
+    def _frame(self) -> np.ndarray:
+        size = self._tracker().estimator.intrinsics
+        return self.arm.render(scene.EE_CAMERA, size.width, size.height)
+
+    def _look(self, angle: float, base_x: float) -> None:
+        """Before a vision episode the arm looks at the lever from a pose that shows all its
+        markers (as the thesis's operator did before handing over); a lever leaning toward the arm
+        by more than about 30 deg shows them from nowhere, and the episode starts unseen."""
+        from vision.bench import place_in_view
+
+        tracker = self._tracker()
+        tracker.reset()
+        if place_in_view(self.arm, self.np_random, tracker.estimator.intrinsics.matrix(), angle, base_x,
+                         tries=LOOK_TRIES) is not None:
+            tracker.update(self._frame(), self.arm.state())
+
+    def _lever_by_vision(self) -> tuple[float, np.ndarray]:
+        """What the tracker makes of the lever this step (camera, grip or its last reading); before
+        it has any, the model's nominal lever (upright, at the model's hinge)."""
+        from vision.bench import any_marker_may_show
+
+        tracker = self._tracker()
+        if any_marker_may_show(self.arm, tracker.estimator.intrinsics.matrix()):
+            seen = tracker.update(self._frame(), self.arm.state())
+        else:  # nothing to see: spare the render, the tracker still follows a held handle
+            seen = tracker.update(None, self.arm.state())
         if seen is None:
             return 0.0, scene.lever_base_position()
         return seen.angle, seen.position

@@ -32,25 +32,44 @@ def camera_pose(arm: SimArm) -> tuple[np.ndarray, np.ndarray]:
     return arm.data.cam_xmat[cam].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]), arm.data.cam_xpos[cam].copy()
 
 
-def markers_in_view(arm: SimArm, matrix: np.ndarray) -> tuple[bool, float]:
-    """(all corners inside the image and every marker facing the camera, camera distance to the hinge)."""
+def _marker_views(arm: SimArm, matrix: np.ndarray) -> list[tuple[np.ndarray | None, float]]:
+    """Per marker, where its corners project (px; None when one is behind the camera) and the
+    cosine between its normal and the direction to the camera, from the simulator's truth."""
     rotation, position = camera_pose(arm)
     site = arm.model.site("marker_frame").id
     frame_rotation, frame_origin = arm.data.site_xmat[site].reshape(3, 3), arm.data.site_xpos[site]
+    views = []
     for corners in marker_layout().values():
         world = corners @ frame_rotation.T + frame_origin
+        towards = position - world.mean(axis=0)
+        facing = float(frame_rotation[:, 0] @ towards / np.linalg.norm(towards))
         seen = (world - position) @ rotation
         if np.any(seen[:, 2] < 0.05):
-            return False, 0.0
+            views.append((None, facing))
+            continue
         pixels = seen @ matrix.T
-        pixels = pixels[:, :2] / pixels[:, 2:]
-        if np.any(pixels < MARGIN_PX) or np.any(pixels[:, 0] > WIDTH - MARGIN_PX) or \
-                np.any(pixels[:, 1] > HEIGHT - MARGIN_PX):
+        views.append((pixels[:, :2] / pixels[:, 2:], facing))
+    return views
+
+
+def _inside(pixels: np.ndarray, margin: float) -> np.ndarray:
+    return (pixels[:, 0] >= margin) & (pixels[:, 1] >= margin) & (pixels[:, 0] <= WIDTH - margin) & \
+        (pixels[:, 1] <= HEIGHT - margin)
+
+
+def markers_in_view(arm: SimArm, matrix: np.ndarray) -> tuple[bool, float]:
+    """(all corners inside the image and every marker facing the camera, camera distance to the hinge)."""
+    for pixels, facing in _marker_views(arm, matrix):
+        if pixels is None or not _inside(pixels, MARGIN_PX).all() or facing < MIN_FACING:
             return False, 0.0
-        towards = position - world.mean(axis=0)
-        if frame_rotation[:, 0] @ towards / np.linalg.norm(towards) < MIN_FACING:
-            return False, 0.0
-    return True, float(np.linalg.norm(position - arm.lever_base))
+    return True, float(np.linalg.norm(camera_pose(arm)[1] - arm.lever_base))
+
+
+def any_marker_may_show(arm: SimArm, matrix: np.ndarray) -> bool:
+    """False only when no marker can be in the frame: each has a corner behind the camera, all its
+    corners outside the image, or its back to the camera (occlusion is left to the image)."""
+    return any(pixels is not None and _inside(pixels, 0.0).any() and facing > 0.0
+               for pixels, facing in _marker_views(arm, matrix))
 
 
 def place_in_view(arm: SimArm, rng: np.random.Generator, matrix: np.ndarray, lever_angle: float,

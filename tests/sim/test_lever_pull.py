@@ -176,3 +176,13 @@ def test_a_bad_config_file_names_the_problem(tmp_path, text, message):
         LeverPullConfig.from_toml(path)
     with pytest.raises(ValueError, match="does not exist"):
         LeverPullConfig.from_toml(tmp_path / "missing.toml")
+
+
+def test_a_vision_episode_starts_from_a_look_at_the_markers():
+    env = LeverPullEnv(lever_source="vision")
+    obs, _ = env.reset(seed=3, options={"lever_angle": -0.4, "goal": 0.2, "start_on_lever": False})
+    assert env._eyes.seen_frames == 1 and obs["achieved_goal"][0] == pytest.approx(-0.4, abs=0.03)
+    obs, _ = env.reset(seed=3, options={"lever_angle": 0.9, "goal": 0.2, "start_on_lever": False})
+    assert env._eyes.seen_frames == 0  # leaning 52 deg toward the arm, its markers face the floor
+    assert obs["achieved_goal"][0] == 0.0  # nothing seen: the nominal upright lever
+    env.close()

@@ -135,3 +135,58 @@ def test_calibrate_and_bench_commands_write_their_files(tmp_path):
 
     fitted = LeverPullConfig.from_toml(config).estimate
     assert fitted.angle_sigma == pytest.approx(figures["estimate_noise_fit"]["angle_sigma"], abs=1e-6)
+
+
+def test_the_tracker_follows_a_held_handle_and_keeps_its_last_reading_otherwise(rendered):
+    from models import ArmState, omx
+    from sim.grasp import CLAMPED_FINGERS, GraspPlanner, perpendicular_pitch
+    from vision.tracker import LeverTracker
+
+    image, state, angle, hinge = rendered[1]
+    tracker = LeverTracker()
+    assert tracker.update(None, state) is None  # nothing seen, nothing held: nothing known
+    seen = tracker.update(image, state)
+    assert seen is not None and tracker.seen_frames == 1
+    arm = SimArm()
+    arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], angle, lever_base_x=hinge[0])
+    planner = GraspPlanner(arm.model)
+    for step in (1, 2, 3):  # the gripper turns the handle 0.3 rad on from the camera's reading, 0.1 rad a frame
+        turned = angle + 0.1 * step
+        q, _ = planner.configuration(turned, perpendicular_pitch(turned), fingers=CLAMPED_FINGERS)
+        held = ArmState(q, np.zeros(4), CLAMPED_FINGERS, state.timestamp + step)
+        reading = tracker.update(None, held)
+    arm.close()
+    assert reading.timestamp == held.timestamp and tracker.held_frames == 3
+    assert abs(reading.angle - (angle + 0.3)) < 0.03  # the camera's hinge is about a millimetre off
+    opened = ArmState(q, np.zeros(4), omx.GRIPPER_RANGE[1], held.timestamp + 1.0)
+    assert tracker.update(None, opened) is reading  # let go: the last reading, now a second old
+
+
+def test_held_lever_angle_needs_closed_fingers_on_the_handle():
+    from models import omx
+    from sim.grasp import CLAMPED_FINGERS, GraspPlanner, held_lever_angle, perpendicular_pitch
+
+    arm = SimArm()
+    arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], -0.5, lever_base_x=0.25)
+    q, _ = GraspPlanner(arm.model).configuration(-0.5, perpendicular_pitch(-0.5), fingers=CLAMPED_FINGERS)
+    hinge = arm.lever_base.copy()
+    arm.close()
+    assert held_lever_angle(q, CLAMPED_FINGERS, hinge, -0.45) == pytest.approx(-0.5, abs=1e-4)
+    assert held_lever_angle(q, omx.GRIPPER_RANGE[1], hinge, -0.45) is None  # open fingers hold nothing
+    assert held_lever_angle(q, omx.GRIPPER_RANGE[0], hinge, -0.45) is None  # shut on nothing
+    assert held_lever_angle(q, CLAMPED_FINGERS, hinge, 0.6) is None  # the pads are nowhere near that handle
+
+
+def test_renders_are_spared_only_when_no_marker_can_show():
+    from models import omx
+    from vision.bench import any_marker_may_show, markers_in_view
+
+    arm, matrix = SimArm(), LeverEstimator().intrinsics.matrix()
+    place_in_view(arm, np.random.default_rng(1), matrix, -0.3, 0.25)
+    assert markers_in_view(arm, matrix)[0] and any_marker_may_show(arm, matrix)
+    looking_away = omx.HOME.copy()
+    looking_away[0] = 1.5  # joint 1 turned to the side: the lever is out of the camera's field
+    arm.reset(looking_away, omx.GRIPPER_RANGE[1], -0.3, lever_base_x=0.25)
+    assert not any_marker_may_show(arm, matrix)
+    assert LeverEstimator().find_markers(arm.render(scene.EE_CAMERA, 640, 480)) == []
+    arm.close()
