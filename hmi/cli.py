@@ -26,6 +26,10 @@ import sys
 import time
 from pathlib import Path
 
+# Before numpy loads: every matrix here is small (the safety filter's QP rows are 310 x 40), and
+# OpenBLAS's threads cost more than they give; with two threads on two busy cores the filter's
+# p50 was 2.4 ms, with one 0.86 ms.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 AGENTS = ("auto", "policy", "expert")  # who acts in AI control (hmi.demo.make_agent)
 LEVER_SOURCES = ("measured", "estimated", "vision")  # sim.lever_pull.LEVER_SOURCES, without importing MuJoCo

@@ -95,15 +95,17 @@ def tool_pitch(q: np.ndarray) -> float:
 def jacobian(q: np.ndarray) -> np.ndarray:
     """Geometric Jacobian (6x4) of the tool frame origin: rows vx vy vz wx wy wz, world frame."""
     frames = joint_frames(q)
-    tool = frames[-1][:3, 3]
-    signs = (1.0, -1.0, -1.0, -1.0)  # DH angle = sign * q (see _dh_rows)
-    jac = np.zeros((6, 4))
-    for i, sign in enumerate(signs):
-        axis = sign * frames[i][:3, 2]
-        origin = frames[i][:3, 3]
-        jac[:3, i] = np.cross(axis, tool - origin)
-        jac[3:, i] = axis
-    return jac
+    signs = np.array([1.0, -1.0, -1.0, -1.0])[:, None]  # DH angle = sign * q (see _dh_rows)
+    axes = signs * np.array([frame[:3, 2] for frame in frames[:4]])
+    arms = frames[-1][:3, 3] - np.array([frame[:3, 3] for frame in frames[:4]])
+    return np.vstack([cross_rows(axes, arms).T, axes.T])
+
+
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (P, 3) arrays (numpy's np.cross is slow on small inputs)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
 def inverse_kinematics(position: np.ndarray, pitch: float, seed: np.ndarray | None = None) -> np.ndarray:

@@ -132,7 +132,8 @@ class SafetyModel:
             names.append((self._names[key_a], self._names[key_b]))
             distances.append(pair.distance)
             normals.append(normal)
-            points.append((self._world_point(query, a, key_a, p_a, poses), self._world_point(query, b, key_b, p_b, poses)))
+            point_b = self._world_point(query, b, key_b, p_b, poses) if body_b >= 0 else np.zeros(3)  # scene side: unused
+            points.append((self._world_point(query, a, key_a, p_a, poses), point_b))
             bodies.append((body_a, body_b))
             ids.append((a, b))
         if not names:
@@ -190,12 +191,5 @@ class SafetyModel:
             n = normals[on_arm]
             r = points[on_arm, side] - origin[s]
             gradient[on_arm] += sign * (np.einsum("pi,pij->pj", n, linear[s])
-                                        + np.einsum("pi,pij->pj", _cross(r, n), angular[s]))
+                                        + np.einsum("pi,pij->pj", omx.cross_rows(r, n), angular[s]))
         return gradient
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (P, 3) arrays (numpy's np.cross is slow on small inputs)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
