@@ -34,6 +34,7 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
     try:
         from stable_baselines3 import DDPG, HerReplayBuffer
         from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.logger import Logger
         from stable_baselines3.common.noise import NormalActionNoise
         from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
     except ImportError:
@@ -71,6 +72,7 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
         replay_buffer_class=HerReplayBuffer,
         replay_buffer_kwargs={"n_sampled_goal": config.replay_k, "goal_selection_strategy": "future"},
         policy_kwargs={"net_arch": [config.hidden] * config.layers}, seed=config.seed, device="cpu")
+    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default writes a folder in the temp dir
     try:
         model.learn(total_timesteps=10 ** 12, callback=TestEveryEpoch())
     finally:

@@ -13,7 +13,7 @@ from typing import Callable
 import numpy as np
 
 from models import omx
-from safety.commands import FASTEST, OperatorRates, agent_action, agent_command, operator_command
+from safety.commands import FASTEST, SERVO_SPEED, OperatorRates, agent_action, agent_command, operator_command
 from safety.filter import SafetyConfig, SafetyFilter
 from safety.model import SafetyModel
 from sim.expert import ScriptedExpert
@@ -123,10 +123,14 @@ def run_episode(stream: Stream, filtered: bool, seed: int) -> dict:
     act = stream.make(env, rng)
     lever_x = float(env.arm.lever_base[0])
     measure = SafetyModel(lever_x, influence=0.3)
-    guard = SafetyFilter(lever_base_x=lever_x, movable=(False, True, True, True)) if filtered else None
+    scale, period = env.config.action_scale, env.config.control_period
+    # the env moves its joint targets by at most action_scale a step; a faster filtered step would be
+    # cut short there, the env's targets would part from the set points the filter certified, and
+    # (seen: 61 steps in 84 x 12 episodes) reach past the limit margin
+    fastest = SafetyConfig(velocity_limit=min(SERVO_SPEED, scale / period))
+    guard = SafetyFilter(fastest, lever_base_x=lever_x, movable=(False, True, True, True)) if filtered else None
     if guard is not None:
         guard.reset(setpoint=np.array([0.0, *obs["observation"][1:4]]))
-    scale, period = env.config.action_scale, env.config.control_period
     record = {"collision_steps": 0, "limit_violations": 0, "min_clearance": math.inf, "deltas": [],
               "backup_used": 0, "infeasible": 0, "latency": []}
     truncated = False

@@ -1,4 +1,5 @@
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -8,6 +9,7 @@ from pathlib import Path
 from hmi import demo
 from hmi.report import FIGURES, load, report
 from hmi.runlog import TOPICS, read_log
+from models import lever
 
 WRITER = """
 import sys
@@ -50,7 +52,9 @@ def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(tmp_path):
         assert name in page.read_text()
     facts = json.loads((tmp_path / "report" / "summary.json").read_text())
     assert facts["ticks"] == summary["ticks"] and facts["success"]
-    assert abs(facts["final_angle_deg"] - summary["final_angle_deg"]) < 1e-6
+    # the report has the potentiometer's last reading, the summary the simulator's true angle
+    count = math.degrees(lever.raw_to_angle(1) - lever.raw_to_angle(0))
+    assert abs(facts["final_angle_deg"] - summary["final_angle_deg"]) <= count
 
 
 def test_a_killed_writer_loses_at_most_the_tick_it_was_writing(tmp_path):
