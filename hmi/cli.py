@@ -122,6 +122,11 @@ def _bench_vision(args: argparse.Namespace) -> int:
 
     figures = benchmark(frames=args.frames, seed=args.seed)
     print(format_table(figures))
+    if args.in_loop:
+        from vision.bench import format_in_loop, in_loop
+
+        figures["in_loop"] = in_loop(args.in_loop, seed=args.seed)
+        print(format_in_loop(figures["in_loop"]))
     if args.png:
         plot(figures, args.png)
         print(f"wrote {args.png}")
@@ -468,6 +473,8 @@ def _parser() -> argparse.ArgumentParser:
     bench_vision.add_argument("--json", type=Path)
     bench_vision.add_argument("--png", type=Path, help="errors against lever angle and camera distance")
     bench_vision.add_argument("--write-config", type=Path, help="write the fitted [lever_pull.estimate] table here")
+    bench_vision.add_argument("--in-loop", type=int, default=0, metavar="EPISODES",
+                              help="also run the scripted expert on the vision source this many episodes")
     bench_vision.set_defaults(run=_bench_vision)
     bench_rig = benches.add_parser("rig", help="the bus cycle through dynamixel-sdk against the bus emulator")
     bench_rig.add_argument("--cycles", type=_positive_int, default=500)

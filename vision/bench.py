@@ -142,6 +142,55 @@ def benchmark(frames: int = 300, seed: int = 0) -> dict:
     return summarise(records)
 
 
+def in_loop(episodes: int, seed: int = 0) -> dict:
+    """The scripted expert on LeverPull with `lever_source="vision"`: what the agent's lever angle
+    is worth step by step, by where it came from (the camera this step, the held handle's
+    kinematics, or an older reading), and how often the expert still succeeds."""
+    from sim.expert import ScriptedExpert
+    from sim.lever_pull import LeverPullEnv
+
+    env = LeverPullEnv(lever_source="vision")
+    errors: dict[str, list[float]] = {"camera": [], "grip": [], "stale": []}
+    successes = unseen = 0
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        tracker = env._tracker()
+        unseen += tracker.last is None
+        expert = ScriptedExpert(env)
+        expert.reset(obs)
+        done = False
+        while not done:
+            seen, held = tracker.seen_frames, tracker.held_frames
+            obs, _, _, done, info = env.step(expert.act(obs))
+            if tracker.last is None:
+                continue
+            source = "camera" if tracker.seen_frames > seen else "grip" if tracker.held_frames > held else "stale"
+            errors[source].append(float(obs["achieved_goal"][0] - info["lever_angle"]))
+        successes += info["is_success"]
+    env.close()
+    steps = sum(len(e) for e in errors.values())
+    by_source = {name: {"share": len(e) / max(steps, 1),
+                        "angle_err_deg_median": float(np.degrees(np.median(np.abs(e)))) if e else None,
+                        "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(e), 95))) if e else None}
+                 for name, e in errors.items()}
+    every = np.concatenate([np.asarray(e) for e in errors.values()]) if steps else np.zeros(1)
+    return {"episodes": episodes, "expert_success_rate": successes / episodes, "started_unseen": unseen / episodes,
+            "by_source": by_source, "angle_err_deg_median": float(np.degrees(np.median(np.abs(every)))),
+            "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(every), 95)))}
+
+
+def format_in_loop(figures: dict) -> str:
+    lines = [f"in the loop, {figures['episodes']} expert episodes: success {figures['expert_success_rate']:.0%}, "
+             f"{figures['started_unseen']:.0%} started with the markers out of every view",
+             f"  lever angle error, all steps: median {figures['angle_err_deg_median']:.2f}, "
+             f"p95 {figures['angle_err_deg_p95']:.2f} deg"]
+    for name, f in figures["by_source"].items():
+        if f["angle_err_deg_median"] is not None:
+            lines.append(f"  from the {name:<6} {f['share']:6.1%} of steps: median {f['angle_err_deg_median']:.2f}, "
+                         f"p95 {f['angle_err_deg_p95']:.2f} deg")
+    return "\n".join(lines)
+
+
 def summarise(records: list[dict]) -> dict:
     found = [r for r in records if r["detected"]]
     angle = np.degrees(np.abs([r["angle_err"] for r in found])) if found else np.array([np.nan])

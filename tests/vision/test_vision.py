@@ -190,3 +190,14 @@ def test_renders_are_spared_only_when_no_marker_can_show():
     assert not any_marker_may_show(arm, matrix)
     assert LeverEstimator().find_markers(arm.render(scene.EE_CAMERA, 640, 480)) == []
     arm.close()
+
+
+def test_the_in_loop_benchmark_splits_the_steps_by_where_the_angle_came_from():
+    from vision.bench import format_in_loop, in_loop
+
+    figures = in_loop(1, seed=0)  # starts on the lever at -32 deg, which the look sees
+    shares = {name: f["share"] for name, f in figures["by_source"].items()}
+    assert figures["started_unseen"] == 0.0 and sum(shares.values()) == pytest.approx(1.0)
+    assert shares["grip"] > 0.1 and shares["stale"] > 0.1  # followed in hand, then kept after letting go
+    assert figures["expert_success_rate"] == 1.0
+    assert "from the grip" in format_in_loop(figures)
