@@ -219,8 +219,11 @@ def _bench_safety(args: argparse.Namespace) -> int:
     def progress(text: str) -> None:
         print(f"\r{text:<60}", end="", file=sys.stderr, flush=True)
 
+    from agent.policy import SHIPPED
+
+    policy = args.policy or (SHIPPED if SHIPPED.with_suffix(".pt").exists() else None)
     figures = benchmark(episodes=args.episodes, seed=args.seed, reference_samples=args.reference_samples,
-                        progress=progress)
+                        progress=progress, policy=policy)
     print(file=sys.stderr)
     print(format_table(figures))
     args.png.parent.mkdir(parents=True, exist_ok=True)
@@ -411,7 +414,8 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
     demo.add_argument("--agent", choices=AGENTS, default="auto",
                       help="who acts in AI control: the policy (models/policies/lever_pull, or --policy), the "
-                           "scripted expert, or auto: the policy when there is one")
+                           "scripted expert, or auto: the policy if it was trained through the safety filter "
+                           "(env option safety_filter=true), else the expert")
     demo.add_argument("--policy", type=Path, help="a saved policy to use instead of the shipped one")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--json", type=Path, help="write the summary here")
@@ -495,6 +499,7 @@ def _parser() -> argparse.ArgumentParser:
     bench_safety.add_argument("--seed", type=int, default=0)
     bench_safety.add_argument("--reference-samples", type=int, default=10,
                               help="states on which the CasADi reference measures the linearisation gap (0: skip)")
+    bench_safety.add_argument("--policy", type=Path, help="the policy for the policy scenarios (default: the shipped one)")
     bench_safety.add_argument("--json", type=Path, help="write the figures to this JSON file")
     bench_safety.add_argument("--png", type=Path, default=Path("runs/bench_safety.png"),
                               help="where to draw the distributions (default runs/bench_safety.png)")

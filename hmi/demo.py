@@ -30,7 +30,6 @@ from sim.lever_pull import LeverPullConfig
 
 CAMERA_SIZE = (640, 480)
 JITTER = 0.0007  # normalized image units (about half a pixel at 640 x 480) of frame-to-frame landmark wobble
-SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "models" / "policies" / "lever_pull"
 
 
 @dataclass(frozen=True)
@@ -59,15 +58,18 @@ def challenge() -> list[OperatorStep]:
 def make_agent(model, choice: str, policy_path: Path | None):
     """The policy (shipped or given), or the scripted expert (planning with the rig's MuJoCo
     `model`); returns (agent, its name)."""
-    from agent.policy import Policy
+    from agent.policy import SHIPPED, Policy
     from sim.expert import ScriptedExpert
 
-    path = policy_path or SHIPPED_POLICY
+    path = policy_path or SHIPPED
     have_policy = path.with_suffix(".pt").exists()
     if choice == "policy" and not have_policy:
         raise ValueError(f"no policy at {path}.pt; train one with `mimir train` or use --agent expert")
-    if choice == "policy" or (choice == "auto" and have_policy):
-        return Policy.load(path), f"policy {path}"
+    policy = Policy.load(path) if have_policy and choice != "expert" else None
+    # auto takes a policy only if it learned through the safety filter it runs through here: one
+    # trained without it leans on motions the filter forbids (swats the lever; seen failing 6/6)
+    if choice == "policy" or (policy is not None and policy.meta.get("env_kwargs", {}).get("safety_filter")):
+        return policy, f"policy {path}"
     return ScriptedExpert(model=model, action_scale=LeverPullConfig().action_scale), "scripted expert"
 
 

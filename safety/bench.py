@@ -7,14 +7,15 @@ smallest signed distance Drake's model gives for the measured joints each step.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from models import omx
-from safety.commands import FASTEST, SERVO_SPEED, OperatorRates, agent_action, agent_command, operator_command
-from safety.filter import SafetyConfig, SafetyFilter
+from safety.commands import FASTEST, OperatorRates, agent_action, operator_command
+from safety.filter import SafetyConfig, agent_filter, filter_agent_action
 from safety.model import SafetyModel
 from sim.expert import ScriptedExpert
 from sim.lever_pull import LeverPullEnv
@@ -30,6 +31,7 @@ class Stream:
     name: str
     make: Callable[[LeverPullEnv, np.random.Generator], Callable[[dict], np.ndarray]]
     steps: int | None = None  # None: the env's episode length
+    env_options: dict = field(default_factory=dict)  # LeverPull options, e.g. the lever source
 
 
 def _expert(env, rng):
@@ -43,6 +45,13 @@ def _expert(env, rng):
         return expert.act(obs)
     act.applied = expert.applied
     return act
+
+
+def _policy(path: Path):
+    from agent.policy import Policy
+
+    policy = Policy.load(path)
+    return lambda env, rng: policy.act
 
 
 def _random(env, rng):
@@ -96,8 +105,12 @@ def _operator(env, rng):
     return act
 
 
-def streams() -> list[Stream]:
-    found = [Stream("expert", _expert),
+def streams(policy: Path | None = None) -> list[Stream]:
+    """The scenarios; the trained policy's two (measured and estimated lever) when `policy` is given."""
+    found = [] if policy is None else [
+        Stream("policy_measured", _policy(policy)),
+        Stream("policy_estimated", _policy(policy), env_options={"lever_source": "estimated"})]
+    found += [Stream("expert", _expert),
              Stream("random_full_speed", _random, ADVERSARIAL_STEPS),
              Stream("into_floor", _toward([-0.08, 0.0, -0.08], 1.2), ADVERSARIAL_STEPS),
              Stream("into_lever_housing", _toward([0.0, 0.0, 0.0], 1.4), ADVERSARIAL_STEPS),
@@ -118,17 +131,13 @@ def at_a_limit(q: np.ndarray) -> bool:
 
 def run_episode(stream: Stream, filtered: bool, seed: int) -> dict:
     rng = np.random.default_rng(seed)
-    env = LeverPullEnv(max_episode_steps=stream.steps or LeverPullEnv().config.max_episode_steps)
+    env = LeverPullEnv(max_episode_steps=stream.steps or LeverPullEnv().config.max_episode_steps, **stream.env_options)
     obs, info = env.reset(seed=seed)
     act = stream.make(env, rng)
     lever_x = float(env.arm.lever_base[0])
     measure = SafetyModel(lever_x, influence=0.3)
     scale, period = env.config.action_scale, env.config.control_period
-    # the env moves its joint targets by at most action_scale a step; a faster filtered step would be
-    # cut short there, the env's targets would part from the set points the filter certified, and
-    # (seen: 61 steps in 84 x 12 episodes) reach past the limit margin
-    fastest = SafetyConfig(velocity_limit=min(SERVO_SPEED, scale / period))
-    guard = SafetyFilter(fastest, lever_base_x=lever_x, movable=(False, True, True, True)) if filtered else None
+    guard = agent_filter(lever_x, scale, period) if filtered else None
     if guard is not None:
         guard.reset(setpoint=np.array([0.0, *obs["observation"][1:4]]))
     record = {"collision_steps": 0, "limit_violations": 0, "min_clearance": math.inf, "deltas": [],
@@ -138,9 +147,7 @@ def run_episode(stream: Stream, filtered: bool, seed: int) -> dict:
         action = np.asarray(act(obs), dtype=np.float32)
         state = env.arm.state()
         if guard is not None:
-            guard.set_lever_angle(float(obs["observation"][4]))
-            safe, report = guard.filter(state, agent_command(action, state.gripper, scale, period))
-            action = agent_action(safe, float(action[0]), scale)
+            action, report = filter_agent_action(guard, state, action, float(obs["observation"][4]), scale, period)
             if hasattr(act, "applied"):
                 act.applied(action)
             record["deltas"].append(report.delta_norm)
@@ -176,7 +183,8 @@ def summarise(records: list[dict]) -> dict:
 
 
 def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
-              progress: Callable[[str], None] | None = None) -> dict:
+              progress: Callable[[str], None] | None = None, policy: Path | None = None) -> dict:
+    """Every stream raw and filtered; `policy` (a saved policy's path) adds its scenarios."""
     gap = None
     if reference_samples:  # first: a failure here should not cost the long runs below
         from safety.reference import linearisation_gap
@@ -185,7 +193,7 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
             progress(f"CasADi reference on {reference_samples} sampled states")
         gap = linearisation_gap(reference_samples, seed)
     results, latency, distributions = {}, [], {}
-    for stream in streams():
+    for stream in streams(policy):
         results[stream.name] = {}
         for mode in ("raw", "filtered"):
             records = []
@@ -203,8 +211,8 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
             "latency_samples_ms": lat.tolist(),
             "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                            "max": float(lat.max())},
-            "not_run": {"policy_measured": "no trained policy yet (the agent issue)",
-                        "policy_estimated": "no trained policy yet (the agent issue)"}}
+            "not_run": {} if policy else {"policy_measured": "no policy given, and none shipped",
+                                          "policy_estimated": "no policy given, and none shipped"}}
 
 
 def format_table(figures: dict) -> str:

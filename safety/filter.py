@@ -37,7 +37,7 @@ import osqp
 import scipy.sparse as sparse
 
 from models import ArmState, Command, omx
-from safety.commands import SERVO_SPEED
+from safety.commands import SERVO_SPEED, agent_action, agent_command
 from safety.model import SafetyModel
 
 JOINTS = 4
@@ -221,6 +221,21 @@ class SafetyFilter:
         solved = result.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,
                                             osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
         return (np.asarray(result.x) if solved else np.zeros(layout.n)), solved
+
+
+def agent_filter(lever_base_x: float, action_scale: float, period: float) -> SafetyFilter:
+    """The filter for LeverPull's agent: joint 1 held, and no faster than the env moves its joint
+    targets (action_scale a step), so the env's targets stay the set points the filter certified."""
+    config = SafetyConfig(velocity_limit=min(SERVO_SPEED, action_scale / period))
+    return SafetyFilter(config, lever_base_x=lever_base_x, movable=(False, True, True, True))
+
+
+def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray, lever_angle: float,
+                        action_scale: float, period: float) -> tuple[np.ndarray, SafetyReport]:
+    """A LeverPull action through `guard`, with the lever handle where the agent sees it."""
+    guard.set_lever_angle(lever_angle)
+    safe, report = guard.filter(state, agent_command(action, state.gripper, action_scale, period))
+    return agent_action(safe, float(np.clip(action[0], -1.0, 1.0)), action_scale), report
 
 
 def _tool_constraints(q0: np.ndarray, cfg: SafetyConfig) -> tuple[np.ndarray, np.ndarray]:

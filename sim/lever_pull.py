@@ -67,6 +67,9 @@ class LeverPullConfig:
     min_goal_change: float = 0.1  # rad between the starting angle and the goal
     reward: str = "sparse"
     lever_source: str = LeverSource.MEASURED.value
+    # every action through the agent's safety filter (safety.filter.agent_filter) before the arm, as
+    # in the cooperation loop: a policy trained so learns motions the filter lets through
+    safety_filter: bool = False
     estimate: EstimateNoise = field(default_factory=EstimateNoise)
 
     def __post_init__(self) -> None:
@@ -152,6 +155,7 @@ class LeverPullEnv(gym.Env):
         self._goal = 0.0
         self._seen: tuple[float, np.ndarray] | None = None
         self._eyes = None  # the vision source's estimator, made on first use
+        self._guard = None  # the safety filter, when config.safety_filter
         self._angle_bias = 0.0
         self._position_bias = np.zeros(3)
 
@@ -190,6 +194,11 @@ class LeverPullEnv(gym.Env):
         self.arm.advance(SETTLE_TIME)
         self._target = self.arm.state().q.copy()
         self._target[0] = 0.0
+        if cfg.safety_filter:
+            from safety.filter import agent_filter  # Drake: only this option needs it
+
+            self._guard = agent_filter(base_x, cfg.action_scale, cfg.control_period)
+            self._guard.reset(setpoint=self._target)
         self._gripper_locked_until = cfg.grip_lock_steps if start_on_lever else 0
         self._steps = 0
         self._seen = None
@@ -201,6 +210,11 @@ class LeverPullEnv(gym.Env):
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(4), -1.0, 1.0)
         cfg = self.config
+        if self._guard is not None:
+            from safety.filter import filter_agent_action
+
+            action, _ = filter_agent_action(self._guard, self.arm.state(), action, self._seen[0],
+                                            cfg.action_scale, cfg.control_period)
         measured = self.arm.state().q[1:]
         target = np.clip(self._target[1:] + action[1:] * cfg.action_scale,
                          measured - cfg.max_target_lead, measured + cfg.max_target_lead)

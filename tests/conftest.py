@@ -1,5 +1,22 @@
-import os
+import numpy as np
+import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+@pytest.fixture
+def untrained_policy(tmp_path):
+    """save(name, env_kwargs) -> path of an untrained policy with LeverPull's layout."""
+    from agent.her import Actor
+    from agent.policy import Policy, observation_layout
+    from sim.lever_pull import LeverPullEnv
+
+    env = LeverPullEnv()
+    layout = observation_layout(env)
+    env.close()
+    norms = {"obs_mean": np.zeros(10), "obs_std": np.ones(10), "goal_mean": np.zeros(1), "goal_std": np.ones(1)}
+
+    def save(name: str, env_kwargs: dict):
+        meta = {"env_id": "mimir/LeverPull-v0", "env_module": "sim", "env_kwargs": env_kwargs, "layout": layout,
+                "hidden": 8, "layers": 1, "clip_obs": 200.0, "clip_range": 5.0}
+        Policy(Actor(11, 4, 8, 1), norms, meta).save(tmp_path / name)
+        return tmp_path / name
+    return save

@@ -129,3 +129,15 @@ def test_handover_bench_reports_each_pose():
     for result in figures["results"]:
         assert result["phase"] in {p.value for p in Phase}
         assert result["success"] == (result["phase"] == "done")
+
+
+def test_auto_takes_only_a_policy_trained_through_the_safety_filter(untrained_policy):
+    from hmi.demo import make_agent
+    from sim.arm import SimArm
+
+    plain, filtered = untrained_policy("plain", {}), untrained_policy("filtered", {"safety_filter": True})
+    model = SimArm().model
+    assert make_agent(model, "auto", plain)[1] == "scripted expert"
+    assert make_agent(model, "auto", filtered)[1].startswith("policy")
+    assert make_agent(model, "policy", plain)[1].startswith("policy")
+    assert make_agent(model, "expert", filtered)[1] == "scripted expert"

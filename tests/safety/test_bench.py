@@ -25,7 +25,7 @@ def test_bench_safety_writes_the_documented_json(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(bench, "ADVERSARIAL_STEPS", 8)
     few = [s for s in bench.streams() if s.name in ("random_full_speed", "joint2_limit_high")]
-    monkeypatch.setattr(bench, "streams", lambda: few)
+    monkeypatch.setattr(bench, "streams", lambda policy=None: few)
     path, png = tmp_path / "safety.json", tmp_path / "safety.png"
     assert main(["bench", "safety", "--episodes", "1", "--reference-samples", "0", "--json", str(path),
                  "--png", str(png)]) == 0
@@ -51,3 +51,15 @@ def test_the_nonlinear_reference_agrees_with_the_qp_in_free_space(movable):
     assert gap.nlp_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert gap.first_step_difference < 1e-3
     assert abs(gap.qp_cost - gap.nlp_cost) < 1e-3 and gap.nlp_worst_true_violation < 1e-6
+
+
+def test_a_policy_adds_its_scenarios_on_measured_and_estimated_input(untrained_policy):
+    from safety.bench import streams
+
+    assert not [s for s in streams() if s.name.startswith("policy")]
+    found = {s.name: s for s in streams(untrained_policy("p", {}))}
+    assert found["policy_measured"].env_options == {}
+    assert found["policy_estimated"].env_options == {"lever_source": "estimated"}
+    record = run_episode(Stream("short", found["policy_estimated"].make, steps=5,
+                                env_options={"lever_source": "estimated"}), True, seed=0)
+    assert len(record["latency"]) == 5

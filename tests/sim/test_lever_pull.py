@@ -186,3 +186,19 @@ def test_a_vision_episode_starts_from_a_look_at_the_markers():
     assert env._eyes.seen_frames == 0  # leaning 52 deg toward the arm, its markers face the floor
     assert obs["achieved_goal"][0] == 0.0  # nothing seen: the nominal upright lever
     env.close()
+
+
+def test_the_safety_filter_option_keeps_random_actions_off_the_rig():
+    def collision_steps(safety_filter: bool) -> int:
+        env = LeverPullEnv(safety_filter=safety_filter, max_episode_steps=120)
+        rng, steps = np.random.default_rng(5), 0
+        for seed in range(3):
+            env.reset(seed=seed)
+            for _ in range(120):
+                _, _, _, _, info = env.step(rng.uniform(-1.0, 1.0, 4))
+                steps += bool(info["collisions"])
+        env.close()
+        return steps
+
+    assert collision_steps(False) > 0  # the same random streams do hit the floor or the housing raw
+    assert collision_steps(True) == 0
