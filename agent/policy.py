@@ -8,6 +8,7 @@ shape, how it was trained).
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from pathlib import Path
@@ -98,6 +99,26 @@ class Policy:
         actor.load_state_dict({k[len("actor."):]: v for k, v in tensors.items() if k.startswith("actor.")})
         normalizers = {k: tensors[k].numpy() for k in ("obs_mean", "obs_std", "goal_mean", "goal_std")}
         return cls(actor, normalizers, meta)
+
+
+def average(policies: list[Policy]) -> Policy:
+    """One policy whose actor weights are the mean of these (the same run's actor after several
+    epochs: averaged, its weights sit nearer the middle of the flat region the updates wander in,
+    as in stochastic weight averaging); the normalizer statistics are the last one's."""
+    if not policies:
+        raise ValueError("average needs at least one policy")
+    first, last = policies[0], policies[-1]
+    for other in policies[1:]:
+        same = ("env_id", "layout", "hidden", "layers")
+        if any(other.meta.get(k) != first.meta.get(k) for k in same):
+            raise ValueError(f"only policies of one environment and network shape average; they differ in "
+                             f"{[k for k in same if other.meta.get(k) != first.meta.get(k)]}")
+    states = [p.actor.state_dict() for p in policies]
+    actor = copy.deepcopy(last.actor)
+    actor.load_state_dict({k: sum(s[k] for s in states) / len(states) for k in states[0]})
+    normalizers = {"obs_mean": last._obs_mean, "obs_std": last._obs_std,
+                   "goal_mean": last._goal_mean, "goal_std": last._goal_std}
+    return Policy(actor, normalizers, {**last.meta, "averaged": len(policies)})
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:

@@ -14,6 +14,7 @@
   mimir lever-sensor    send (Raspberry Pi) / listen (host): the lever potentiometer over UDP
   mimir rig check       what is on the Dynamixel bus, and its health
   mimir train / eval    DDPG + HER on a goal environment; a saved policy's success rate
+  mimir average         one policy from the mean weights of a run's epoch checkpoints
 """
 
 from __future__ import annotations
@@ -361,6 +362,8 @@ def _train(args: argparse.Namespace) -> int:
 
     def checkpoint(policy, history: list[dict]) -> None:
         policy.save(args.out)
+        if args.keep_epochs:
+            policy.save(f"{args.out}.e{history[-1]['epoch']}")
 
     state_dir = Path(str(args.out) + ".state")
     policy, history = train(args.env, config, _options(args.env_option), args.env_module, progress, checkpoint,
@@ -371,6 +374,14 @@ def _train(args: argparse.Namespace) -> int:
     plot_history(history, plot)
     print(f"trained {len(history)} epochs in {time.perf_counter() - began:.0f} s; final test success "
           f"{history[-1]['test_success']:.2f}; wrote {weights}, {meta}, {plot}")
+    return 0
+
+
+def _average(args: argparse.Namespace) -> int:
+    from agent.policy import Policy, average
+
+    weights, meta = average([Policy.load(path) for path in args.policies]).save(args.out)
+    print(f"averaged {len(args.policies)} policies into {weights}, {meta}")
     return 0
 
 
@@ -513,11 +524,18 @@ def _parser() -> argparse.ArgumentParser:
     train_cmd = commands.add_parser("train", help="train DDPG + HER on a goal environment")
     _training_options(train_cmd)
     train_cmd.add_argument("--out", type=Path, default=Path("runs/policy"), help="policy path, without suffix")
+    train_cmd.add_argument("--keep-epochs", action="store_true",
+                           help="keep every epoch's policy as OUT.eN too (for mimir average)")
     train_cmd.add_argument("--until", type=float, metavar="RATE",
                            help="stop after the first epoch whose test success reaches RATE (e.g. 0.97)")
     train_cmd.add_argument("--resume", action="store_true",
                            help="continue the run saved in OUT.state (to --epochs in all)")
     train_cmd.set_defaults(run=_train)
+
+    average_cmd = commands.add_parser("average", help="one policy from the mean weights of a run's epoch checkpoints")
+    average_cmd.add_argument("policies", nargs="+", type=Path, help="saved policies of one run (e.g. OUT.e90 ... OUT.e100)")
+    average_cmd.add_argument("--out", type=Path, required=True, help="where to save the average, without suffix")
+    average_cmd.set_defaults(run=_average)
 
     eval_cmd = commands.add_parser("eval", help="success rate of a saved policy on its environment")
     eval_cmd.add_argument("--policy", type=Path, required=True)

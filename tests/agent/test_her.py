@@ -193,7 +193,23 @@ def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path
     out = tmp_path / "point"
     assert main(["train", "--env", "test/PointReach-v0", "--env-module", "point_env", "--epochs", "5",
                  "--cycles", "2", "--demos", "3", "--expert", "point_env:StraightToGoal", "--until", "0.0",
-                 "--out", str(out)]) == 0
+                 "--keep-epochs", "--out", str(out)]) == 0
+    assert Policy.load(tmp_path / "point.e1").meta["history"][-1]["epoch"] == 1
     policy = Policy.load(out)
     assert policy.meta["expert"] == "point_env:StraightToGoal"
     assert len(policy.meta["history"]) == 1  # any success reaches 0.0: one epoch
+
+
+def test_average_takes_the_mean_of_the_actor_weights(tmp_path, untrained_policy):
+    from agent.policy import average
+
+    first, second = Policy.load(untrained_policy("a", {})), Policy.load(untrained_policy("b", {}))
+    mean = average([first, second])
+    for name, value in mean.actor.state_dict().items():
+        expected = (first.actor.state_dict()[name] + second.actor.state_dict()[name]) / 2
+        assert torch.allclose(value, expected)
+    obs = {"observation": np.linspace(-1, 1, 10), "desired_goal": np.array([0.3])}
+    assert mean.act(obs).shape == (4,)
+    second.meta["hidden"] = 16
+    with pytest.raises(ValueError, match="differ in \\['hidden'\\]"):
+        average([first, second])
