@@ -33,9 +33,10 @@ def observation_layout(env) -> dict:
 
 
 def _paths(path: str | Path) -> tuple[Path, Path]:
+    """NAME, NAME.pt or NAME.json -> (NAME.pt, NAME.json); a NAME with dots of its own (OUT.e12) keeps them."""
     path = Path(path)
     stem = path.with_suffix("") if path.suffix in (".pt", ".json") else path
-    return stem.with_suffix(".pt"), stem.with_suffix(".json")
+    return stem.parent / f"{stem.name}.pt", stem.parent / f"{stem.name}.json"
 
 
 class Policy:

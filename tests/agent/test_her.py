@@ -194,6 +194,7 @@ def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path
     assert main(["train", "--env", "test/PointReach-v0", "--env-module", "point_env", "--epochs", "5",
                  "--cycles", "2", "--demos", "3", "--expert", "point_env:StraightToGoal", "--until", "0.0",
                  "--keep-epochs", "--out", str(out)]) == 0
+    assert (tmp_path / "point.e1.pt").exists() and (tmp_path / "point.e1.json").exists()
     assert Policy.load(tmp_path / "point.e1").meta["history"][-1]["epoch"] == 1
     policy = Policy.load(out)
     assert policy.meta["expert"] == "point_env:StraightToGoal"
