@@ -21,6 +21,7 @@ from agent.her import Actor
 
 SHIPPED = Path(__file__).resolve().parent.parent / "models" / "policies" / "lever_pull"  # LeverPull's policy
 
+
 def observation_layout(env) -> dict:
     """Sizes of the dict observation and the action, and the observation's names where the env has them."""
     space = env.observation_space

@@ -114,11 +114,8 @@ def _class_range(joint: ET.Element) -> str:
 @lru_cache(maxsize=None)
 def site_offset(name: str) -> tuple[str, np.ndarray]:
     """(body name, position in that body's frame) of a site (Drake ignores sites; this is how it finds them)."""
-    for body, _ in _bodies_with_parents():
-        site = body.find(f"site[@name='{name}']")
-        if site is not None:
-            return body.get("name"), _floats(site.get("pos", "0 0 0"))
-    raise KeyError(f"no site named {name!r} in {RIG_XML}")
+    body, position, _ = frame_of("site", name)
+    return body, position
 
 
 def frame_of(kind: str, name: str) -> tuple[str, np.ndarray, np.ndarray]:

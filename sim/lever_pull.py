@@ -210,12 +210,13 @@ class LeverPullEnv(gym.Env):
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(4), -1.0, 1.0)
         cfg = self.config
+        state = self.arm.state()
         if self._guard is not None:
             from safety.filter import filter_agent_action
 
-            action, _ = filter_agent_action(self._guard, self.arm.state(), action, self._seen[0],
+            action, _ = filter_agent_action(self._guard, state, action, self._seen[0],
                                             cfg.action_scale, cfg.control_period)
-        measured = self.arm.state().q[1:]
+        measured = state.q[1:]
         target = np.clip(self._target[1:] + action[1:] * cfg.action_scale,
                          measured - cfg.max_target_lead, measured + cfg.max_target_lead)
         self._target[1:] = np.clip(target, omx.LOWER[1:], omx.UPPER[1:])

@@ -66,7 +66,7 @@ def model_mount() -> np.ndarray:
     """H_EF^C from the rig model: the OpenCV camera frame (x right, y down, z forward) in the tool
     frame. MuJoCo's camera looks along -Z with Y up: OpenCV's turned half a turn about X."""
     _, camera_pos, camera_axes = scene.frame_of("camera", scene.EE_CAMERA)
-    _, tool_pos, _ = scene.frame_of("site", "tool")
+    _, tool_pos, _ = scene.frame_of("site", scene.TOOL_SITE)
     return transform(camera_axes @ np.diag([1.0, -1.0, -1.0]), camera_pos - tool_pos)
 
 
