@@ -3,7 +3,7 @@
 Each control step: decision variables are the set points q_1..q_N of an N-step plan from the
 present set point q_0, with increments d_k = q_k - q_{k-1}. Minimise sum_k w_k |d_k - d_nominal|^2
 with w_1 largest, subject to
-  - joint position limits shrunk by a margin,
+  - joint position limits shrunk by a margin, and by how far a load holds a joint past its set point,
   - joint velocity |d_k| <= v_max dt and acceleration |d_k - d_{k-1}| <= a_max dt^2, where d_0 is
     the arm's measured velocity times dt (the arm's real motion is what the limits are about; an
     arm held back by contact is not moving, whatever was commanded),
@@ -125,13 +125,18 @@ class SafetyFilter:
         q0 = self._start(state)
         measured = np.asarray(state.q, dtype=float)
         self._last_step = np.where(self.movable, np.asarray(state.dq, dtype=float) * command.duration, 0.0)
+        requested = nominal
+        nominal, pushed = self._back_off_end_stops(q0, measured, nominal, command.duration)
+        # while a load holds a joint near its end stop, no other set point may lead its joint by more
+        # than it does now: the arm pushes no harder on whatever holds it
+        max_lag = np.where(pushed | ~pushed.any(), self.config.max_lag, 0.0)
         self.model.set_arm(q0, state.gripper)
-        problem = self._constraints(q0, measured, command.duration)
+        problem = self._constraints(q0, measured, command.duration, max_lag)
         plan, backup, infeasible = self._certified_plan(problem, nominal, command.duration)
         step = plan[0]
         self._plan = plan
         self._setpoint = q0 + step
-        delta = float(np.linalg.norm(step - nominal))
+        delta = float(np.linalg.norm(step - requested))
         closest, pair = problem.closest
         report = SafetyReport(
             intervened=delta > 1e-6, delta_norm=delta, min_clearance=closest, closest_pair=pair,
@@ -144,6 +149,22 @@ class SafetyFilter:
             self._setpoint = q.copy()
             self._plan = None
         return self._setpoint
+
+    def _back_off_end_stops(self, q0: np.ndarray, measured: np.ndarray, nominal: np.ndarray,
+                            dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """A load that pushes a joint past its set point after the set point reached its limit holds the
+        joint nearer its end stop than the margin: command that set point back (at most at full speed).
+        (The nominal so backed off, and which joints are so pushed.)"""
+        margin, speed = self.config.limit_margin, self.config.velocity_limit * dt
+        rise = omx.LOWER + margin + np.maximum(q0 - measured, 0.0) - q0  # > 0: the set point must rise
+        fall = omx.UPPER - margin - np.maximum(measured - q0, 0.0) - q0  # < 0: it must fall
+        rise, fall = np.where(rise > SOLVER_SLACK, rise, 0.0), np.where(fall < -SOLVER_SLACK, fall, 0.0)
+        backed = np.where(rise > 0, np.maximum(nominal, np.minimum(rise, speed)), nominal)
+        backed = np.where(fall < 0, np.minimum(backed, np.maximum(fall, -speed)), backed)
+        pushed = self.movable & ((rise > 0) | (fall < 0))
+        if pushed.any():  # the other joints yield to the load: their set points go to where they are
+            backed = np.where(pushed, backed, np.clip(measured - q0, -speed, speed))
+        return np.where(self.movable, backed, nominal), pushed
 
     def _certified_plan(self, problem: "_Problem", nominal: np.ndarray, dt: float
                         ) -> tuple[np.ndarray, bool, bool]:
@@ -195,15 +216,17 @@ class SafetyFilter:
         return max(cfg.acceleration_limit * dt * dt, needed)
 
     # --- the QP ---------------------------------------------------------------------------------
-    def _constraints(self, q0: np.ndarray, measured: np.ndarray, dt: float) -> "_Problem":
+    def _constraints(self, q0: np.ndarray, measured: np.ndarray, dt: float,
+                     max_lag: np.ndarray | None = None) -> "_Problem":
         cfg = self.config
+        max_lag = np.full(JOINTS, cfg.max_lag) if max_lag is None else max_lag
         clearances = self.model.clearances()
         order = np.argsort(clearances.distance)[:cfg.max_pairs]
         if self._layout is None:
             self._layout = _Layout(cfg, len(self.active))
         a = self.active
         tool_margin, tool_gradient = _tool_constraints(q0, cfg)
-        return _Problem(self._layout, a, q0, measured, np.full(len(a), cfg.velocity_limit * dt),
+        return _Problem(self._layout, a, q0, measured, max_lag[a], np.full(len(a), cfg.velocity_limit * dt),
                         self._acceleration_bound(dt), self._last_step[a], clearances.distance[order],
                         clearances.gradient[order][:, a], (tool_margin, tool_gradient[:, a]), clearances.closest())
 
@@ -301,7 +324,7 @@ class _Layout:
 class _Problem:
     """This step's rows l <= A e <= u, over the active joints (every vector here is of those)."""
 
-    def __init__(self, layout: _Layout, active, q0, measured, step_bound, accel_bound, last_step, distance,
+    def __init__(self, layout: _Layout, active, q0, measured, max_lag, step_bound, accel_bound, last_step, distance,
                  gradient, tool, closest):
         cfg, steps, m = layout.cfg, layout.cfg.horizon, layout.joints
         self.closest = closest
@@ -328,11 +351,13 @@ class _Problem:
         change = np.full(steps * m, accel_bound)
         first = np.zeros(steps * m)
         first[:m] = last_step  # d_1 - d_0, with d_0 the arm's present motion
-        low = np.tile(np.minimum(lower_limit + cfg.limit_margin, q0) - q0, steps)
-        high = np.tile(np.maximum(upper_limit - cfg.limit_margin, q0) - q0, steps)
+        # a joint pushed off its set point (by the lever, the floor) sits that far past it: the set
+        # point keeps the limit margin plus that offset, so the joint itself stays off its end stop
+        low = np.tile(np.minimum(lower_limit + cfg.limit_margin + np.maximum(lag, 0.0), q0) - q0, steps)
+        high = np.tile(np.maximum(upper_limit - cfg.limit_margin + np.minimum(lag, 0.0), q0) - q0, steps)
         # following error: q_1 within max_lag of the measured joints, or at least no farther than now
-        low[:m] = np.maximum(low[:m], np.minimum(-cfg.max_lag - lag, 0.0))
-        high[:m] = np.minimum(high[:m], np.maximum(cfg.max_lag - lag, 0.0))
+        low[:m] = np.maximum(low[:m], np.minimum(-max_lag - lag, 0.0))
+        high[:m] = np.minimum(high[:m], np.maximum(max_lag - lag, 0.0))
         self.lower = np.concatenate([low, -step_high, first - change,
                                      np.tile(pair_low, steps), np.tile(tool_low, steps)])
         self.upper = np.concatenate([high, step_high, first + change,

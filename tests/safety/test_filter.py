@@ -56,6 +56,33 @@ def test_at_a_joint_limit_only_motion_back_is_allowed(guard):
     assert back.dq[3] == pytest.approx(-0.02, abs=1e-6) and not report.intervened
 
 
+def test_a_joint_pushed_off_its_set_point_is_kept_off_its_end_stop(guard):
+    """A load (the arm leaning on the lever) holds joint 4 0.04 rad past its set point, toward the
+    lower limit: driven at the limit, the set point stops so that the joint itself keeps the margin."""
+    push = 0.04
+    setpoint = omx.HOME.copy()
+    setpoint[3] = omx.LOWER[3] + 0.3
+    guard.reset(setpoint=setpoint)
+    for _ in range(60):
+        measured = setpoint - np.array([0.0, 0.0, 0.0, push])
+        safe, _ = guard.filter(at(measured), step([0.0, 0.0, 0.0, -0.1]))
+        setpoint = guard.setpoint
+    assert setpoint[3] - push >= omx.LOWER[3] + guard.config.limit_margin - SOLVER_SLACK
+    assert setpoint[3] - push <= omx.LOWER[3] + guard.config.limit_margin + 0.01  # it did get there
+
+
+def test_while_a_load_holds_a_joint_at_its_end_stop_the_other_joints_yield(guard):
+    """Joint 2's set point leads the arm by 0.05 rad (it leans on something) and that load holds joint 4
+    on its end stop: pushing on, joint 2's set point goes back toward the arm, joint 4's away from the stop."""
+    setpoint = omx.HOME.copy()
+    setpoint[3] = omx.LOWER[3] + guard.config.limit_margin
+    measured = setpoint + np.array([0.0, -0.05, 0.0, -guard.config.limit_margin])
+    guard.reset(setpoint=setpoint)
+    safe, report = guard.filter(at(measured), step([0.0, 0.1, 0.0, -0.1]))
+    assert safe.dq[1] < 0 and safe.dq[3] > 0
+    assert report.intervened
+
+
 def test_commanded_away_from_a_near_obstacle_the_arm_moves_away(guard):
     guard.reset()
     q = omx.HOME.copy()
