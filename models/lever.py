@@ -19,6 +19,7 @@ SUCCESS_THRESHOLD = 0.025  # rad: the lever is at its goal within this (thesis e
 
 
 LEVER_RANGE = 1.57  # rad either way (models/rig.xml's hinge range)
+HANDLE_LENGTH = 0.09  # m from the hinge to the handle's tip (models/rig.xml's lever_tip site)
 
 
 @dataclass(frozen=True)

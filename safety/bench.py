@@ -147,7 +147,8 @@ def run_episode(stream: Stream, filtered: bool, seed: int) -> dict:
         action = np.asarray(act(obs), dtype=np.float32)
         state = env.arm.state()
         if guard is not None:
-            action, report = filter_agent_action(guard, state, action, float(obs["observation"][4]), scale, period)
+            action, report = filter_agent_action(guard, state, action, float(obs["observation"][4]), scale, period,
+                                                 env.lever_uncertainty)
             if hasattr(act, "applied"):
                 act.applied(action)
             record["deltas"].append(report.delta_norm)

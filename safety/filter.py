@@ -36,7 +36,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
-from models import ArmState, Command, omx
+from models import ArmState, Command, lever, omx, scene
 from safety.commands import SERVO_SPEED, agent_action, agent_command
 from safety.model import SafetyModel
 
@@ -95,6 +95,7 @@ class SafetyFilter:
         self.active = np.flatnonzero(self.movable)  # the QP's variables are these joints only
         self._layout: _Layout | None = None
         self._solver: osqp.OSQP | None = None
+        self._handle_slack = 0.0  # m more than d_safe kept from the lever handle: its angle's uncertainty
         self.reset()
 
     # --- state ---------------------------------------------------------------------------
@@ -109,9 +110,13 @@ class SafetyFilter:
         """The set point the last filtered command leads to: what to send the arm."""
         return None if self._setpoint is None else self._setpoint.copy()
 
-    def set_lever_angle(self, angle: float) -> None:
-        """Place the lever handle as the latest lever reading has it."""
+    def set_lever_angle(self, angle: float, uncertainty: float = 0.0) -> None:
+        """Place the lever handle as the latest lever reading has it; with `uncertainty` (rad the
+        reading may be off by), the arm keeps d_safe from wherever within it the handle may be."""
+        if not uncertainty >= 0:
+            raise ValueError(f"a lever angle's uncertainty must be >= 0 rad, got {uncertainty}")
         self.model.set_lever_angle(angle)
+        self._handle_slack = min(uncertainty, np.pi) * lever.HANDLE_LENGTH
 
     # --- the filter --------------------------------------------------------------------------
     def filter(self, state: ArmState, command: Command) -> tuple[Command, SafetyReport]:
@@ -225,9 +230,11 @@ class SafetyFilter:
         if self._layout is None:
             self._layout = _Layout(cfg, len(self.active))
         a = self.active
+        faces_handle = np.array([clearances.pairs[i][1] == scene.Touches.LEVER_HANDLE.value for i in order], dtype=bool)
+        floor = cfg.d_safe + self._handle_slack * faces_handle
         tool_margin, tool_gradient = _tool_constraints(q0, cfg)
         return _Problem(self._layout, a, q0, measured, max_lag[a], np.full(len(a), cfg.velocity_limit * dt),
-                        self._acceleration_bound(dt), self._last_step[a], clearances.distance[order],
+                        self._acceleration_bound(dt), self._last_step[a], clearances.distance[order], floor,
                         clearances.gradient[order][:, a], (tool_margin, tool_gradient[:, a]), clearances.closest())
 
     def _solve(self, problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -254,9 +261,11 @@ def agent_filter(lever_base_x: float, action_scale: float, period: float) -> Saf
 
 
 def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray, lever_angle: float,
-                        action_scale: float, period: float) -> tuple[np.ndarray, SafetyReport]:
-    """A LeverPull action through `guard`, with the lever handle where the agent sees it."""
-    guard.set_lever_angle(lever_angle)
+                        action_scale: float, period: float, lever_uncertainty: float = 0.0
+                        ) -> tuple[np.ndarray, SafetyReport]:
+    """A LeverPull action through `guard`, with the lever handle where the agent sees it (give or
+    take `lever_uncertainty` rad)."""
+    guard.set_lever_angle(lever_angle, lever_uncertainty)
     safe, report = guard.filter(state, agent_command(action, state.gripper, action_scale, period))
     return agent_action(safe, float(np.clip(action[0], -1.0, 1.0)), action_scale), report
 
@@ -325,7 +334,7 @@ class _Problem:
     """This step's rows l <= A e <= u, over the active joints (every vector here is of those)."""
 
     def __init__(self, layout: _Layout, active, q0, measured, max_lag, step_bound, accel_bound, last_step, distance,
-                 gradient, tool, closest):
+                 floor, gradient, tool, closest):
         cfg, steps, m = layout.cfg, layout.cfg.horizon, layout.joints
         self.closest = closest
         q0, measured = q0[active], measured[active]
@@ -335,7 +344,7 @@ class _Problem:
         pair_low = np.full(cfg.max_pairs, -np.inf)
         pairs[:len(distance)] = gradient
         lag = q0 - measured
-        pair_low[:len(distance)] = np.minimum(cfg.d_safe, distance) - distance  # grad . e_k >= this
+        pair_low[:len(distance)] = np.minimum(floor, distance) - distance  # grad . e_k >= this
         tool_margin, tool_gradient = tool
         tool_low = np.minimum(0.0, tool_margin) - tool_margin
         for k in range(steps):

@@ -48,6 +48,10 @@ class EstimateNoise:
     position_bias_sigma: float = 0.005  # m, per episode and axis
     dropout: float = 0.1  # chance a reading is lost and the previous one is kept
 
+    def angle_bound(self) -> float:
+        """rad an estimate is off by, but for about 0.3 % of readings: 3 sigma of noise and bias."""
+        return 3.0 * math.hypot(self.angle_sigma, self.angle_bias_sigma)
+
 
 @dataclass(frozen=True)
 class LeverPullConfig:
@@ -215,7 +219,7 @@ class LeverPullEnv(gym.Env):
             from safety.filter import filter_agent_action
 
             action, _ = filter_agent_action(self._guard, state, action, self._seen[0],
-                                            cfg.action_scale, cfg.control_period)
+                                            cfg.action_scale, cfg.control_period, self.lever_uncertainty)
         measured = state.q[1:]
         target = np.clip(self._target[1:] + action[1:] * cfg.action_scale,
                          measured - cfg.max_target_lead, measured + cfg.max_target_lead)
@@ -232,6 +236,14 @@ class LeverPullEnv(gym.Env):
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         truncated = self._steps >= cfg.max_episode_steps
         return obs, reward, False, truncated, info
+
+    @property
+    def lever_uncertainty(self) -> float:
+        """rad the lever angle the agent sees may be off by: what the safety filter allows for. The
+        estimated model stands in for vision too, until vision's own errors are fitted."""
+        if self.config.lever_source == LeverSource.MEASURED.value:
+            return lever.RAD_PER_COUNT
+        return self.config.estimate.angle_bound()
 
     def compute_reward(self, achieved_goal, desired_goal, info):
         """Vectorised reward: sparse (thesis eq. 3.3) or dense (eq. 3.2).

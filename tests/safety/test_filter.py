@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models import ArmState, Command, CommandSource, omx
+from models import ArmState, Command, CommandSource, lever, omx
 from safety import SafetyConfig, SafetyFilter
 from safety.filter import SOLVER_SLACK
 from safety.commands import FASTEST, OperatorRates, agent_command, operator_command
@@ -159,3 +159,30 @@ def test_every_output_satisfies_the_constraints_of_the_model(guard, q, dq):
 def test_a_command_of_the_wrong_shape_is_refused_by_name(guard):
     with pytest.raises(ValueError, match="4 finite joint increments"):
         guard.filter(at(omx.HOME), step([0.0, 0.1, 0.0]))
+
+
+def handle_clearance_after_driving_into_it(guard, uncertainty):
+    """The forearm 27 mm from the lever handle, driven straight at it: the handle clearance reached."""
+    q, angle = np.array([0.0, 0.549, -0.352, -1.168]), 0.747
+    guard.reset()
+    guard.set_lever_angle(angle, uncertainty)
+    start = guard.model.clearances(q)
+    row = start.pairs.index(("link4_forearm", "lever_handle"))
+    toward = -start.gradient[row] / np.linalg.norm(start.gradient[row]) * 0.01
+    closest = start.distance[row]
+    for _ in range(40):
+        safe, _ = guard.filter(at(q), step(toward))
+        q = q + safe.dq
+        now = guard.model.clearances(q)
+        closest = min([closest] + [d for p, d in zip(now.pairs, now.distance) if p[1] == "lever_handle"])
+    return start.distance[row], closest
+
+
+def test_an_uncertain_lever_reading_keeps_the_arm_farther_from_the_handle(guard):
+    start, certain = handle_clearance_after_driving_into_it(guard, 0.0)
+    assert certain < start - 0.005  # it did drive in
+    assert certain >= guard.config.d_safe - 1e-3
+    _, uncertain = handle_clearance_after_driving_into_it(guard, 0.25)  # 0.25 rad x 0.09 m: 22 mm more
+    assert uncertain >= min(start, guard.config.d_safe + 0.25 * lever.HANDLE_LENGTH) - 1e-3
+    with pytest.raises(ValueError, match="uncertainty"):
+        guard.set_lever_angle(0.0, -0.1)
