@@ -242,7 +242,7 @@ class LeverPullEnv(gym.Env):
         """rad the lever angle the agent sees may be off by: what the safety filter allows for. The
         estimated model stands in for vision too, until vision's own errors are fitted."""
         if self.config.lever_source == LeverSource.MEASURED.value:
-            return lever.RAD_PER_COUNT
+            return 0.0  # half a count (0.12 deg) moves the handle's tip 0.2 mm: d_safe covers it
         return self.config.estimate.angle_bound()
 
     def compute_reward(self, achieved_goal, desired_goal, info):
