@@ -12,8 +12,8 @@ finger target by action * gripper_action_scale * stroke (the
 stroke is 0.029 m, so 0.2 moves a finger 5.8 mm a step); joint 1 stays at 0, aligned with the
 lever. One step is one control period (default 0.05 s, 20 Hz); an episode is max_episode_steps
 steps (default 400 = 20 s, the thesis's length).
-The reward comes from what the agent sees (achieved_goal; with privileged_goal, the true angle);
-info["is_success"] is judged on the true lever angle, so success under noisy eyes means real success.
+The reward comes from what the agent sees (achieved_goal); info["is_success"] is judged on the true
+lever angle, so success under noisy eyes means real success.
 """
 
 from __future__ import annotations
@@ -74,10 +74,6 @@ class LeverPullConfig:
     # every action through the agent's safety filter (safety.filter.agent_filter) before the arm, as
     # in the cooperation loop: a policy trained so learns motions the filter lets through
     safety_filter: bool = False
-    # achieved_goal is the true lever angle (a simulator's privilege): rewards and HER's relabelling
-    # judge where the lever really is while the observation keeps the angle as seen. For training on
-    # a noisy source; a policy acts on observation and desired_goal only, so it deploys the same
-    privileged_goal: bool = False
     estimate: EstimateNoise = field(default_factory=EstimateNoise)
 
     def __post_init__(self) -> None:
@@ -341,10 +337,7 @@ class LeverPullEnv(gym.Env):
 
     def _observation(self) -> dict:
         self._seen = self._lever_seen()
-        obs = observe(self.arm.state(), *self._seen, self.arm.tool_position(), self._goal, self._target)
-        if self.config.privileged_goal:
-            obs["achieved_goal"] = np.array([self.arm.lever_angle()])
-        return obs
+        return observe(self.arm.state(), *self._seen, self.arm.tool_position(), self._goal, self._target)
 
     def _info(self, **extra) -> dict:
         true_angle = self.arm.lever_angle()

@@ -127,18 +127,6 @@ def test_estimated_source_errs_and_sometimes_drops_out():
     assert repeats > 0
 
 
-def test_a_privileged_goal_is_the_true_angle_while_the_observation_stays_noisy():
-    env = LeverPullEnv(lever_source="estimated", privileged_goal=True)
-    env.reset(seed=5, options={"start_on_lever": False})
-    seen_errors = []
-    for _ in range(20):
-        obs, reward, _, _, info = env.step(np.zeros(4))
-        assert obs["achieved_goal"][0] == pytest.approx(info["lever_angle"], abs=1e-9)
-        assert (reward == 0.0) == info["is_success"]
-        seen_errors.append(obs["observation"][4] - info["lever_angle"])
-    assert np.std(seen_errors) > 0.005
-
-
 @pytest.mark.parametrize("options, message", [
     ({"lever_source": "psychic"}, "lever_source"),
     ({"reward": "shaped"}, "reward"),
