@@ -9,10 +9,13 @@ with w_1 largest, subject to
     arm held back by contact is not moving, whatever was commanded),
   - d_N = 0: the plan ends stopped, so a safe stop always exists,
   - |q_1 - q_m| <= max_lag: the next set point may not run away from the measured joints q_m
-    (an arm held back by contact would otherwise take a path the linearisation never saw),
+    (an arm held back by contact would otherwise take a path the linearisation never saw); while
+    a load holds a joint near its end stop, the other joints' set points lead no further and their
+    nominal goes back toward q_m, and the pushed joint's nominal backs off its stop,
   - for every geometry pair within the influence distance, d + grad d . (q_k - q_0) >= d_safe,
     linearised at q_0 from Drake's signed distances and Jacobians (a pair already closer than
-    d_safe may not get closer),
+    d_safe may not get closer); facing the lever handle, d_safe plus how far the handle may be
+    from where the lever reading has it,
   - the tool point inside the original's workspace: below the ceiling, outside the inner and
     inside the outer cylinder about joint 1's axis, linearised the same way.
 If the nominal step followed by the quickest stop the limits allow already satisfies all of this,
