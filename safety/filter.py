@@ -163,9 +163,9 @@ class SafetyFilter:
         """A load that pushes a joint past its set point after the set point reached its limit holds the
         joint nearer its end stop than the margin: command that set point back (at most at full speed).
         (The nominal so backed off, and which joints are so pushed.)"""
-        margin, speed = self.config.limit_margin, self.config.velocity_limit * dt
-        rise = omx.LOWER + margin + np.maximum(q0 - measured, 0.0) - q0  # > 0: the set point must rise
-        fall = omx.UPPER - margin - np.maximum(measured - q0, 0.0) - q0  # < 0: it must fall
+        speed = self.config.velocity_limit * dt
+        low, high = setpoint_limits(q0, measured, self.config.limit_margin)
+        rise, fall = low - q0, high - q0  # rise > 0: the set point must rise; fall < 0: it must fall
         rise, fall = np.where(rise > SOLVER_SLACK, rise, 0.0), np.where(fall < -SOLVER_SLACK, fall, 0.0)
         backed = np.where(rise > 0, np.maximum(nominal, np.minimum(rise, speed)), nominal)
         backed = np.where(fall < 0, np.minimum(backed, np.maximum(fall, -speed)), backed)
@@ -233,7 +233,8 @@ class SafetyFilter:
         if self._layout is None:
             self._layout = _Layout(cfg, len(self.active))
         a = self.active
-        faces_handle = np.array([clearances.pairs[i][1] == scene.Touches.LEVER_HANDLE.value for i in order], dtype=bool)
+        faces_handle = np.array([clearances.pairs[i][1] == scene.Touches.LEVER_HANDLE.value for i in order],
+                                dtype=bool)
         floor = cfg.d_safe + self._handle_slack * faces_handle
         tool_margin, tool_gradient = _tool_constraints(q0, cfg)
         return _Problem(self._layout, a, q0, measured, max_lag[a], np.full(len(a), cfg.velocity_limit * dt),
@@ -271,6 +272,14 @@ def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray
     guard.set_lever_angle(lever_angle, lever_uncertainty)
     safe, report = guard.filter(state, agent_command(action, state.gripper, action_scale, period))
     return agent_action(safe, float(np.clip(action[0], -1.0, 1.0)), action_scale), report
+
+
+def setpoint_limits(q0: np.ndarray, measured: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) bounds for the set points q0: the margin inside each joint limit, and further in
+    by how far a load (the lever, the floor) holds a joint past its set point toward that limit, so
+    the joint itself keeps the margin off its end stop."""
+    return (omx.LOWER + margin + np.maximum(q0 - measured, 0.0),
+            omx.UPPER - margin - np.maximum(measured - q0, 0.0))
 
 
 def _tool_constraints(q0: np.ndarray, cfg: SafetyConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -340,8 +349,8 @@ class _Problem:
                  floor, gradient, tool, closest):
         cfg, steps, m = layout.cfg, layout.cfg.horizon, layout.joints
         self.closest = closest
+        lower_limit, upper_limit = (limit[active] for limit in setpoint_limits(q0, measured, cfg.limit_margin))
         q0, measured = q0[active], measured[active]
-        lower_limit, upper_limit = omx.LOWER[active], omx.UPPER[active]
         A = layout.template.copy()
         pairs = np.zeros((cfg.max_pairs, m))
         pair_low = np.full(cfg.max_pairs, -np.inf)
@@ -363,10 +372,8 @@ class _Problem:
         change = np.full(steps * m, accel_bound)
         first = np.zeros(steps * m)
         first[:m] = last_step  # d_1 - d_0, with d_0 the arm's present motion
-        # a joint pushed off its set point (by the lever, the floor) sits that far past it: the set
-        # point keeps the limit margin plus that offset, so the joint itself stays off its end stop
-        low = np.tile(np.minimum(lower_limit + cfg.limit_margin + np.maximum(lag, 0.0), q0) - q0, steps)
-        high = np.tile(np.maximum(upper_limit - cfg.limit_margin + np.minimum(lag, 0.0), q0) - q0, steps)
+        low = np.tile(np.minimum(lower_limit, q0) - q0, steps)
+        high = np.tile(np.maximum(upper_limit, q0) - q0, steps)
         # following error: q_1 within max_lag of the measured joints, or at least no farther than now
         low[:m] = np.maximum(low[:m], np.minimum(-max_lag - lag, 0.0))
         high[:m] = np.minimum(high[:m], np.maximum(max_lag - lag, 0.0))
