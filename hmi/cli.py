@@ -224,7 +224,7 @@ def _bench_safety(args: argparse.Namespace) -> int:
 
     policy = args.policy or (SHIPPED if SHIPPED.with_suffix(".pt").exists() else None)
     figures = benchmark(episodes=args.episodes, seed=args.seed, reference_samples=args.reference_samples,
-                        progress=progress, policy=policy)
+                        progress=progress, policy=policy, **({"solver": args.solver} if args.solver else {}))
     print(file=sys.stderr)
     print(format_table(figures))
     args.png.parent.mkdir(parents=True, exist_ok=True)
@@ -511,6 +511,7 @@ def _parser() -> argparse.ArgumentParser:
     bench_safety.add_argument("--reference-samples", type=int, default=10,
                               help="states on which the CasADi reference measures the linearisation gap (0: skip)")
     bench_safety.add_argument("--policy", type=Path, help="the policy for the policy scenarios (default: the shipped one)")
+    bench_safety.add_argument("--solver", help="the filter's QP solver: daqp (dual active set, the default) or osqp")
     bench_safety.add_argument("--json", type=Path, help="write the figures to this JSON file")
     bench_safety.add_argument("--png", type=Path, default=Path("runs/bench_safety.png"),
                               help="where to draw the distributions (default runs/bench_safety.png)")

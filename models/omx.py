@@ -94,11 +94,17 @@ def tool_pitch(q: np.ndarray) -> float:
 
 def jacobian(q: np.ndarray) -> np.ndarray:
     """Geometric Jacobian (6x4) of the tool frame origin: rows vx vy vz wx wy wz, world frame."""
+    return tool_point_and_jacobian(q)[1]
+
+
+def tool_point_and_jacobian(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tool point (world, m) and its Jacobian, from one pass over the joint frames."""
     frames = joint_frames(q)
     signs = np.array([1.0, -1.0, -1.0, -1.0])[:, None]  # DH angle = sign * q (see _dh_rows)
     axes = signs * np.array([frame[:3, 2] for frame in frames[:4]])
-    arms = frames[-1][:3, 3] - np.array([frame[:3, 3] for frame in frames[:4]])
-    return np.vstack([cross_rows(axes, arms).T, axes.T])
+    tool = frames[-1][:3, 3]
+    arms = tool - np.array([frame[:3, 3] for frame in frames[:4]])
+    return tool.copy(), np.vstack([cross_rows(axes, arms).T, axes.T])
 
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:

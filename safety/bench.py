@@ -129,7 +129,7 @@ def at_a_limit(q: np.ndarray) -> bool:
     return bool(np.any(q <= omx.LOWER + ENCODER_TICK) or np.any(q >= omx.UPPER - ENCODER_TICK))
 
 
-def run_episode(stream: Stream, filtered: bool, seed: int) -> dict:
+def run_episode(stream: Stream, filtered: bool, seed: int, solver: str = SafetyConfig.solver) -> dict:
     rng = np.random.default_rng(seed)
     env = LeverPullEnv(max_episode_steps=stream.steps or LeverPullEnv().config.max_episode_steps, **stream.env_options)
     obs, info = env.reset(seed=seed)
@@ -137,7 +137,7 @@ def run_episode(stream: Stream, filtered: bool, seed: int) -> dict:
     lever_x = float(env.arm.lever_base[0])
     measure = SafetyModel(lever_x, influence=0.3)
     scale, period = env.config.action_scale, env.config.control_period
-    guard = agent_filter(lever_x, scale, period) if filtered else None
+    guard = agent_filter(lever_x, scale, period, solver) if filtered else None
     if guard is not None:
         guard.reset(setpoint=np.array([0.0, *obs["observation"][1:4]]))
     record = {"collision_steps": 0, "limit_violations": 0, "min_clearance": math.inf, "deltas": [],
@@ -184,8 +184,10 @@ def summarise(records: list[dict]) -> dict:
 
 
 def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
-              progress: Callable[[str], None] | None = None, policy: Path | None = None) -> dict:
+              progress: Callable[[str], None] | None = None, policy: Path | None = None,
+              solver: str = SafetyConfig.solver) -> dict:
     """Every stream raw and filtered; `policy` (a saved policy's path) adds its scenarios."""
+    SafetyConfig(solver=solver)  # a bad name fails here, not after the first scenario
     gap = None
     if reference_samples:  # first: a failure here should not cost the long runs below
         from safety.reference import linearisation_gap
@@ -199,7 +201,7 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
         for mode in ("raw", "filtered"):
             records = []
             for episode in range(episodes):
-                records.append(run_episode(stream, mode == "filtered", seed + episode))
+                records.append(run_episode(stream, mode == "filtered", seed + episode, solver))
                 latency += records[-1]["latency"]
                 if progress:
                     progress(f"{stream.name} {mode} {episode + 1}/{episodes}")
@@ -208,7 +210,7 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
                 "min_clearance_m": [r["min_clearance"] for r in records],
                 "collision_steps": [r["collision_steps"] for r in records]}
     lat = np.array(latency) * 1e3
-    return {"scenarios": results, "linearisation_gap": gap, "distributions": distributions,
+    return {"scenarios": results, "solver": solver, "linearisation_gap": gap, "distributions": distributions,
             "latency_samples_ms": lat.tolist(),
             "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                            "max": float(lat.max())},
@@ -228,7 +230,8 @@ def format_table(figures: dict) -> str:
                    f"{m['max_intervention']:.3f}", m["backup_used"], m["infeasible"]]
             lines.append("  ".join(f"{str(v):>10}" for v in row))
     lat = figures["latency_ms"]
-    lines.append(f"filter latency ms: p50 {lat['p50']:.3f}  p99 {lat['p99']:.3f}  max {lat['max']:.3f}")
+    lines.append(f"filter latency ms ({figures['solver']}): p50 {lat['p50']:.3f}  p99 {lat['p99']:.3f}  "
+                 f"max {lat['max']:.3f}")
     gap = figures.get("linearisation_gap")
     if gap:
         lines.append(

@@ -20,8 +20,11 @@ with w_1 largest, subject to
     inside the outer cylinder about joint 1's axis, linearised the same way.
 If the nominal step followed by the quickest stop the limits allow already satisfies all of this,
 the nominal passes unchanged; if the nominal held to the velocity and acceleration limits does, that
-passes (it is then the QP's own optimum). Otherwise a persistent, warm-started OSQP solves the QP; its solution
-is checked against the constraints before it is trusted. If the QP is infeasible or the solver
+passes (it is then the QP's own optimum). Otherwise the QP is solved, by default with DAQP's dual
+active set from cold (exact; a handful of iterations and about 0.1 ms at this size), or with a
+persistent, warm-started OSQP (`SafetyConfig(solver="osqp")`, whose ADMM takes 100-500 iterations,
+milliseconds, whenever the active set changes). The solution is checked against the constraints
+before it is trusted. If the QP is infeasible or the solver
 fails, the filter applies the next step of the last certified plan (or holds still): it never
 passes an uncertified command.
 
@@ -35,6 +38,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, replace
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sparse
@@ -44,7 +48,10 @@ from safety.commands import SERVO_SPEED, agent_action, agent_command
 from safety.model import SafetyModel
 
 JOINTS = 4
-SOLVER_SLACK = 5e-4  # m or rad an OSQP solution may miss a row by and still be trusted (d_safe covers it)
+SOLVER_SLACK = 5e-4  # m or rad a solver's solution may miss a row by and still be trusted (d_safe covers it)
+QP_SOLVERS = ("daqp", "osqp")
+DAQP_INFINITY = 1e30  # what DAQP takes for an unbounded side
+DAQP_OPTIMAL = 1  # its exit flag for an optimal solution
 
 
 @dataclass(frozen=True)
@@ -67,6 +74,7 @@ class SafetyConfig:
     max_lag: float = 0.1  # rad the next set point may lead the measured joints by (a following error)
     resync_tolerance: float = 0.4  # rad
     tolerance: float = 1e-5  # constraint slack accepted when checking a plan
+    solver: str = "daqp"  # or "osqp"
 
     def __post_init__(self) -> None:
         if self.horizon < 2:
@@ -74,6 +82,8 @@ class SafetyConfig:
         for name in ("d_safe", "influence", "velocity_limit", "acceleration_limit", "first_step_weight"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"safety setting {name} must be positive, got {getattr(self, name)}")
+        if self.solver not in QP_SOLVERS:
+            raise ValueError(f"safety solver must be one of {', '.join(QP_SOLVERS)}, got {self.solver!r}")
         if self.influence <= self.d_safe:
             raise ValueError(f"influence ({self.influence} m) must exceed d_safe ({self.d_safe} m)")
 
@@ -204,12 +214,8 @@ class SafetyFilter:
 
     def _then_stop(self, first: np.ndarray, dt: float) -> np.ndarray | None:
         """`first`, then braking as hard as the acceleration limit allows; None if no stop in time."""
-        cfg = self.config
-        brake = self._acceleration_bound(dt)
-        plan = np.zeros((cfg.horizon, JOINTS))
-        plan[0] = first
-        for k in range(1, cfg.horizon):
-            plan[k] = np.sign(plan[k - 1]) * np.maximum(np.abs(plan[k - 1]) - brake, 0.0)
+        braked = np.arange(self.config.horizon)[:, None] * self._acceleration_bound(dt)
+        plan = np.sign(first) * np.maximum(np.abs(first) - braked, 0.0)
         return plan if not plan[-1].any() else None
 
     def _backup(self) -> np.ndarray:
@@ -242,8 +248,14 @@ class SafetyFilter:
                         clearances.gradient[order][:, a], (tool_margin, tool_gradient[:, a]), clearances.closest())
 
     def _solve(self, problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:
+        """(the QP's offsets, solved)."""
+        q = self._layout.linear_cost(nominal[self.active])
+        if self.config.solver == "daqp":
+            return _solve_daqp(self._layout, problem, q)
+        return self._solve_osqp(problem, q)
+
+    def _solve_osqp(self, problem: "_Problem", q: np.ndarray) -> tuple[np.ndarray, bool]:
         layout = self._layout
-        q = layout.linear_cost(nominal[self.active])
         if self._solver is None:
             self._solver = osqp.OSQP()
             self._solver.setup(layout.P, q, layout.sparse(problem.A), problem.lower, problem.upper,
@@ -257,10 +269,24 @@ class SafetyFilter:
         return (np.asarray(result.x) if solved else np.zeros(layout.n)), solved
 
 
-def agent_filter(lever_base_x: float, action_scale: float, period: float) -> SafetyFilter:
+def _solve_daqp(layout: "_Layout", problem: "_Problem", q: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The QP by DAQP: the position rows (the identity) are its simple bounds, and rows bounded on
+    neither side (empty pair slots) are left out."""
+    n = layout.n
+    rows = n + np.flatnonzero(np.isfinite(problem.lower[n:]) | np.isfinite(problem.upper[n:]))
+    bounds = np.concatenate([np.arange(n), rows])
+    upper = np.minimum(problem.upper[bounds], DAQP_INFINITY)
+    lower = np.maximum(problem.lower[bounds], -DAQP_INFINITY)
+    x, _, exitflag, _ = daqp.solve(layout.H, q, problem.A[rows], upper, lower)
+    solved = exitflag == DAQP_OPTIMAL
+    return (np.asarray(x) if solved else np.zeros(n)), solved
+
+
+def agent_filter(lever_base_x: float, action_scale: float, period: float,
+                 solver: str = SafetyConfig.solver) -> SafetyFilter:
     """The filter for LeverPull's agent: joint 1 held, and no faster than the env moves its joint
     targets (action_scale a step), so the env's targets stay the set points the filter certified."""
-    config = SafetyConfig(velocity_limit=min(SERVO_SPEED, action_scale / period))
+    config = SafetyConfig(velocity_limit=min(SERVO_SPEED, action_scale / period), solver=solver)
     return SafetyFilter(config, lever_base_x=lever_base_x, movable=(False, True, True, True))
 
 
@@ -284,9 +310,9 @@ def setpoint_limits(q0: np.ndarray, measured: np.ndarray, margin: float) -> tupl
 
 def _tool_constraints(q0: np.ndarray, cfg: SafetyConfig) -> tuple[np.ndarray, np.ndarray]:
     """(margins h(q0) >= 0 wanted, gradients dh/dq) for ceiling, inner and outer cylinder."""
-    frame = omx.forward_kinematics(q0)
-    jac = omx.jacobian(q0)[:3]
-    x, y, z = frame[:3, 3]
+    tool, jac = omx.tool_point_and_jacobian(q0)
+    jac = jac[:3]
+    x, y, z = tool
     radial = np.array([x - omx.BASE_X, y])
     r = float(np.hypot(*radial))
     dr = (radial @ jac[:2]) / max(r, 1e-9)
@@ -314,7 +340,8 @@ class _Layout:
         weights[0] = cfg.first_step_weight
         self._weights = np.repeat(weights, joints)
         self._difference = difference
-        self.P = sparse.csc_matrix(2.0 * difference.T @ (self._weights[:, None] * difference))
+        self.H = 2.0 * difference.T @ (self._weights[:, None] * difference)  # the cost's Hessian
+        self.P = sparse.csc_matrix(self.H)
         self.pair_rows = slice(3 * self.n, 3 * self.n + steps * cfg.max_pairs)
         self.tool_rows = slice(self.pair_rows.stop, self.pair_rows.stop + steps * TOOL_ROWS)
         self.template = np.vstack([np.eye(self.n), difference, second,

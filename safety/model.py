@@ -3,7 +3,7 @@
 Built once per lever position, one context kept and queried in the loop. `clearances(q)` gives the
 signed distance of every arm geometry pair within the influence distance and its gradient with
 respect to the four arm joints, d' = n_BA . (J_A - J_B), from Drake's closest points and the
-bodies' spatial Jacobians. Pairs Drake filters by default (adjacent bodies, bodies welded
+translational Jacobians of the arm bodies at them. Pairs Drake filters by default (adjacent bodies, bodies welded
 together) and the gripper on the lever handle (that is the task) are left out.
 """
 
@@ -20,6 +20,14 @@ from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import DiagramBuilder
 
 from models import omx, scene
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    name: str
+    slot: int  # which arm body carries it, -1 for the scene
+    rotation: np.ndarray  # its pose in that body's frame
+    translation: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -75,15 +83,15 @@ class SafetyModel:
         inspector = self.scene_graph.model_inspector()
         self._arm_bodies = [self.plant.GetBodyByName(n) for n in scene.ARM_BODIES]
         slot_of_body = {body.index(): slot for slot, body in enumerate(self._arm_bodies)}
-        self._names, self._body_of = {}, {}  # geometry id value -> name, -> arm body slot
+        self._geometry: dict[int, _Geometry] = {}  # by geometry id value
         by_name = {}
         for geometry in inspector.GetAllGeometryIds(Role.kProximity):
-            key = geometry.get_value()
-            self._names[key] = _short(inspector.GetName(geometry))
-            by_name[self._names[key]] = geometry
+            name = _short(inspector.GetName(geometry))
+            by_name[name] = geometry
             body = self.plant.GetBodyFromFrameId(inspector.GetFrameId(geometry))
-            if body.index() in slot_of_body:
-                self._body_of[key] = slot_of_body[body.index()]
+            pose = inspector.GetPoseInFrame(geometry)
+            self._geometry[geometry.get_value()] = _Geometry(
+                name, slot_of_body.get(body.index(), -1), pose.rotation().matrix(), pose.translation())
         gripper = [by_name[n] for n in scene.GRIPPER_GEOMS]
         # link2 only turns about the vertical, so its distance to the ground never changes; the two
         # fingers move only with each other
@@ -117,31 +125,44 @@ class SafetyModel:
         if q is not None:
             self.set_arm(q)
         query = self.plant.get_geometry_query_input_port().Eval(self.plant_context)
-        names, distances, normals, points, bodies, ids = [], [], [], [], [], []
-        poses: dict[int, np.ndarray] = {}
+        names, distances, normals, ids = [], [], [], []
+        touches: dict[int, list[tuple[int, np.ndarray, float]]] = {}  # arm body slot -> (pair, point on it, sign)
         for pair in query.ComputeSignedDistancePairwiseClosestPoints(self.influence):
-            a, b = pair.id_A, pair.id_B
-            key_a, key_b = a.get_value(), b.get_value()
-            body_a, body_b = self._body_of.get(key_a, -1), self._body_of.get(key_b, -1)
-            if body_a < 0 and body_b < 0:
+            a, b = self._geometry[pair.id_A.get_value()], self._geometry[pair.id_B.get_value()]
+            if a.slot < 0 and b.slot < 0:
                 continue  # scene against scene
-            p_a, p_b, normal = pair.p_ACa, pair.p_BCb, pair.nhat_BA_W
-            if body_a < 0:
-                a, b, key_a, key_b, body_a, body_b = b, a, key_b, key_a, body_b, body_a
-                p_a, p_b, normal = p_b, p_a, -normal
-            names.append((self._names[key_a], self._names[key_b]))
+            p_a, p_b, normal, id_a, id_b = pair.p_ACa, pair.p_BCb, pair.nhat_BA_W, pair.id_A, pair.id_B
+            if a.slot < 0:
+                a, b, p_a, p_b, normal, id_a, id_b = b, a, p_b, p_a, -normal, id_b, id_a
+            row = len(names)
+            names.append((a.name, b.name))
             distances.append(pair.distance)
             normals.append(normal)
-            point_b = self._world_point(query, b, key_b, p_b, poses) if body_b >= 0 else np.zeros(3)  # scene side: unused
-            points.append((self._world_point(query, a, key_a, p_a, poses), point_b))
-            bodies.append((body_a, body_b))
-            ids.append((a, b))
+            ids.append((id_a, id_b))
+            touches.setdefault(a.slot, []).append((row, a.rotation @ p_a + a.translation, 1.0))
+            if b.slot >= 0:
+                touches.setdefault(b.slot, []).append((row, b.rotation @ p_b + b.translation, -1.0))
         if not names:
             return Clearances([], np.zeros(0), np.zeros((0, 4)))
-        gradient = self._gradients(np.array(normals), np.array(points), np.array(bodies))
+        gradient = self._gradients(np.array(normals), touches)
         for row in np.flatnonzero(~np.all(np.isfinite(gradient), axis=1)):
             gradient[row] = self._numeric_gradient(*ids[row])  # touching: Drake has no normal to give
         return Clearances(names, np.array(distances), gradient)
+
+    def _gradients(self, normals: np.ndarray, touches: dict) -> np.ndarray:
+        """n . (J_A(p_A) - J_B(p_B)) for every pair: one translational Jacobian per arm body, at all
+        the closest points on it."""
+        gradient = np.zeros((len(normals), 4))
+        world = self.plant.world_frame()
+        for slot, found in touches.items():
+            rows = np.array([row for row, _, _ in found])
+            points = np.array([point for _, point, _ in found]).T  # 3 x k, in the body's frame
+            signs = np.array([sign for _, _, sign in found])
+            jac = self.plant.CalcJacobianTranslationalVelocity(
+                self.plant_context, JacobianWrtVariable.kQDot, self._arm_bodies[slot].body_frame(), points,
+                world, world)[:, self._arm_index].reshape(len(rows), 3, 4)
+            np.add.at(gradient, rows, signs[:, None] * np.einsum("pi,pij->pj", normals[rows], jac))
+        return gradient
 
     def _numeric_gradient(self, a, b, step: float = 1e-5) -> np.ndarray:
         """Central differences of one pair's signed distance over the arm joints."""
@@ -159,37 +180,3 @@ class SafetyModel:
         self._positions[:] = base
         self.plant.SetPositions(self.plant_context, self._positions)
         return np.nan_to_num(gradient)
-
-    @staticmethod
-    def _world_point(query, geometry, key: int, p_local: np.ndarray, cache: dict) -> np.ndarray:
-        if key not in cache:
-            cache[key] = query.GetPoseInWorld(geometry).GetAsMatrix34()
-        pose = cache[key]
-        return pose[:, :3] @ p_local + pose[:, 3]
-
-    def _gradients(self, normals: np.ndarray, points: np.ndarray, bodies: np.ndarray) -> np.ndarray:
-        """n . (J_A(p_A) - J_B(p_B)) for every pair; a point P on body B moves as v_Bo + w x r, so
-        n . v_P = n . J_v dq + (r x n) . J_w dq."""
-        needed = np.unique(bodies[bodies >= 0])
-        linear = np.zeros((len(self._arm_bodies), 3, 4))
-        angular = np.zeros_like(linear)
-        origin = np.zeros((len(self._arm_bodies), 3))
-        for slot in needed:
-            frame = self._arm_bodies[slot].body_frame()
-            spatial = self.plant.CalcJacobianSpatialVelocity(
-                self.plant_context, JacobianWrtVariable.kQDot, frame, np.zeros(3),
-                self.plant.world_frame(), self.plant.world_frame())[:, self._arm_index]
-            angular[slot], linear[slot] = spatial[:3], spatial[3:]
-            origin[slot] = frame.CalcPoseInWorld(self.plant_context).translation()
-        gradient = np.zeros((len(normals), 4))
-        for side, sign in ((0, 1.0), (1, -1.0)):
-            slot = bodies[:, side]
-            on_arm = slot >= 0
-            if not on_arm.any():
-                continue
-            s = slot[on_arm]
-            n = normals[on_arm]
-            r = points[on_arm, side] - origin[s]
-            gradient[on_arm] += sign * (np.einsum("pi,pij->pj", n, linear[s])
-                                        + np.einsum("pi,pij->pj", omx.cross_rows(r, n), angular[s]))
-        return gradient

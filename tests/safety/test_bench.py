@@ -28,8 +28,9 @@ def test_bench_safety_writes_the_documented_json(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(bench, "streams", lambda policy=None: few)
     path, png = tmp_path / "safety.json", tmp_path / "safety.png"
     assert main(["bench", "safety", "--episodes", "1", "--reference-samples", "0", "--json", str(path),
-                 "--png", str(png)]) == 0
+                 "--png", str(png), "--solver", "osqp"]) == 0
     figures = json.loads(path.read_text())
+    assert figures["solver"] == "osqp"
     assert set(figures["scenarios"]) == {"random_full_speed", "joint2_limit_high"}
     for modes in figures["scenarios"].values():
         for metrics in modes.values():
@@ -40,6 +41,11 @@ def test_bench_safety_writes_the_documented_json(tmp_path, capsys, monkeypatch):
     assert {"p50", "p99", "max"} <= set(figures["latency_ms"])
     assert png.stat().st_size > 10_000
     assert "filter latency" in capsys.readouterr().out
+
+
+def test_bench_safety_refuses_an_unknown_solver_before_running(capsys):
+    assert main(["bench", "safety", "--episodes", "1", "--reference-samples", "0", "--solver", "cplex"]) == 2
+    assert "daqp, osqp" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("movable", [(True, True, True, True), (False, True, True, True)])

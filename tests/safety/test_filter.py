@@ -1,19 +1,20 @@
 import numpy as np
+import osqp
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from models import ArmState, Command, CommandSource, lever, omx
 from safety import SafetyConfig, SafetyFilter
-from safety.filter import SOLVER_SLACK
+from safety.filter import QP_SOLVERS, SOLVER_SLACK
 from safety.commands import FASTEST, OperatorRates, agent_command, operator_command
 
 PERIOD = 0.05
 
 
-@pytest.fixture(scope="module")
-def guard():
-    return SafetyFilter(lever_base_x=0.25)
+@pytest.fixture(scope="module", params=QP_SOLVERS)
+def guard(request):
+    return SafetyFilter(SafetyConfig(solver=request.param), lever_base_x=0.25)
 
 
 def at(q, dq=None):
@@ -42,7 +43,7 @@ def test_driving_into_the_floor_stops_at_d_safe(guard):
     clearances = guard.model.clearances(q)
     assert clearances.distance.min() >= guard.config.d_safe - 1e-3
     assert report.intervened
-    assert omx.within_limits(q, guard.config.limit_margin - 1e-3)  # OSQP may miss a row by its slack
+    assert omx.within_limits(q, guard.config.limit_margin - 1e-3)  # a solver may miss a row by its slack
 
 
 def test_at_a_joint_limit_only_motion_back_is_allowed(guard):
@@ -96,8 +97,9 @@ def test_commanded_away_from_a_near_obstacle_the_arm_moves_away(guard):
     assert not report.intervened
 
 
-def test_an_infeasible_step_uses_the_backup_plan():
-    guard = SafetyFilter(lever_base_x=0.25)
+@pytest.mark.parametrize("solver", QP_SOLVERS)
+def test_an_infeasible_step_uses_the_backup_plan(solver):
+    guard = SafetyFilter(SafetyConfig(solver=solver), lever_base_x=0.25)
     q = omx.HOME.copy()
     first, _ = guard.filter(at(q), step([0.0, 0.05, 0.0, 0.0]))
     plan = guard._plan.copy()
@@ -145,7 +147,7 @@ def test_every_output_satisfies_the_constraints_of_the_model(guard, q, dq):
     safe, report = guard.filter(at(q), step(dq))
     cfg = guard.config
     out = q + safe.dq
-    slack = SOLVER_SLACK  # what the filter accepts of an OSQP solution
+    slack = SOLVER_SLACK  # what the filter accepts of a solver's solution
     assert np.all(np.abs(safe.dq) <= cfg.velocity_limit * PERIOD + slack)
     assert np.all(out >= np.minimum(omx.LOWER + cfg.limit_margin, q) - slack)
     assert np.all(out <= np.maximum(omx.UPPER - cfg.limit_margin, q) + slack)
@@ -154,6 +156,41 @@ def test_every_output_satisfies_the_constraints_of_the_model(guard, q, dq):
     order = np.argsort(before.distance)[:cfg.max_pairs]
     floor = np.minimum(cfg.d_safe, before.distance[order])
     assert np.all(predicted[order] >= floor - slack)
+
+
+@pytest.fixture(scope="module")
+def daqp_guard():
+    return SafetyFilter(SafetyConfig(solver="daqp"), lever_base_x=0.25)
+
+
+@settings(max_examples=40, deadline=None)
+@given(q=reachable, dq=increments)
+def test_daqp_returns_the_optimum_of_the_qp(daqp_guard, q, dq):
+    guard, q, dq = daqp_guard, np.array(q), np.array(dq)
+    guard.reset()
+    guard.model.set_arm(q, 0.019)
+    problem = guard._constraints(q, q, PERIOD)
+    layout = guard._layout
+    solution, solved = guard._solve(problem, dq)
+    exact = osqp.OSQP()  # the same QP, solved to a tolerance far below the filter's
+    linear = layout.linear_cost(dq)
+    exact.setup(layout.P, linear, layout.sparse(problem.A), problem.lower, problem.upper, verbose=False,
+                eps_abs=1e-7, eps_rel=1e-7, max_iter=20_000, polishing=True)
+    reference = exact.solve(raise_error=False)
+    status = reference.info.status_val
+    if status == osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE:
+        assert not solved
+    if status == osqp.SolverStatus.OSQP_SOLVED:
+        assert solved
+        objective = lambda x: 0.5 * x @ layout.H @ x + linear @ x  # noqa: E731
+        assert objective(solution) <= objective(np.asarray(reference.x)) + 1e-5
+    if solved:
+        assert problem.satisfied(solution, 1e-5)  # DAQP stops at a primal tolerance of 1e-6
+
+
+def test_an_unknown_solver_is_refused_by_name():
+    with pytest.raises(ValueError, match="daqp, osqp"):
+        SafetyConfig(solver="quadprog")
 
 
 def test_a_command_of_the_wrong_shape_is_refused_by_name(guard):
