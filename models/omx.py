@@ -94,17 +94,30 @@ def tool_pitch(q: np.ndarray) -> float:
 
 def jacobian(q: np.ndarray) -> np.ndarray:
     """Geometric Jacobian (6x4) of the tool frame origin: rows vx vy vz wx wy wz, world frame."""
-    return tool_point_and_jacobian(q)[1]
-
-
-def tool_point_and_jacobian(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The tool point (world, m) and its Jacobian, from one pass over the joint frames."""
     frames = joint_frames(q)
     signs = np.array([1.0, -1.0, -1.0, -1.0])[:, None]  # DH angle = sign * q (see _dh_rows)
     axes = signs * np.array([frame[:3, 2] for frame in frames[:4]])
-    tool = frames[-1][:3, 3]
-    arms = tool - np.array([frame[:3, 3] for frame in frames[:4]])
-    return tool.copy(), np.vstack([cross_rows(axes, arms).T, axes.T])
+    arms = frames[-1][:3, 3] - np.array([frame[:3, 3] for frame in frames[:4]])
+    return np.vstack([cross_rows(axes, arms).T, axes.T])
+
+
+def tool_point_jacobian(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tool point (world, m) and its translational Jacobian (3x4), in closed form: joints 2-4
+    move it in the vertical plane joint 1 turns, by the link angles of _dh_rows (elevations
+    pi/2 - offset - q2, -(q2 + q3) and -(q2 + q3 + q4)). The safety filter's hot path."""
+    q1, q2, q3, q4 = (float(v) for v in q)
+    elevations = (math.pi / 2 - UPPER_ARM_OFFSET - q2, -(q2 + q3), -(q2 + q3 + q4))
+    links = (A2, A3, A4)
+    out = [a * math.cos(e) for a, e in zip(links, elevations)]  # each link's reach out from joint 1's axis
+    up = [a * math.sin(e) for a, e in zip(links, elevations)]
+    reach, c1, s1 = sum(out), math.cos(q1), math.sin(q1)
+    point = np.array([BASE_X + reach * c1, reach * s1, D1 + sum(up)])
+    jac = np.zeros((3, 4))
+    jac[:, 0] = (-reach * s1, reach * c1, 0.0)
+    for joint in (1, 2, 3):  # joint j turns link j and every link after it; its angle enters with a minus
+        d_reach, d_up = sum(up[joint - 1:]), -sum(out[joint - 1:])
+        jac[:, joint] = (d_reach * c1, d_reach * s1, d_up)
+    return point, jac
 
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:

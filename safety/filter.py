@@ -310,9 +310,7 @@ def setpoint_limits(q0: np.ndarray, measured: np.ndarray, margin: float) -> tupl
 
 def _tool_constraints(q0: np.ndarray, cfg: SafetyConfig) -> tuple[np.ndarray, np.ndarray]:
     """(margins h(q0) >= 0 wanted, gradients dh/dq) for ceiling, inner and outer cylinder."""
-    tool, jac = omx.tool_point_and_jacobian(q0)
-    jac = jac[:3]
-    x, y, z = tool
+    (x, y, z), jac = omx.tool_point_jacobian(q0)
     radial = np.array([x - omx.BASE_X, y])
     r = float(np.hypot(*radial))
     dr = (radial @ jac[:2]) / max(r, 1e-9)
@@ -386,12 +384,9 @@ class _Problem:
         pair_low[:len(distance)] = np.minimum(floor, distance) - distance  # grad . e_k >= this
         tool_margin, tool_gradient = tool
         tool_low = np.minimum(0.0, tool_margin) - tool_margin
-        for k in range(steps):
-            columns = slice(k * m, (k + 1) * m)
-            A[layout.pair_rows.start + k * cfg.max_pairs:layout.pair_rows.start + (k + 1) * cfg.max_pairs,
-              columns] = pairs
-            A[layout.tool_rows.start + k * TOOL_ROWS:layout.tool_rows.start + (k + 1) * TOOL_ROWS,
-              columns] = tool_gradient
+        every = np.arange(steps)  # step k's pair and tool rows act on q_k alone: block diagonal
+        A[layout.pair_rows].reshape(steps, cfg.max_pairs, steps, m)[every, :, every, :] = pairs
+        A[layout.tool_rows].reshape(steps, TOOL_ROWS, steps, m)[every, :, every, :] = tool_gradient
         self.A = A
 
         step_high = np.tile(step_bound, steps)

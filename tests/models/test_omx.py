@@ -47,6 +47,13 @@ def test_jacobian_matches_finite_differences():
             np.testing.assert_allclose(jac[3:, i], [skew[2, 1], skew[0, 2], skew[1, 0]], atol=1e-8)
 
 
+def test_the_closed_form_tool_point_and_jacobian_match_the_dh_chain():
+    for q in random_configurations(50, seed=2):
+        point, jac = omx.tool_point_jacobian(q)
+        np.testing.assert_allclose(point, omx.forward_kinematics(q)[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(jac, omx.jacobian(q)[:3], atol=1e-12)
+
+
 def test_inverse_kinematics_round_trip_over_the_workspace():
     worst = 0.0
     for q in random_configurations(1000, seed=2):
