@@ -11,6 +11,7 @@ normalizer, target clipping and the noise's decay over epochs. SB3 is a benchmar
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import replace
 from typing import Callable
@@ -21,16 +22,32 @@ from agent.her import HerConfig
 from agent.train import import_env_module, make_env, train
 
 
+class _OutOfTime(Exception):
+    """Raised after an epoch that ends past the wall-clock budget: train() has no budget of its own."""
+
+
 def run_ours(env_id: str, env_kwargs: dict, env_module: str | None, config: HerConfig, target: float,
-             expert: str | None = None, progress: Callable[[str], None] | None = None) -> dict:
+             expert: str | None = None, progress: Callable[[str], None] | None = None,
+             budget_s: float = math.inf) -> dict:
     began = time.perf_counter()
-    _, history = train(env_id, config, env_kwargs, env_module, expert=expert, until=target,
-                       on_epoch=lambda _, h: progress and progress(_epoch_line("mimir", h[-1])))
+    history: list[dict] = []
+
+    def after_epoch(_, so_far: list[dict]) -> None:
+        history[:] = so_far
+        if progress:
+            progress(_epoch_line("mimir", so_far[-1]))
+        if time.perf_counter() - began > budget_s and so_far[-1]["test_success"] < target:
+            raise _OutOfTime
+
+    try:
+        train(env_id, config, env_kwargs, env_module, expert=expert, until=target, on_epoch=after_epoch)
+    except _OutOfTime:
+        pass
     return _result(history, target, time.perf_counter() - began)
 
 
 def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerConfig, target: float,
-            progress: Callable[[str], None] | None = None) -> dict:
+            progress: Callable[[str], None] | None = None, budget_s: float = math.inf) -> dict:
     try:
         from stable_baselines3 import DDPG, HerReplayBuffer
         from stable_baselines3.common.callbacks import BaseCallback
@@ -61,7 +78,8 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
                             "elapsed": time.perf_counter() - began})
             if progress:
                 progress(_epoch_line("sb3", history[-1]))
-            return success < target and len(history) < config.epochs
+            in_time = time.perf_counter() - began <= budget_s
+            return success < target and len(history) < config.epochs and in_time
 
     actions = envs.action_space.shape[0]
     model = DDPG(
@@ -109,12 +127,15 @@ def _epoch_line(who: str, record: dict) -> str:
 
 
 def benchmark(env_id: str, env_kwargs: dict, env_module: str | None, config: HerConfig, target: float = 0.9,
-              expert: str | None = None, progress: Callable[[str], None] | None = None) -> dict:
-    """Both runs, and SB3's cost over ours (a lower bound when only ours reached the target)."""
-    ours = run_ours(env_id, env_kwargs, env_module, config, target, expert, progress)
-    sb3 = run_sb3(env_id, env_kwargs, env_module, replace(config, demo_episodes=0), target, progress)
+              expert: str | None = None, progress: Callable[[str], None] | None = None,
+              budget_s: float = math.inf) -> dict:
+    """Both runs, and SB3's cost over ours (a lower bound when only ours reached the target). Each
+    side stops after the epoch that ends past `budget_s` of wall-clock, or after config.epochs."""
+    ours = run_ours(env_id, env_kwargs, env_module, config, target, expert, progress, budget_s)
+    sb3 = run_sb3(env_id, env_kwargs, env_module, replace(config, demo_episodes=0), target, progress, budget_s)
     ratio = {key: (sb3[key] / ours[key] if ours[key] else None) for key in ("wall_s", "env_steps")}
     return {"env_id": env_id, "target": target, "epochs_budget": config.epochs,
+            "budget_s": None if math.isinf(budget_s) else budget_s,
             "demo_episodes": config.demo_episodes, "mimir": ours, "sb3": sb3,
             "sb3_over_mimir": ratio, "ratio_is_lower_bound": ours["reached"] and not sb3["reached"],
             "both_reached": ours["reached"] and sb3["reached"]}
@@ -127,11 +148,16 @@ def format_table(figures: dict) -> str:
         lines.append(f"{who:>6} {str(r['reached']):>8} {r['epochs']:>7} {r['env_steps']:>12,} "
                      f"{r['wall_s']:>9.0f} {r['best_success']:>6.2f}")
     ratio = figures["sb3_over_mimir"]
-    bound = " (at least: SB3 did not reach it)" if figures["ratio_is_lower_bound"] else ""
+    bound = f" (at least: SB3 did not reach it within {_budget(figures)})" if figures["ratio_is_lower_bound"] else ""
     if not figures["mimir"]["reached"]:
         lines.append(f"mimir did not reach {figures['target']:.0%} test success within "
-                     f"{figures['epochs_budget']} epochs: no ratio")
+                     f"{_budget(figures)}: no ratio")
     else:
         lines.append(f"SB3 / mimir to {figures['target']:.0%} test success: wall-clock {ratio['wall_s']:.2f}x, "
                      f"env steps {ratio['env_steps']:.2f}x{bound}")
     return "\n".join(lines)
+
+
+def _budget(figures: dict) -> str:
+    epochs = f"{figures['epochs_budget']} epochs"
+    return epochs if figures["budget_s"] is None else f"{epochs} or {figures['budget_s'] / 60:.0f} min"

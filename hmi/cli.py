@@ -340,8 +340,10 @@ def _her_config(args: argparse.Namespace):
 def _bench_agent(args: argparse.Namespace) -> int:
     from agent.bench import benchmark, format_table
 
+    budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
     figures = benchmark(args.env, _options(args.env_option), args.env_module, _her_config(args), args.target,
-                        args.expert, progress=lambda line: print(line, file=sys.stderr, flush=True))
+                        args.expert, progress=lambda line: print(line, file=sys.stderr, flush=True),
+                        budget_s=budget_s)
     print(format_table(figures))
     _write_json(args.json, figures)
     return 0
@@ -519,6 +521,8 @@ def _parser() -> argparse.ArgumentParser:
     bench_agent = benches.add_parser("agent", help="this DDPG + HER against Stable-Baselines3's, to a test success")
     _training_options(bench_agent)
     bench_agent.add_argument("--target", type=float, default=0.9, help="test success to reach (default 0.9)")
+    bench_agent.add_argument("--minutes", type=_positive_float,
+                             help="wall-clock budget per learner: each stops after the epoch that ends past it")
     bench_agent.add_argument("--json", type=Path, help="write the figures to this JSON file")
     bench_agent.set_defaults(run=_bench_agent)
 
@@ -575,6 +579,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0 or math.isinf(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
     return value
 
 

@@ -187,6 +187,16 @@ def test_bench_agent_runs_both_learners_to_the_target_on_a_generic_env():
     assert expected in format_table(figures)
 
 
+def test_bench_agent_stops_each_learner_after_the_epoch_past_its_wall_clock_budget():
+    from agent.bench import benchmark, format_table
+
+    config = HerConfig(epochs=5, cycles=2, batches=2, batch_size=16, num_envs=1, episodes_per_cycle=2,
+                       test_episodes=2, seed=1)
+    figures = benchmark("test/PointReach-v0", {}, "point_env", config, target=1.01, budget_s=1e-3)
+    assert figures["mimir"]["epochs"] == figures["sb3"]["epochs"] == 1  # an unreachable target, one epoch each
+    assert figures["budget_s"] == 1e-3 and "5 epochs or 0 min" in format_table(figures)
+
+
 def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path):
     from hmi.cli import main
 
