@@ -389,20 +389,22 @@ class _Problem:
         A[layout.tool_rows].reshape(steps, TOOL_ROWS, steps, m)[every, :, every, :] = tool_gradient
         self.A = A
 
-        step_high = np.tile(step_bound, steps)
-        step_high[-m:] = 0.0  # the plan ends stopped
-        change = np.full(steps * m, accel_bound)
-        first = np.zeros(steps * m)
-        first[:m] = last_step  # d_1 - d_0, with d_0 the arm's present motion
-        low = np.tile(np.minimum(lower_limit, q0) - q0, steps)
-        high = np.tile(np.maximum(upper_limit, q0) - q0, steps)
+        self.lower, self.upper = np.empty(layout.shape[0]), np.full(layout.shape[0], np.inf)
+        low, high = (bound[:layout.n].reshape(steps, m) for bound in (self.lower, self.upper))
+        low[:], high[:] = np.minimum(lower_limit, q0) - q0, np.maximum(upper_limit, q0) - q0
         # following error: q_1 within max_lag of the measured joints, or at least no farther than now
-        low[:m] = np.maximum(low[:m], np.minimum(-max_lag - lag, 0.0))
-        high[:m] = np.minimum(high[:m], np.maximum(max_lag - lag, 0.0))
-        self.lower = np.concatenate([low, -step_high, first - change,
-                                     np.tile(pair_low, steps), np.tile(tool_low, steps)])
-        self.upper = np.concatenate([high, step_high, first + change,
-                                     np.full(steps * (cfg.max_pairs + TOOL_ROWS), np.inf)])
+        low[0] = np.maximum(low[0], np.minimum(-max_lag - lag, 0.0))
+        high[0] = np.minimum(high[0], np.maximum(max_lag - lag, 0.0))
+        increments = slice(layout.n, 2 * layout.n)
+        self.upper[increments].reshape(steps, m)[:] = step_bound
+        self.upper[2 * layout.n - m:2 * layout.n] = 0.0  # the plan ends stopped
+        self.lower[increments] = -self.upper[increments]
+        changes = slice(2 * layout.n, 3 * layout.n)
+        self.lower[changes], self.upper[changes] = -accel_bound, accel_bound
+        self.lower[changes.start:changes.start + m] += last_step  # d_1 - d_0, d_0 the arm's present motion
+        self.upper[changes.start:changes.start + m] += last_step
+        self.lower[layout.pair_rows].reshape(steps, cfg.max_pairs)[:] = pair_low
+        self.lower[layout.tool_rows].reshape(steps, TOOL_ROWS)[:] = tool_low
 
     def satisfied(self, offsets: np.ndarray, tolerance: float) -> bool:
         values = self.A @ offsets

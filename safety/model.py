@@ -3,8 +3,9 @@
 Built once per lever position, one context kept and queried in the loop. `clearances(q)` gives the
 signed distance of every arm geometry pair within the influence distance and its gradient with
 respect to the four arm joints, d' = n_BA . (J_A - J_B), from Drake's closest points and the
-translational Jacobians of the arm bodies at them. Pairs Drake filters by default (adjacent bodies, bodies welded
-together) and the gripper on the lever handle (that is the task) are left out.
+arm's joint axes (a revolute joint's Jacobian column at p is w x (p - o)). Pairs Drake filters by
+default (adjacent bodies, bodies welded together) and the gripper on the lever handle (that is the
+task) are left out.
 """
 
 from __future__ import annotations
@@ -20,14 +21,6 @@ from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import DiagramBuilder
 
 from models import omx, scene
-
-
-@dataclass(frozen=True)
-class _Geometry:
-    name: str
-    slot: int  # which arm body carries it, -1 for the scene
-    rotation: np.ndarray  # its pose in that body's frame
-    translation: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -54,6 +47,17 @@ def _rig_xml(lever_base_x: float) -> str:
     assert count == 1, "models/rig.xml has no lever_base body to place"
     # Drake reads the string with no directory of its own: point it at the real asset folder
     return placed.replace('texturedir="assets"', f'texturedir="{scene.RIG_XML.parent / "assets"}"')
+
+
+def _rotate(rotations: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """Each rotation (k, 3, 3) applied to its vector (k, 3)."""
+    return np.einsum("pij,pj->pi", rotations, vectors)
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Row-wise u x v of (k, 3) arrays (numpy's cross costs three times this on small arrays)."""
+    (u0, u1, u2), (v0, v1, v2) = u.T, v.T
+    return np.column_stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0])
 
 
 def _short(name: str) -> str:
@@ -83,15 +87,19 @@ class SafetyModel:
         inspector = self.scene_graph.model_inspector()
         self._arm_bodies = [self.plant.GetBodyByName(n) for n in scene.ARM_BODIES]
         slot_of_body = {body.index(): slot for slot, body in enumerate(self._arm_bodies)}
-        self._geometry: dict[int, _Geometry] = {}  # by geometry id value
-        by_name = {}
-        for geometry in inspector.GetAllGeometryIds(Role.kProximity):
-            name = _short(inspector.GetName(geometry))
-            by_name[name] = geometry
-            body = self.plant.GetBodyFromFrameId(inspector.GetFrameId(geometry))
-            pose = inspector.GetPoseInFrame(geometry)
-            self._geometry[geometry.get_value()] = _Geometry(
-                name, slot_of_body.get(body.index(), -1), pose.rotation().matrix(), pose.translation())
+        self._locate_joints(slot_of_body)
+        ids = inspector.GetAllGeometryIds(Role.kProximity)
+        # the proximity geometries as rows: by Drake id, their id, name, arm body slot (-1 for the
+        # scene) and pose in that body's frame
+        self._row_of_id = {geometry.get_value(): row for row, geometry in enumerate(ids)}
+        self._ids = list(ids)
+        self._names = [_short(inspector.GetName(geometry)) for geometry in ids]
+        bodies = [self.plant.GetBodyFromFrameId(inspector.GetFrameId(geometry)) for geometry in ids]
+        self._slot = np.array([slot_of_body.get(body.index(), -1) for body in bodies])
+        poses = [inspector.GetPoseInFrame(geometry) for geometry in ids]
+        self._rotation = np.array([pose.rotation().matrix() for pose in poses])
+        self._translation = np.array([pose.translation() for pose in poses])
+        by_name = dict(zip(self._names, ids))
         gripper = [by_name[n] for n in scene.GRIPPER_GEOMS]
         # link2 only turns about the vertical, so its distance to the ground never changes; the two
         # fingers move only with each other
@@ -103,6 +111,21 @@ class SafetyModel:
         for group_a, group_b in filters:
             declaration.ExcludeBetween(GeometrySet(group_a), GeometrySet(group_b))
         self.scene_graph.collision_filter_manager(context).Apply(declaration)
+
+    def _locate_joints(self, slot_of_body: dict) -> None:
+        """Each arm joint's child body, origin and axis in that body's frame (a revolute axis is the same
+        in F and M), and which arm bodies each joint moves (their angular velocity column is its axis)."""
+        joints = [self.plant.GetJointByName(n) for n in scene.ARM_JOINTS]
+        self._joint_child = np.array([slot_of_body[joint.child_body().index()] for joint in joints])
+        on_child = [joint.frame_on_child().GetFixedPoseInBodyFrame() for joint in joints]
+        self._joint_origin = np.array([pose.translation() for pose in on_child])
+        self._joint_axis = np.array([pose.rotation().matrix() @ joint.revolute_axis()
+                                     for pose, joint in zip(on_child, joints)])
+        world = self.plant.world_frame()
+        moved = [np.abs(self.plant.CalcJacobianSpatialVelocity(
+            self.plant_context, JacobianWrtVariable.kQDot, body.body_frame(), np.zeros(3), world, world
+        )[:3, self._arm_index]).sum(axis=0) > 0.5 for body in self._arm_bodies]
+        self._moved_by = np.array(moved, dtype=float)  # (bodies, 4)
 
     def set_configuration(self, q: np.ndarray, gripper: float, lever_angle: float) -> None:
         self._positions[self._arm_index] = q
@@ -125,44 +148,50 @@ class SafetyModel:
         if q is not None:
             self.set_arm(q)
         query = self.plant.get_geometry_query_input_port().Eval(self.plant_context)
-        names, distances, normals, ids = [], [], [], []
-        touches: dict[int, list[tuple[int, np.ndarray, float]]] = {}  # arm body slot -> (pair, point on it, sign)
-        for pair in query.ComputeSignedDistancePairwiseClosestPoints(self.influence):
-            a, b = self._geometry[pair.id_A.get_value()], self._geometry[pair.id_B.get_value()]
-            if a.slot < 0 and b.slot < 0:
-                continue  # scene against scene
-            p_a, p_b, normal, id_a, id_b = pair.p_ACa, pair.p_BCb, pair.nhat_BA_W, pair.id_A, pair.id_B
-            if a.slot < 0:
-                a, b, p_a, p_b, normal, id_a, id_b = b, a, p_b, p_a, -normal, id_b, id_a
-            row = len(names)
-            names.append((a.name, b.name))
-            distances.append(pair.distance)
-            normals.append(normal)
-            ids.append((id_a, id_b))
-            touches.setdefault(a.slot, []).append((row, a.rotation @ p_a + a.translation, 1.0))
-            if b.slot >= 0:
-                touches.setdefault(b.slot, []).append((row, b.rotation @ p_b + b.translation, -1.0))
-        if not names:
+        found = query.ComputeSignedDistancePairwiseClosestPoints(self.influence)
+        row_of = self._row_of_id
+        a = np.array([row_of[pair.id_A.get_value()] for pair in found], dtype=int)
+        b = np.array([row_of[pair.id_B.get_value()] for pair in found], dtype=int)
+        keep = np.flatnonzero((self._slot[a] >= 0) | (self._slot[b] >= 0)) if found else np.zeros(0, dtype=int)
+        if not keep.size:
             return Clearances([], np.zeros(0), np.zeros((0, 4)))
-        gradient = self._gradients(np.array(normals), touches)
+        found = [found[i] for i in keep]
+        a, b = a[keep], b[keep]
+        distance = np.array([pair.distance for pair in found])
+        p_a = np.array([pair.p_ACa for pair in found])
+        p_b = np.array([pair.p_BCb for pair in found])
+        normal = np.array([pair.nhat_BA_W for pair in found])
+        gradient = self._gradients(normal, a, p_a, b, p_b)
         for row in np.flatnonzero(~np.all(np.isfinite(gradient), axis=1)):
-            gradient[row] = self._numeric_gradient(*ids[row])  # touching: Drake has no normal to give
-        return Clearances(names, np.array(distances), gradient)
+            gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
+        flip = self._slot[a] < 0  # name the arm geometry first
+        a, b = np.where(flip, b, a), np.where(flip, a, b)
+        return Clearances([(self._names[i], self._names[j]) for i, j in zip(a, b)], distance, gradient)
 
-    def _gradients(self, normals: np.ndarray, touches: dict) -> np.ndarray:
-        """n . (J_A(p_A) - J_B(p_B)) for every pair: one translational Jacobian per arm body, at all
-        the closest points on it."""
-        gradient = np.zeros((len(normals), 4))
-        world = self.plant.world_frame()
-        for slot, found in touches.items():
-            rows = np.array([row for row, _, _ in found])
-            points = np.array([point for _, point, _ in found]).T  # 3 x k, in the body's frame
-            signs = np.array([sign for _, _, sign in found])
-            jac = self.plant.CalcJacobianTranslationalVelocity(
-                self.plant_context, JacobianWrtVariable.kQDot, self._arm_bodies[slot].body_frame(), points,
-                world, world)[:, self._arm_index].reshape(len(rows), 3, 4)
-            np.add.at(gradient, rows, signs[:, None] * np.einsum("pi,pij->pj", normals[rows], jac))
+    def _gradients(self, normal: np.ndarray, a: np.ndarray, p_a: np.ndarray, b: np.ndarray, p_b: np.ndarray
+                   ) -> np.ndarray:
+        """n . (J_A(p_A) - J_B(p_B)) for every pair (closest points p_A, p_B in their geometries'
+        frames). The column of revolute joint j (axis w_j through o_j) at a world point p of a body
+        it moves is w_j x (p - o_j), so n . column = (p x n) . w_j - n . (w_j x o_j)."""
+        count = len(normal)
+        geometry = np.concatenate([a, b])
+        on_arm = np.flatnonzero(self._slot[geometry] >= 0)
+        geometry, slot = geometry[on_arm], self._slot[geometry[on_arm]]
+        signed = np.vstack([normal, -normal])[on_arm]  # B's points move the distance the other way
+        rotation, translation = self._body_poses()
+        in_body = _rotate(self._rotation[geometry], np.vstack([p_a, p_b])[on_arm]) + self._translation[geometry]
+        world = _rotate(rotation[slot], in_body) + translation[slot]
+        origins = _rotate(rotation[self._joint_child], self._joint_origin) + translation[self._joint_child]
+        axes = _rotate(rotation[self._joint_child], self._joint_axis)
+        along = _cross(world, signed) @ axes.T - signed @ _cross(axes, origins).T
+        gradient = np.zeros((count, 4))
+        np.add.at(gradient, np.concatenate([np.arange(count)] * 2)[on_arm], along * self._moved_by[slot])
         return gradient
+
+    def _body_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World rotations (bodies, 3, 3) and translations (bodies, 3) of the arm bodies."""
+        poses = [self.plant.EvalBodyPoseInWorld(self.plant_context, body) for body in self._arm_bodies]
+        return np.array([pose.rotation().matrix() for pose in poses]), np.array([pose.translation() for pose in poses])
 
     def _numeric_gradient(self, a, b, step: float = 1e-5) -> np.ndarray:
         """Central differences of one pair's signed distance over the arm joints."""

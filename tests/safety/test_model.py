@@ -1,0 +1,40 @@
+"""The safety model's signed distances and their gradients with respect to the arm joints."""
+
+import numpy as np
+import pytest
+
+from models import omx
+from safety.model import SafetyModel
+
+STEP = 1e-6  # rad, for central differences
+
+
+@pytest.fixture(scope="module")
+def model():
+    return SafetyModel(influence=0.3)
+
+
+def _distances(model: SafetyModel, q: np.ndarray) -> dict:
+    found = model.clearances(q)
+    return dict(zip(found.pairs, found.distance))
+
+
+def test_distance_gradients_match_central_differences_of_the_distances(model):
+    rng = np.random.default_rng(7)
+    errors = []
+    for _ in range(25):
+        q = np.clip(omx.HOME + rng.normal(0.0, 0.5, 4), omx.LOWER + 0.1, omx.UPPER - 0.1)
+        model.set_configuration(q, omx.GRIPPER_RANGE[1], rng.uniform(-0.5, 0.5))
+        found = model.clearances(q)
+        numeric = np.zeros_like(found.gradient)
+        for joint in range(4):
+            step = np.eye(4)[joint] * STEP
+            ahead, behind = _distances(model, q + step), _distances(model, q - step)
+            numeric[:, joint] = [(ahead[p] - behind[p]) / (2 * STEP) for p in found.pairs]
+        apart = found.distance > 1e-3  # touching pairs take the numeric gradient anyway
+        errors.append(np.abs(found.gradient[apart] - numeric[apart]).max(axis=1))
+    errors = np.concatenate(errors)
+    assert len(errors) > 200  # the arm against itself and the scene, not a handful of pairs
+    # half the pairs agree to 1e-7 and nine in ten to 1e-4; Drake's GJK normals for some capsule-box
+    # pairs are off by up to ~0.5 mm/rad, the same for any step
+    assert np.median(errors) < 1e-6 and np.mean(errors < 1e-4) > 0.9 and errors.max() < 2e-3
