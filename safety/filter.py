@@ -52,6 +52,7 @@ SOLVER_SLACK = 5e-4  # m or rad a solver's solution may miss a row by and still 
 QP_SOLVERS = ("daqp", "osqp")
 DAQP_INFINITY = 1e30  # what DAQP takes for an unbounded side
 DAQP_OPTIMAL = 1  # its exit flag for an optimal solution
+UNREACHABLE_MARGIN = 1e-9  # m or rad: a row this close to reachable is kept
 
 
 @dataclass(frozen=True)
@@ -270,10 +271,15 @@ class SafetyFilter:
 
 
 def _solve_daqp(layout: "_Layout", problem: "_Problem", q: np.ndarray) -> tuple[np.ndarray, bool]:
-    """The QP by DAQP: the position rows (the identity) are its simple bounds, and rows bounded on
-    neither side (empty pair slots) are left out."""
-    n = layout.n
-    rows = n + np.flatnonzero(np.isfinite(problem.lower[n:]) | np.isfinite(problem.upper[n:]))
+    """The QP by DAQP: the position rows (the identity) are its simple bounds, and pair and tool rows
+    that no plan within the increment limits can bring to their bound are left out (they cannot
+    bind, and DAQP's set-up costs in proportion to its rows; rows of empty pair slots go with them)."""
+    n, steps = layout.n, layout.cfg.horizon
+    reach = np.cumsum(problem.upper[n:2 * n].reshape(steps, -1), axis=0).ravel()  # |e| <= reach
+    span = np.abs(problem.A) @ reach  # how far each row's value can move from 0
+    can_bind = (problem.lower > -span - UNREACHABLE_MARGIN) | (problem.upper < span + UNREACHABLE_MARGIN)
+    can_bind[n:3 * n] = True  # the increment and change rows, which make the reach
+    rows = n + np.flatnonzero(can_bind[n:])
     bounds = np.concatenate([np.arange(n), rows])
     upper = np.minimum(problem.upper[bounds], DAQP_INFINITY)
     lower = np.maximum(problem.lower[bounds], -DAQP_INFINITY)
