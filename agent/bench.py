@@ -56,8 +56,7 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
         from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
     except ImportError:
         raise ValueError("mimir bench agent needs Stable-Baselines3: pip install 'mimir[bench]'") from None
-    import_env_module(env_module)
-    make = lambda: make_env(env_id, env_kwargs)  # noqa: E731
+    make = _factory(env_id, env_kwargs, env_module)
     envs = (SubprocVecEnv if config.num_envs > 1 else DummyVecEnv)([make] * config.num_envs)
     test_env = make()
     episodes_per_epoch = config.cycles * config.episodes_per_cycle
@@ -85,7 +84,8 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
     model = DDPG(
         "MultiInputPolicy", envs, learning_rate=config.lr_actor, buffer_size=1_000_000,
         batch_size=config.batch_size, tau=1.0 - config.polyak, gamma=config.gamma,
-        train_freq=(1, "episode"), gradient_steps=config.batches,
+        # every env's episode, then the updates (SB3 counts episodes only with one env)
+        train_freq=(_episode_length(test_env), "step"), gradient_steps=config.batches,
         action_noise=NormalActionNoise(np.zeros(actions), config.noise_eps * np.ones(actions)),
         replay_buffer_class=HerReplayBuffer,
         replay_buffer_kwargs={"n_sampled_goal": config.replay_k, "goal_selection_strategy": "future"},
@@ -97,6 +97,25 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
         envs.close()
         test_env.close()
     return _result(history, target, time.perf_counter() - began)
+
+
+def _factory(env_id: str, env_kwargs: dict, env_module: str | None) -> Callable:
+    """An env factory that registers the env first: SB3's subprocesses start fresh interpreters
+    (forkserver), which have not imported the module that registers it."""
+    def make():
+        import_env_module(env_module)
+        return make_env(env_id, env_kwargs)
+    return make
+
+
+def _episode_length(env) -> int:
+    """Steps in one episode of random actions (HER needs episodes of one length)."""
+    env.reset(seed=0)
+    steps, done = 0, False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        steps, done = steps + 1, terminated or truncated
+    return steps
 
 
 def _test(model, env, episodes: int, seed: int) -> float:
@@ -126,27 +145,42 @@ def _epoch_line(who: str, record: dict) -> str:
             f"{record['env_steps']:,} env steps, {record['elapsed']:.0f} s")
 
 
+LEARNERS = ("mimir", "sb3")
+
+
 def benchmark(env_id: str, env_kwargs: dict, env_module: str | None, config: HerConfig, target: float = 0.9,
               expert: str | None = None, progress: Callable[[str], None] | None = None,
-              budget_s: float = math.inf) -> dict:
-    """Both runs, and SB3's cost over ours (a lower bound when only ours reached the target). Each
-    side stops after the epoch that ends past `budget_s` of wall-clock, or after config.epochs."""
-    ours = run_ours(env_id, env_kwargs, env_module, config, target, expert, progress, budget_s)
-    sb3 = run_sb3(env_id, env_kwargs, env_module, replace(config, demo_episodes=0), target, progress, budget_s)
-    ratio = {key: (sb3[key] / ours[key] if ours[key] else None) for key in ("wall_s", "env_steps")}
-    return {"env_id": env_id, "target": target, "epochs_budget": config.epochs,
-            "budget_s": None if math.isinf(budget_s) else budget_s,
-            "demo_episodes": config.demo_episodes, "mimir": ours, "sb3": sb3,
-            "sb3_over_mimir": ratio, "ratio_is_lower_bound": ours["reached"] and not sb3["reached"],
-            "both_reached": ours["reached"] and sb3["reached"]}
+              budget_s: float = math.inf, learners: tuple[str, ...] = LEARNERS) -> dict:
+    """The runs, and SB3's cost over ours when both ran (a lower bound when only ours reached the
+    target). Each stops after the epoch that ends past `budget_s` of wall-clock, or after
+    config.epochs. One learner alone is for redoing one side of a comparison."""
+    unknown = set(learners) - set(LEARNERS)
+    if unknown or not learners:
+        raise ValueError(f"learners must be among {', '.join(LEARNERS)}, got {', '.join(learners) or 'none'}")
+    figures = {"env_id": env_id, "target": target, "epochs_budget": config.epochs,
+               "budget_s": None if math.isinf(budget_s) else budget_s, "demo_episodes": config.demo_episodes}
+    if "mimir" in learners:
+        figures["mimir"] = run_ours(env_id, env_kwargs, env_module, config, target, expert, progress, budget_s)
+    if "sb3" in learners:
+        figures["sb3"] = run_sb3(env_id, env_kwargs, env_module, replace(config, demo_episodes=0), target, progress,
+                                 budget_s)
+    if len(learners) == len(LEARNERS):
+        ours, sb3 = figures["mimir"], figures["sb3"]
+        figures.update({
+            "sb3_over_mimir": {key: (sb3[key] / ours[key] if ours[key] else None) for key in ("wall_s", "env_steps")},
+            "ratio_is_lower_bound": ours["reached"] and not sb3["reached"],
+            "both_reached": ours["reached"] and sb3["reached"]})
+    return figures
 
 
 def format_table(figures: dict) -> str:
     lines = [f"{'':>6} {'reached':>8} {'epochs':>7} {'env steps':>12} {'wall s':>9} {'best':>6}"]
-    for who in ("mimir", "sb3"):
+    for who in (who for who in LEARNERS if who in figures):
         r = figures[who]
         lines.append(f"{who:>6} {str(r['reached']):>8} {r['epochs']:>7} {r['env_steps']:>12,} "
                      f"{r['wall_s']:>9.0f} {r['best_success']:>6.2f}")
+    if "sb3_over_mimir" not in figures:
+        return "\n".join(lines)
     ratio = figures["sb3_over_mimir"]
     bound = f" (at least: SB3 did not reach it within {_budget(figures)})" if figures["ratio_is_lower_bound"] else ""
     if not figures["mimir"]["reached"]:

@@ -338,12 +338,12 @@ def _her_config(args: argparse.Namespace):
 
 
 def _bench_agent(args: argparse.Namespace) -> int:
-    from agent.bench import benchmark, format_table
+    from agent.bench import LEARNERS, benchmark, format_table
 
     budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
     figures = benchmark(args.env, _options(args.env_option), args.env_module, _her_config(args), args.target,
                         args.expert, progress=lambda line: print(line, file=sys.stderr, flush=True),
-                        budget_s=budget_s)
+                        budget_s=budget_s, learners=LEARNERS if args.learner == "both" else (args.learner,))
     print(format_table(figures))
     _write_json(args.json, figures)
     return 0
@@ -521,6 +521,8 @@ def _parser() -> argparse.ArgumentParser:
     bench_agent = benches.add_parser("agent", help="this DDPG + HER against Stable-Baselines3's, to a test success")
     _training_options(bench_agent)
     bench_agent.add_argument("--target", type=float, default=0.9, help="test success to reach (default 0.9)")
+    bench_agent.add_argument("--learner", choices=("both", "mimir", "sb3"), default="both",
+                             help="run one side only (to redo it after a failure); default both")
     bench_agent.add_argument("--minutes", type=_positive_float,
                              help="wall-clock budget per learner: each stops after the epoch that ends past it")
     bench_agent.add_argument("--json", type=Path, help="write the figures to this JSON file")

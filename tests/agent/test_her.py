@@ -197,6 +197,19 @@ def test_bench_agent_stops_each_learner_after_the_epoch_past_its_wall_clock_budg
     assert figures["budget_s"] == 1e-3 and "5 epochs or 0 min" in format_table(figures)
 
 
+def test_bench_agent_runs_sb3_alone_on_subprocess_envs_of_a_module_registered_env():
+    from agent.bench import benchmark, format_table
+
+    # SB3's SubprocVecEnv starts fresh interpreters: they must register the env themselves
+    config = HerConfig(epochs=1, cycles=1, batches=2, batch_size=16, num_envs=2, episodes_per_cycle=2,
+                       test_episodes=2, seed=2)
+    figures = benchmark("test/PointReach-v0", {}, "point_env", config, target=1.01, learners=("sb3",))
+    assert "mimir" not in figures and figures["sb3"]["history"][0]["env_steps"] == 2 * 15
+    assert "SB3 / mimir" not in format_table(figures)
+    with pytest.raises(ValueError, match="learners must be among mimir, sb3"):
+        benchmark("test/PointReach-v0", {}, "point_env", config, learners=("ppo",))
+
+
 def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path):
     from hmi.cli import main
 
