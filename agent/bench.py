@@ -21,28 +21,15 @@ import numpy as np
 from agent.her import HerConfig
 from agent.train import import_env_module, make_env, train
 
-
-class _OutOfTime(Exception):
-    """Raised after an epoch that ends past the wall-clock budget: train() has no budget of its own."""
+LEARNERS = ("mimir", "sb3")
 
 
 def run_ours(env_id: str, env_kwargs: dict, env_module: str | None, config: HerConfig, target: float,
              expert: str | None = None, progress: Callable[[str], None] | None = None,
              budget_s: float = math.inf) -> dict:
     began = time.perf_counter()
-    history: list[dict] = []
-
-    def after_epoch(_, so_far: list[dict]) -> None:
-        history[:] = so_far
-        if progress:
-            progress(_epoch_line("mimir", so_far[-1]))
-        if time.perf_counter() - began > budget_s and so_far[-1]["test_success"] < target:
-            raise _OutOfTime
-
-    try:
-        train(env_id, config, env_kwargs, env_module, expert=expert, until=target, on_epoch=after_epoch)
-    except _OutOfTime:
-        pass
+    _, history = train(env_id, config, env_kwargs, env_module, expert=expert, until=target, budget_s=budget_s,
+                       on_epoch=lambda _, h: progress and progress(_epoch_line("mimir", h[-1])))
     return _result(history, target, time.perf_counter() - began)
 
 
@@ -143,9 +130,6 @@ def _result(history: list[dict], target: float, wall: float) -> dict:
 def _epoch_line(who: str, record: dict) -> str:
     return (f"{who:>5} epoch {record['epoch']:>3}: test success {record['test_success']:.2f}, "
             f"{record['env_steps']:,} env steps, {record['elapsed']:.0f} s")
-
-
-LEARNERS = ("mimir", "sb3")
 
 
 def benchmark(env_id: str, env_kwargs: dict, env_module: str | None, config: HerConfig, target: float = 0.9,

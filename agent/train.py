@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -115,14 +116,15 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
           progress: Callable[[dict], None] | None = None,
           on_epoch: Callable[[Policy, list[dict]], None] | None = None,
           state_dir: Path | None = None, resume: bool = False, expert: str | None = None,
-          until: float | None = None) -> tuple[Policy, list[dict]]:
+          until: float | None = None, budget_s: float = math.inf) -> tuple[Policy, list[dict]]:
     """Train DDPG + HER; `on_epoch(policy, history)` runs after every test epoch (the CLI saves a
     checkpoint there, so a stopped run keeps its latest policy). With `state_dir`, the whole
     training state (networks, optimisers, normalizers, replay buffer, random state, history) is
     written there after every epoch; `resume` continues from it up to `config.epochs` in all.
     With `config.demo_episodes`, `expert` (MODULE:NAME, see load_expert) records them first; they
     are recorded again, identically, on resume. With `until`, training stops after the first epoch
-    whose test success reaches it. Each epoch's record counts the training env steps so far."""
+    whose test success reaches it; with `budget_s`, after the first epoch that ends
+    past that much training time. Each epoch's record counts the training env steps so far."""
     # these networks are small: one thread is faster than two fighting the env workers for the cores
     torch.set_num_threads(1)
     env_kwargs = dict(env_kwargs or {})
@@ -190,7 +192,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                 _save_state(Path(state_dir), agent, buffer, rng, history)
             if on_epoch:
                 on_epoch(_policy(agent, env_id, env_module, env_kwargs, layout, history, expert), history)
-            if until is not None and success >= until:
+            if (until is not None and success >= until) or history[-1]["elapsed"] > budget_s:
                 break
     finally:
         envs.close()
