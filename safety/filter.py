@@ -403,7 +403,7 @@ class _Problem:
         high[0] = np.minimum(high[0], np.maximum(max_lag - lag, 0.0))
         increments = slice(layout.n, 2 * layout.n)
         self.upper[increments].reshape(steps, m)[:] = step_bound
-        self.upper[2 * layout.n - m:2 * layout.n] = 0.0  # the plan ends stopped
+        self.upper[increments.stop - m:increments.stop] = 0.0  # the plan ends stopped
         self.lower[increments] = -self.upper[increments]
         changes = slice(2 * layout.n, 3 * layout.n)
         self.lower[changes], self.upper[changes] = -accel_bound, accel_bound

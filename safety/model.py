@@ -152,7 +152,7 @@ class SafetyModel:
         row_of = self._row_of_id
         a = np.array([row_of[pair.id_A.get_value()] for pair in found], dtype=int)
         b = np.array([row_of[pair.id_B.get_value()] for pair in found], dtype=int)
-        keep = np.flatnonzero((self._slot[a] >= 0) | (self._slot[b] >= 0)) if found else np.zeros(0, dtype=int)
+        keep = np.flatnonzero((self._slot[a] >= 0) | (self._slot[b] >= 0))
         if not keep.size:
             return Clearances([], np.zeros(0), np.zeros((0, 4)))
         found = [found[i] for i in keep]
