@@ -4,8 +4,8 @@ Built once per lever position, one context kept and queried in the loop. `cleara
 signed distance of every arm geometry pair within the influence distance and its gradient with
 respect to the four arm joints, d' = n_BA . (J_A - J_B), from Drake's closest points and the
 arm's joint axes (a revolute joint's Jacobian column at p is w x (p - o)). Pairs Drake filters by
-default (adjacent bodies, bodies welded together) and the gripper on the lever handle (that is the
-task) are left out.
+default (adjacent bodies, bodies welded together), the gripper on the lever handle (that is the
+task) and pairs with no arm geometry in them are left out.
 """
 
 from __future__ import annotations
@@ -86,6 +86,7 @@ class SafetyModel:
     def _classify_geometry(self) -> None:
         inspector = self.scene_graph.model_inspector()
         self._arm_bodies = [self.plant.GetBodyByName(n) for n in scene.ARM_BODIES]
+        self._arm_body_indices = [int(body.index()) for body in self._arm_bodies]
         slot_of_body = {body.index(): slot for slot, body in enumerate(self._arm_bodies)}
         self._locate_joints(slot_of_body)
         ids = inspector.GetAllGeometryIds(Role.kProximity)
@@ -110,6 +111,8 @@ class SafetyModel:
         declaration = CollisionFilterDeclaration()
         for group_a, group_b in filters:
             declaration.ExcludeBetween(GeometrySet(group_a), GeometrySet(group_b))
+        # the lever against its housing is none of the filter's business: only arm pairs are queried
+        declaration.ExcludeWithin(GeometrySet([ids[row] for row in np.flatnonzero(self._slot < 0)]))
         self.scene_graph.collision_filter_manager(context).Apply(declaration)
 
     def _locate_joints(self, slot_of_body: dict) -> None:
@@ -149,14 +152,11 @@ class SafetyModel:
             self.set_arm(q)
         query = self.plant.get_geometry_query_input_port().Eval(self.plant_context)
         found = query.ComputeSignedDistancePairwiseClosestPoints(self.influence)
+        if not found:
+            return Clearances([], np.zeros(0), np.zeros((0, 4)))
         row_of = self._row_of_id
         a = np.array([row_of[pair.id_A.get_value()] for pair in found], dtype=int)
         b = np.array([row_of[pair.id_B.get_value()] for pair in found], dtype=int)
-        keep = np.flatnonzero((self._slot[a] >= 0) | (self._slot[b] >= 0))
-        if not keep.size:
-            return Clearances([], np.zeros(0), np.zeros((0, 4)))
-        found = [found[i] for i in keep]
-        a, b = a[keep], b[keep]
         distance = np.array([pair.distance for pair in found])
         p_a = np.array([pair.p_ACa for pair in found])
         p_b = np.array([pair.p_BCb for pair in found])
@@ -190,8 +190,9 @@ class SafetyModel:
 
     def _body_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """World rotations (bodies, 3, 3) and translations (bodies, 3) of the arm bodies."""
-        poses = [self.plant.EvalBodyPoseInWorld(self.plant_context, body) for body in self._arm_bodies]
-        return np.array([pose.rotation().matrix() for pose in poses]), np.array([pose.translation() for pose in poses])
+        every = self.plant.get_body_poses_output_port().Eval(self.plant_context)  # one call for all bodies
+        matrices = np.array([every[index].GetAsMatrix4() for index in self._arm_body_indices])
+        return matrices[:, :3, :3], matrices[:, :3, 3]
 
     def _numeric_gradient(self, a, b, step: float = 1e-5) -> np.ndarray:
         """Central differences of one pair's signed distance over the arm joints."""
