@@ -13,8 +13,10 @@ with w_1 largest, subject to
     a load holds a joint near its end stop, the other joints' set points lead no further and their
     nominal goes back toward q_m, and the pushed joint's nominal backs off its stop,
   - for every geometry pair within the influence distance, d + grad d . (q_k - q_0) >= d_safe,
-    linearised at q_0 from Drake's signed distances and Jacobians (a pair already closer than
-    d_safe may not get closer); facing the lever handle, d_safe plus how far the handle may be
+    linearised at q_0 from Drake's signed distances and Jacobians; a pair already closer than d_safe
+    must regain a fraction of its shortfall (a discrete-time barrier: merely "no closer" lets the arm
+    creep in, sliding along a curved surface or after a jittering lever reading), or, when no plan
+    can, may at least get no closer; facing the lever handle, d_safe plus how far the handle may be
     from where the lever reading has it,
   - the tool point inside the original's workspace: below the ceiling, outside the inner and
     inside the outer cylinder about joint 1's axis, linearised the same way.
@@ -35,6 +37,7 @@ point it last let through and falls back to the measured joints when the two dis
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, replace
 
@@ -69,6 +72,7 @@ class SafetyConfig:
     acceleration_limit: float = 20.0
     first_step_weight: float = 10.0  # higher makes OSQP's ADMM converge markedly slower
     max_pairs: int = 16  # distance rows reserved per horizon step (the closest pairs win)
+    recovery: float = 0.2  # of its shortfall below d_safe a pair must regain each step
     ceiling: float = 0.456  # m, tool point below this (FACTS §7)
     inner_radius: float = 0.06  # m, tool point outside this cylinder about joint 1's axis
     outer_radius: float = 0.386  # m, and inside this one
@@ -85,6 +89,8 @@ class SafetyConfig:
                 raise ValueError(f"safety setting {name} must be positive, got {getattr(self, name)}")
         if self.solver not in QP_SOLVERS:
             raise ValueError(f"safety solver must be one of {', '.join(QP_SOLVERS)}, got {self.solver!r}")
+        if not 0.0 <= self.recovery < 1.0:
+            raise ValueError(f"safety setting recovery must be in [0, 1), got {self.recovery}")
         if self.influence <= self.d_safe:
             raise ValueError(f"influence ({self.influence} m) must exceed d_safe ({self.d_safe} m)")
 
@@ -194,6 +200,9 @@ class SafetyFilter:
                                                        self.config.tolerance):
                 return quick, False, False
         solution, solved = self._solve(problem, nominal)
+        if not solved and problem.demands_recovery:
+            problem = problem.relaxed()
+            solution, solved = self._solve(problem, nominal)
         if solved and problem.satisfied(solution, SOLVER_SLACK):
             return self.increments(solution), False, False
         return self._backup(), True, not solved
@@ -387,7 +396,10 @@ class _Problem:
         pair_low = np.full(cfg.max_pairs, -np.inf)
         pairs[:len(distance)] = gradient
         lag = q0 - measured
-        pair_low[:len(distance)] = np.minimum(floor, distance) - distance  # grad . e_k >= this
+        shortfall = floor - distance
+        pair_low[:len(distance)] = np.where(shortfall > 0, cfg.recovery * shortfall, shortfall)  # grad . e_k >= this
+        self.demands_recovery = bool(np.any(shortfall > 0)) and cfg.recovery > 0
+        self._pair_rows = layout.pair_rows
         tool_margin, tool_gradient = tool
         tool_low = np.minimum(0.0, tool_margin) - tool_margin
         every = np.arange(steps)  # step k's pair and tool rows act on q_k alone: block diagonal
@@ -411,6 +423,14 @@ class _Problem:
         self.upper[changes.start:changes.start + m] += last_step
         self.lower[layout.pair_rows].reshape(steps, cfg.max_pairs)[:] = pair_low
         self.lower[layout.tool_rows].reshape(steps, TOOL_ROWS)[:] = tool_low
+
+    def relaxed(self) -> "_Problem":
+        """This problem with pairs closer than d_safe asked only to get no closer."""
+        relaxed = copy.copy(self)
+        relaxed.lower = self.lower.copy()
+        relaxed.lower[self._pair_rows] = np.minimum(relaxed.lower[self._pair_rows], 0.0)
+        relaxed.demands_recovery = False
+        return relaxed
 
     def satisfied(self, offsets: np.ndarray, tolerance: float) -> bool:
         values = self.A @ offsets

@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import osqp
 import pytest
@@ -6,7 +8,7 @@ from hypothesis import strategies as st
 
 from models import ArmState, Command, CommandSource, lever, omx
 from safety import SafetyConfig, SafetyFilter
-from safety.filter import QP_SOLVERS, SOLVER_SLACK
+from safety.filter import QP_SOLVERS, SOLVER_SLACK, agent_filter
 from safety.commands import FASTEST, OperatorRates, agent_command, operator_command
 
 PERIOD = 0.05
@@ -132,6 +134,8 @@ def test_bad_commands_and_settings_are_refused(guard):
         SafetyConfig(horizon=1)
     with pytest.raises(ValueError, match="influence"):
         SafetyConfig(influence=0.005, d_safe=0.008)
+    with pytest.raises(ValueError, match="recovery"):
+        SafetyConfig(recovery=1.0)
 
 
 reachable = st.tuples(*(st.floats(float(lo) + 0.05, float(hi) - 0.05) for lo, hi in zip(omx.LOWER, omx.UPPER)))
@@ -223,3 +227,41 @@ def test_an_uncertain_lever_reading_keeps_the_arm_farther_from_the_handle(guard)
     assert uncertain >= min(start, guard.config.d_safe + 0.25 * lever.HANDLE_LENGTH) - 1e-3
     with pytest.raises(ValueError, match="uncertainty"):
         guard.set_lever_angle(0.0, -0.1)
+
+
+def clearance_pushing_past_the_lever(recovery):
+    """Joint 2 driven on at full speed with the wrist 11 mm from a lever leaning toward the arm (the
+    state of `mimir bench safety`'s joint2_limit_high, seed 29, step 30): the smallest clearance of
+    the set points over 100 steps."""
+    guard = agent_filter(lever_base_x=0.2325, action_scale=0.2, period=PERIOD)
+    guard = SafetyFilter(replace(guard.config, recovery=recovery), lever_base_x=0.2325, movable=guard.movable)
+    guard.set_lever_angle(-0.762)
+    q = np.array([0.0, 0.775, 0.155, -1.692])
+    guard.reset(setpoint=q)
+    closest = np.inf
+    for _ in range(100):
+        guard.filter(at(q), agent_command(np.array([0.0, 1.0, 0.0, 0.0]), 0.019, 0.2, PERIOD))
+        q = guard.setpoint
+        closest = min(closest, guard.model.clearances(q).distance.min())
+    return closest
+
+
+def test_a_pair_inside_d_safe_does_not_creep_closer():
+    """"No closer than now", linearised, lets the arm slide along the handle and in, a fraction of a mm
+    a step; the share of its shortfall a pair inside d_safe must regain keeps it out."""
+    d_safe = SafetyConfig().d_safe
+    assert clearance_pushing_past_the_lever(SafetyConfig().recovery) >= d_safe - 0.002
+    assert clearance_pushing_past_the_lever(0.0) < d_safe - 0.004  # the creep it prevents
+
+def test_a_pair_inside_d_safe_is_pushed_back_out(guard):
+    guard.reset()
+    q = omx.HOME.copy()
+    for _ in range(80):  # down to the floor
+        safe, _ = guard.filter(at(q), step([0.0, 0.2, 0.1, 0.1]))
+        q = q + safe.dq
+    cfg = guard.config
+    inside = SafetyFilter(SafetyConfig(solver=cfg.solver, d_safe=cfg.d_safe + 0.004), lever_base_x=0.25)
+    before = inside.model.clearances(q).distance.min()
+    safe, report = inside.filter(at(q), step(np.zeros(4)))  # asked to hold still 4 mm inside its d_safe
+    after = inside.model.clearances(q + safe.dq).distance.min()
+    assert report.intervened and after > before + 0.5 * cfg.recovery * (inside.config.d_safe - before)
