@@ -54,12 +54,6 @@ def _rotate(rotations: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     return np.einsum("pij,pj->pi", rotations, vectors)
 
 
-def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Row-wise u x v of (k, 3) arrays (numpy's cross costs three times this on small arrays)."""
-    (u0, u1, u2), (v0, v1, v2) = u.T, v.T
-    return np.column_stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0])
-
-
 def _short(name: str) -> str:
     return name.split("::")[-1]
 
@@ -128,7 +122,7 @@ class SafetyModel:
         moved = [np.abs(self.plant.CalcJacobianSpatialVelocity(
             self.plant_context, JacobianWrtVariable.kQDot, body.body_frame(), np.zeros(3), world, world
         )[:3, self._arm_index]).sum(axis=0) > 0.5 for body in self._arm_bodies]
-        self._moved_by = np.array(moved, dtype=float)  # (bodies, 4)
+        self._moved_by_or_not = np.array(moved + [np.zeros(4, dtype=bool)], dtype=float)  # (bodies + 1, 4)
 
     def set_configuration(self, q: np.ndarray, gripper: float, lever_angle: float) -> None:
         self._positions[self._arm_index] = q
@@ -172,21 +166,19 @@ class SafetyModel:
                    ) -> np.ndarray:
         """n . (J_A(p_A) - J_B(p_B)) for every pair (closest points p_A, p_B in their geometries'
         frames). The column of revolute joint j (axis w_j through o_j) at a world point p of a body
-        it moves is w_j x (p - o_j), so n . column = (p x n) . w_j - n . (w_j x o_j)."""
+        it moves is w_j x (p - o_j), so n . column = (p x n) . w_j - n . (w_j x o_j). A scene
+        geometry's point (slot -1) is moved by no joint: the last row of `_moved_by_or_not`."""
         count = len(normal)
         geometry = np.concatenate([a, b])
-        on_arm = np.flatnonzero(self._slot[geometry] >= 0)
-        geometry, slot = geometry[on_arm], self._slot[geometry[on_arm]]
-        signed = np.vstack([normal, -normal])[on_arm]  # B's points move the distance the other way
+        slot = self._slot[geometry]
+        signed = np.concatenate([normal, -normal])  # B's points move the distance the other way
         rotation, translation = self._body_poses()
-        in_body = _rotate(self._rotation[geometry], np.vstack([p_a, p_b])[on_arm]) + self._translation[geometry]
+        in_body = _rotate(self._rotation[geometry], np.concatenate([p_a, p_b])) + self._translation[geometry]
         world = _rotate(rotation[slot], in_body) + translation[slot]
         origins = _rotate(rotation[self._joint_child], self._joint_origin) + translation[self._joint_child]
         axes = _rotate(rotation[self._joint_child], self._joint_axis)
-        along = _cross(world, signed) @ axes.T - signed @ _cross(axes, origins).T
-        gradient = np.zeros((count, 4))
-        np.add.at(gradient, np.concatenate([np.arange(count)] * 2)[on_arm], along * self._moved_by[slot])
-        return gradient
+        along = (omx.cross_rows(world, signed) @ axes.T - signed @ omx.cross_rows(axes, origins).T) * self._moved_by_or_not[slot]
+        return along[:count] + along[count:]
 
     def _body_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """World rotations (bodies, 3, 3) and translations (bodies, 3) of the arm bodies."""
