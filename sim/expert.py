@@ -30,6 +30,8 @@ SETTLED_STEPS = 4
 ARRIVED = 0.03  # rad: joints this near their target count as there
 OPENED = CLAMPED_FINGERS + 0.01  # m: the fingers have let go of the handle
 EMPTY_GRIP = 0.004  # m the fingers close past the handle's sides when nothing is between them
+HELD_BACK = 1e-3  # of an action: an applied action this far from the commanded one was cut short
+HELD_WAIT = 25  # steps the turn waits for an arm held back before steering on regardless
 
 
 class Phase(enum.Enum):
@@ -69,6 +71,7 @@ class ScriptedExpert:
     def reset(self, obs: dict) -> None:
         self.target = self._joints(obs)  # the env starts its joint targets at the observed pose
         self._pending: np.ndarray | None = None
+        self._held_back = 0  # steps in a row the action was cut short (by a safety filter)
         self.counter = 0
         self.settled = 0
         self.grasp_pitch = 0.0
@@ -82,7 +85,10 @@ class ScriptedExpert:
 
     # --- acting --------------------------------------------------------------------------------
     def applied(self, action: np.ndarray) -> None:
-        self._pending = np.asarray(action, dtype=float)
+        applied = np.asarray(action, dtype=float)
+        cut = self._pending is not None and bool(np.any(np.abs(applied - self._pending) > HELD_BACK))
+        self._held_back = self._held_back + 1 if cut else 0
+        self._pending = applied
 
     def _integrate_last_action(self) -> None:
         if self._pending is not None:
@@ -162,7 +168,11 @@ class ScriptedExpert:
         return self.grasp_pitch - (angle - self.grasp_angle)
 
     def _turn(self, angle: float, goal: float) -> np.ndarray:
-        # steer the commanded handle angle so the observed one comes to the goal
+        # steer the commanded handle angle so the observed one comes to the goal; while the arm is held
+        # back from where the last command asked, the command waits for it (no wind-up past the goal),
+        # for a while: what holds the arm may be in the way of this pose but not of one further on
+        if 0 < self._held_back <= HELD_WAIT:
+            return self._grasp(self.turn_command, self._turn_pitch(self.turn_command), 0.0)
         error = goal - angle
         self.turn_command = float(np.clip(self.turn_command + np.clip(0.5 * error, -TURN_RATE, TURN_RATE),
                                           goal - MAX_LEAD, goal + MAX_LEAD))
