@@ -323,6 +323,12 @@ def setpoint_limits(q0: np.ndarray, measured: np.ndarray, margin: float) -> tupl
             omx.UPPER - margin - np.maximum(measured - q0, 0.0))
 
 
+def required_clearance(distance: np.ndarray, floor: np.ndarray | float, recovery: float) -> np.ndarray:
+    """The distance each pair must keep at every step of the plan: its floor (d_safe), or, for a pair
+    already inside it, where it is plus `recovery` of its shortfall."""
+    return np.where(distance < floor, distance + recovery * (floor - distance), floor)
+
+
 def _tool_constraints(q0: np.ndarray, cfg: SafetyConfig) -> tuple[np.ndarray, np.ndarray]:
     """(margins h(q0) >= 0 wanted, gradients dh/dq) for ceiling, inner and outer cylinder."""
     (x, y, z), jac = omx.tool_point_jacobian(q0)
@@ -396,9 +402,8 @@ class _Problem:
         pair_low = np.full(cfg.max_pairs, -np.inf)
         pairs[:len(distance)] = gradient
         lag = q0 - measured
-        shortfall = floor - distance
-        pair_low[:len(distance)] = np.where(shortfall > 0, cfg.recovery * shortfall, shortfall)  # grad . e_k >= this
-        self.demands_recovery = bool(np.any(shortfall > 0)) and cfg.recovery > 0
+        pair_low[:len(distance)] = required_clearance(distance, floor, cfg.recovery) - distance  # grad . e_k >= this
+        self.demands_recovery = bool(np.any(distance < floor)) and cfg.recovery > 0
         self._pair_rows = layout.pair_rows
         tool_margin, tool_gradient = tool
         tool_low = np.minimum(0.0, tool_margin) - tool_margin

@@ -15,7 +15,7 @@ import casadi
 import numpy as np
 
 from models import ArmState, Command, CommandSource, omx
-from safety.filter import JOINTS, SafetyFilter, _tool_constraints
+from safety.filter import JOINTS, SafetyFilter, _tool_constraints, required_clearance
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,7 @@ class ReferenceMPC:
         base = guard.model.clearances(q0)
         order = np.argsort(base.distance)[:cfg.max_pairs]
         pairs = [base.pairs[i] for i in order]
-        pair_floor = np.minimum(cfg.d_safe, base.distance[order])
+        pair_floor = required_clearance(base.distance[order], cfg.d_safe, cfg.recovery)
         tool_floor = np.minimum(0.0, _tool_constraints(q0, cfg)[0])
         linear_rows = slice(0, layout.pair_rows.start)
 
