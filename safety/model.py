@@ -177,7 +177,8 @@ class SafetyModel:
         world = _rotate(rotation[slot], in_body) + translation[slot]
         origins = _rotate(rotation[self._joint_child], self._joint_origin) + translation[self._joint_child]
         axes = _rotate(rotation[self._joint_child], self._joint_axis)
-        along = (omx.cross_rows(world, signed) @ axes.T - signed @ omx.cross_rows(axes, origins).T) * self._moved_by_or_not[slot]
+        along = omx.cross_rows(world, signed) @ axes.T - signed @ omx.cross_rows(axes, origins).T
+        along *= self._moved_by_or_not[slot]
         return along[:count] + along[count:]
 
     def _body_poses(self) -> tuple[np.ndarray, np.ndarray]:

@@ -171,11 +171,10 @@ class ScriptedExpert:
         # steer the commanded handle angle so the observed one comes to the goal; while the arm is held
         # back from where the last command asked, the command waits for it (no wind-up past the goal),
         # for a while: what holds the arm may be in the way of this pose but not of one further on
-        if 0 < self._held_back <= HELD_WAIT:
-            return self._grasp(self.turn_command, self._turn_pitch(self.turn_command), 0.0)
-        error = goal - angle
-        self.turn_command = float(np.clip(self.turn_command + np.clip(0.5 * error, -TURN_RATE, TURN_RATE),
-                                          goal - MAX_LEAD, goal + MAX_LEAD))
+        if not 0 < self._held_back <= HELD_WAIT:
+            error = goal - angle
+            self.turn_command = float(np.clip(self.turn_command + np.clip(0.5 * error, -TURN_RATE, TURN_RATE),
+                                              goal - MAX_LEAD, goal + MAX_LEAD))
         return self._grasp(self.turn_command, self._turn_pitch(self.turn_command), 0.0)
 
     def _grasp(self, angle: float, pitch: float, back_off: float) -> np.ndarray:

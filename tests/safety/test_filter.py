@@ -253,6 +253,7 @@ def test_a_pair_inside_d_safe_does_not_creep_closer():
     assert clearance_pushing_past_the_lever(SafetyConfig().recovery) >= d_safe - 0.002
     assert clearance_pushing_past_the_lever(0.0) < d_safe - 0.004  # the creep it prevents
 
+
 def test_a_pair_inside_d_safe_is_pushed_back_out(guard):
     guard.reset()
     q = omx.HOME.copy()
