@@ -122,9 +122,10 @@ def tool_point_jacobian(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross products of (P, 3) arrays (numpy's np.cross is slow on small inputs)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    return a[:, _NEXT] * b[:, _AFTER_NEXT] - a[:, _AFTER_NEXT] * b[:, _NEXT]
+
+
+_NEXT, _AFTER_NEXT = [1, 2, 0], [2, 0, 1]  # component i of a x b is a[i+1] b[i+2] - a[i+2] b[i+1]
 
 
 def inverse_kinematics(position: np.ndarray, pitch: float, seed: np.ndarray | None = None) -> np.ndarray:

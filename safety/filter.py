@@ -38,6 +38,7 @@ point it last let through and falls back to the measured joints when the two dis
 from __future__ import annotations
 
 import copy
+import gc
 import time
 from dataclasses import dataclass, replace
 
@@ -56,6 +57,7 @@ QP_SOLVERS = ("daqp", "osqp")
 DAQP_INFINITY = 1e30  # what DAQP takes for an unbounded side
 DAQP_OPTIMAL = 1  # its exit flag for an optimal solution
 UNREACHABLE_MARGIN = 1e-9  # m or rad: a row this close to reachable is kept
+HANDLE = scene.Touches.LEVER_HANDLE.value  # the geometry that may be nearer by the lever reading's uncertainty
 
 
 @dataclass(frozen=True)
@@ -113,7 +115,8 @@ class SafetyFilter:
         self.model = SafetyModel(lever_base_x, influence=self.config.influence)
         self.movable = np.array(movable, dtype=bool)
         self.active = np.flatnonzero(self.movable)  # the QP's variables are these joints only
-        self._layout: _Layout | None = None
+        self._layout = _Layout(self.config, len(self.active))
+        self._steps_into_plan = np.arange(self.config.horizon)[:, None]
         self._solver: osqp.OSQP | None = None
         self._handle_slack = 0.0  # m more than d_safe kept from the lever handle: its angle's uncertainty
         self.reset()
@@ -140,9 +143,18 @@ class SafetyFilter:
 
     # --- the filter --------------------------------------------------------------------------
     def filter(self, state: ArmState, command: Command) -> tuple[Command, SafetyReport]:
+        collecting = gc.isenabled()
+        gc.disable()  # Python's collector (a full pass took 85 ms in the bench's process) runs after, not in, a step
+        try:
+            return self._filter(state, command)
+        finally:
+            if collecting:
+                gc.enable()
+
+    def _filter(self, state: ArmState, command: Command) -> tuple[Command, SafetyReport]:
         began = time.perf_counter()
         nominal = np.asarray(command.dq, dtype=float)
-        if nominal.shape != (JOINTS,) or not np.all(np.isfinite(nominal)):
+        if nominal.shape != (JOINTS,) or not np.isfinite(nominal).all():
             raise ValueError(f"a command needs 4 finite joint increments (rad), got {command.dq!r}")
         nominal = np.where(self.movable, nominal, 0.0)  # joints this filter may not move stay put
         if command.duration <= 0:
@@ -170,7 +182,7 @@ class SafetyFilter:
 
     def _start(self, state: ArmState) -> np.ndarray:
         q = np.asarray(state.q, dtype=float)
-        if self._setpoint is None or np.max(np.abs(self._setpoint - q)) > self.config.resync_tolerance:
+        if self._setpoint is None or np.abs(self._setpoint - q).max() > self.config.resync_tolerance:
             self._setpoint = q.copy()
             self._plan = None
         return self._setpoint
@@ -183,6 +195,8 @@ class SafetyFilter:
         speed = self.config.velocity_limit * dt
         low, high = setpoint_limits(q0, measured, self.config.limit_margin)
         rise, fall = low - q0, high - q0  # rise > 0: the set point must rise; fall < 0: it must fall
+        if rise.max() <= SOLVER_SLACK and fall.min() >= -SOLVER_SLACK:
+            return nominal, np.zeros(JOINTS, dtype=bool)  # every set point inside its limits: the usual case
         rise, fall = np.where(rise > SOLVER_SLACK, rise, 0.0), np.where(fall < -SOLVER_SLACK, fall, 0.0)
         backed = np.where(rise > 0, np.maximum(nominal, np.minimum(rise, speed)), nominal)
         backed = np.where(fall < 0, np.minimum(backed, np.maximum(fall, -speed)), backed)
@@ -219,12 +233,12 @@ class SafetyFilter:
         box, and every later step wants the same direction), so it can pass without a solve."""
         speed = np.where(self.movable, self.config.velocity_limit * dt, 0.0)
         change = self._acceleration_bound(dt)
-        limited = np.clip(np.clip(nominal, self._last_step - change, self._last_step + change), -speed, speed)
+        limited = _clip(_clip(nominal, self._last_step - change, self._last_step + change), -speed, speed)
         return [nominal] if np.array_equal(limited, nominal) else [nominal, limited]
 
     def _then_stop(self, first: np.ndarray, dt: float) -> np.ndarray | None:
         """`first`, then braking as hard as the acceleration limit allows; None if no stop in time."""
-        braked = np.arange(self.config.horizon)[:, None] * self._acceleration_bound(dt)
+        braked = self._steps_into_plan * self._acceleration_bound(dt)
         plan = np.sign(first) * np.maximum(np.abs(first) - braked, 0.0)
         return plan if not plan[-1].any() else None
 
@@ -236,7 +250,7 @@ class SafetyFilter:
     def _acceleration_bound(self, dt: float) -> float:
         """Per-step change of the increment; at least enough to stop from the present speed."""
         cfg = self.config
-        needed = np.max(np.abs(self._last_step)) / (cfg.horizon - 1)
+        needed = np.abs(self._last_step).max() / (cfg.horizon - 1)
         return max(cfg.acceleration_limit * dt * dt, needed)
 
     # --- the QP ---------------------------------------------------------------------------------
@@ -246,11 +260,8 @@ class SafetyFilter:
         max_lag = np.full(JOINTS, cfg.max_lag) if max_lag is None else max_lag
         clearances = self.model.clearances()
         order = np.argsort(clearances.distance)[:cfg.max_pairs]
-        if self._layout is None:
-            self._layout = _Layout(cfg, len(self.active))
         a = self.active
-        faces_handle = np.array([clearances.pairs[i][1] == scene.Touches.LEVER_HANDLE.value for i in order],
-                                dtype=bool)
+        faces_handle = np.array([clearances.pairs[i][1] == HANDLE for i in order], dtype=bool)
         floor = cfg.d_safe + self._handle_slack * faces_handle
         tool_margin, tool_gradient = _tool_constraints(q0, cfg)
         return _Problem(self._layout, a, q0, measured, max_lag[a], np.full(len(a), cfg.velocity_limit * dt),
@@ -313,6 +324,11 @@ def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray
     guard.set_lever_angle(lever_angle, lever_uncertainty)
     safe, report = guard.filter(state, agent_command(action, state.gripper, action_scale, period))
     return agent_action(safe, float(np.clip(action[0], -1.0, 1.0)), action_scale), report
+
+
+def _clip(values: np.ndarray, low, high) -> np.ndarray:
+    """np.clip without its dispatch overhead (a few microseconds a call on 4-vectors, in the hot path)."""
+    return np.minimum(np.maximum(values, low), high)
 
 
 def setpoint_limits(q0: np.ndarray, measured: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -439,4 +455,4 @@ class _Problem:
 
     def satisfied(self, offsets: np.ndarray, tolerance: float) -> bool:
         values = self.A @ offsets
-        return bool(np.all(values >= self.lower - tolerance) and np.all(values <= self.upper + tolerance))
+        return bool((values >= self.lower - tolerance).all() and (values <= self.upper + tolerance).all())

@@ -76,6 +76,7 @@ class SafetyModel:
         self._positions = np.zeros(self.plant.num_positions())
         self._classify_geometry()
         self.set_configuration(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
+        self.clearances()  # Drake's first query sets up its geometry engine (~1 ms): not in a control step
 
     def _classify_geometry(self) -> None:
         inspector = self.scene_graph.model_inspector()
@@ -156,7 +157,7 @@ class SafetyModel:
         p_b = np.array([pair.p_BCb for pair in found])
         normal = np.array([pair.nhat_BA_W for pair in found])
         gradient = self._gradients(normal, a, p_a, b, p_b)
-        for row in np.flatnonzero(~np.all(np.isfinite(gradient), axis=1)):
+        for row in np.flatnonzero(~np.isfinite(gradient).all(axis=1)):
             gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
         flip = self._slot[a] < 0  # name the arm geometry first
         a, b = np.where(flip, b, a), np.where(flip, a, b)

@@ -1,3 +1,4 @@
+import gc
 from dataclasses import replace
 
 import numpy as np
@@ -200,6 +201,33 @@ def test_an_unknown_solver_is_refused_by_name():
 def test_a_command_of_the_wrong_shape_is_refused_by_name(guard):
     with pytest.raises(ValueError, match="4 finite joint increments"):
         guard.filter(at(omx.HOME), step([0.0, 0.1, 0.0]))
+
+
+def test_no_garbage_collection_runs_inside_a_filter_call(guard, monkeypatch):
+    collections, seen_mid_call = [], []
+    clearances = guard.model.clearances
+
+    def clearances_noting_collections(*args):
+        seen_mid_call.append(len(collections))
+        return clearances(*args)
+
+    monkeypatch.setattr(guard.model, "clearances", clearances_noting_collections)
+    guard.reset()
+    state, command = at(omx.HOME), step([0.0, 0.2, 0.1, 0.1])
+    threshold = gc.get_threshold()
+    gc.callbacks.append(lambda phase, info: collections.append(phase))
+    gc.set_threshold(1)  # without the hold, a collection at nearly every allocation
+    try:
+        before = len(collections)
+        guard.filter(state, command)
+        gc.disable()
+        guard.filter(state, command)
+        assert not gc.isenabled()  # a caller's own choice is kept
+    finally:
+        gc.enable()
+        gc.set_threshold(*threshold)
+        gc.callbacks.pop()
+    assert seen_mid_call[0] == before and gc.isenabled()
 
 
 def handle_clearance_after_driving_into_it(guard, uncertainty):
