@@ -258,8 +258,8 @@ class SafetyFilter:
                      max_lag: np.ndarray | None = None) -> "_Problem":
         cfg = self.config
         max_lag = np.full(JOINTS, cfg.max_lag) if max_lag is None else max_lag
-        clearances = self.model.clearances()
-        order = np.argsort(clearances.distance)[:cfg.max_pairs]
+        clearances = self.model.clearances(nearest=cfg.max_pairs)  # closest first
+        order = np.arange(len(clearances.pairs))
         a = self.active
         faces_handle = np.array([clearances.pairs[i][1] == HANDLE for i in order], dtype=bool)
         floor = cfg.d_safe + self._handle_slack * faces_handle

@@ -141,18 +141,22 @@ class SafetyModel:
             self._positions[self._finger_index] = gripper
         self.plant.SetPositions(self.plant_context, self._positions)
 
-    def clearances(self, q: np.ndarray | None = None) -> Clearances:
-        """Every arm pair within the influence distance at q (default: the configuration set last)."""
+    def clearances(self, q: np.ndarray | None = None, nearest: int | None = None) -> Clearances:
+        """Every arm pair within the influence distance at q (default: the configuration set last), or
+        only the `nearest` closest of them, closest first."""
         if q is not None:
             self.set_arm(q)
         query = self.plant.get_geometry_query_input_port().Eval(self.plant_context)
         found = query.ComputeSignedDistancePairwiseClosestPoints(self.influence)
         if not found:
             return Clearances([], np.zeros(0), np.zeros((0, 4)))
+        distance = np.array([pair.distance for pair in found])
+        if nearest is not None:  # the rest need no closest points or gradients
+            order = np.argsort(distance)[:nearest]
+            found, distance = [found[i] for i in order], distance[order]
         row_of = self._row_of_id
         a = np.array([row_of[pair.id_A.get_value()] for pair in found], dtype=int)
         b = np.array([row_of[pair.id_B.get_value()] for pair in found], dtype=int)
-        distance = np.array([pair.distance for pair in found])
         p_a = np.array([pair.p_ACa for pair in found])
         p_b = np.array([pair.p_BCb for pair in found])
         normal = np.array([pair.nhat_BA_W for pair in found])

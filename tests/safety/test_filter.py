@@ -207,9 +207,9 @@ def test_no_garbage_collection_runs_inside_a_filter_call(guard, monkeypatch):
     collections, seen_mid_call = [], []
     clearances = guard.model.clearances
 
-    def clearances_noting_collections(*args):
+    def clearances_noting_collections(*args, **kwargs):
         seen_mid_call.append(len(collections))
-        return clearances(*args)
+        return clearances(*args, **kwargs)
 
     monkeypatch.setattr(guard.model, "clearances", clearances_noting_collections)
     guard.reset()

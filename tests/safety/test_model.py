@@ -38,3 +38,14 @@ def test_distance_gradients_match_central_differences_of_the_distances(model):
     # half the pairs agree to 1e-7 and nine in ten to 1e-4; Drake's GJK normals for some capsule-box
     # pairs are off by up to ~0.5 mm/rad, the same for any step
     assert np.median(errors) < 1e-6 and np.mean(errors < 1e-4) > 0.9 and errors.max() < 2e-3
+
+
+def test_the_nearest_pairs_are_the_closest_of_all_with_the_same_gradients(model):
+    q = np.array([0.0, 0.9, 0.3, 0.2])
+    every = model.clearances(q)
+    nearest = model.clearances(q, nearest=5)
+    order = np.argsort(every.distance)[:5]
+    assert len(every.pairs) > 5
+    assert nearest.pairs == [every.pairs[i] for i in order]
+    assert np.array_equal(nearest.distance, every.distance[order])
+    assert np.array_equal(nearest.gradient, every.gradient[order])
