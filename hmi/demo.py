@@ -24,7 +24,7 @@ from hmi.runlog import RunLog
 from hmi.synthetic import POSES, HandPose, landmarks
 from hmi.zones import Zone, zone_centre
 from models import lever
-from safety.filter import SafetyFilter
+from safety.filter import SafetyFilter, agent_filter
 from sim.arm import SimArm
 from sim.lever_pull import LeverPullConfig
 
@@ -77,10 +77,12 @@ def build_loop(rig: Rig, agent: str = "auto", policy: Path | None = None) -> tup
     """The cooperation loop on a rig, with the one safety filter configuration for both sources."""
     model = getattr(rig.arm, "model", None) or SimArm().model
     actor, agent_name = make_agent(model, agent, policy)
+    settings = LoopSettings()
     safety = SafetyFilter(lever_base_x=rig.lever_x)
-    agent_safety = SafetyFilter(safety.config, lever_base_x=rig.lever_x, movable=(False, True, True, True))
+    # the agent's filter is the one LeverPull trains through: joint 1 held, no faster than its action scale
+    agent_safety = agent_filter(rig.lever_x, LeverPullConfig().action_scale, settings.period)
     loop = CooperationLoop(rig.arm, rig.read_lever, AiControl(actor), safety, agent_safety,
-                           clock=rig.clock, wait=rig.wait, settings=LoopSettings())
+                           clock=rig.clock, wait=rig.wait, settings=settings)
     return loop, agent_name
 
 
