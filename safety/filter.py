@@ -258,15 +258,14 @@ class SafetyFilter:
                      max_lag: np.ndarray | None = None) -> "_Problem":
         cfg = self.config
         max_lag = np.full(JOINTS, cfg.max_lag) if max_lag is None else max_lag
-        clearances = self.model.clearances(nearest=cfg.max_pairs)  # closest first
-        order = np.arange(len(clearances.pairs))
+        clearances = self.model.clearances(nearest=cfg.max_pairs)
         a = self.active
-        faces_handle = np.array([clearances.pairs[i][1] == HANDLE for i in order], dtype=bool)
+        faces_handle = np.array([faces == HANDLE for _, faces in clearances.pairs], dtype=bool)
         floor = cfg.d_safe + self._handle_slack * faces_handle
         tool_margin, tool_gradient = _tool_constraints(q0, cfg)
         return _Problem(self._layout, a, q0, measured, max_lag[a], np.full(len(a), cfg.velocity_limit * dt),
-                        self._acceleration_bound(dt), self._last_step[a], clearances.distance[order], floor,
-                        clearances.gradient[order][:, a], (tool_margin, tool_gradient[:, a]), clearances.closest())
+                        self._acceleration_bound(dt), self._last_step[a], clearances.distance, floor,
+                        clearances.gradient[:, a], (tool_margin, tool_gradient[:, a]), clearances.closest())
 
     def _solve(self, problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:
         """(the QP's offsets, solved)."""

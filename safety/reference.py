@@ -105,10 +105,9 @@ class ReferenceMPC:
         qp_plan, solved = guard._solve(problem, np.where(guard.movable, command.dq, 0.0))
         if not solved:
             qp_plan = np.zeros(layout.n)
-        base = guard.model.clearances(q0)
-        order = np.argsort(base.distance)[:cfg.max_pairs]
-        pairs = [base.pairs[i] for i in order]
-        pair_floor = required_clearance(base.distance[order], cfg.d_safe, cfg.recovery)
+        base = guard.model.clearances(q0, nearest=cfg.max_pairs)  # the pairs the QP has rows for
+        pairs = base.pairs
+        pair_floor = required_clearance(base.distance, cfg.d_safe, cfg.recovery)
         tool_floor = np.minimum(0.0, _tool_constraints(q0, cfg)[0])
         linear_rows = slice(0, layout.pair_rows.start)
 
