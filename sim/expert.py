@@ -13,7 +13,8 @@ import enum
 import numpy as np
 
 from models import lever, omx
-from sim.grasp import CLAMPED_FINGERS, GraspPlanner, perpendicular_pitch
+from sim.grasp import (CLAMPED_FINGERS, CLEARANCE, HELD_HANDLE_CLEARANCE, LIMIT_MARGIN, GraspPlanner,
+                        perpendicular_pitch)
 from sim.lever_pull import LeverPullEnv
 
 APPROACH_BACK_OFF = 0.05  # m short of the handle before going in
@@ -27,11 +28,15 @@ REACH_SPEED = 0.015  # m of tool path a step on the way to the handle
 REACH_TURN = 0.08  # rad of tool pitch a step on the way
 SETTLED = 0.3 * lever.SUCCESS_THRESHOLD  # close enough to let go
 SETTLED_STEPS = 4
+SETTLED_DRIFT = 0.002  # rad a step: a lever still turning this fast has not settled (it runs on once let go)
 ARRIVED = 0.03  # rad: joints this near their target count as there
 OPENED = CLAMPED_FINGERS + 0.01  # m: the fingers have let go of the handle
 EMPTY_GRIP = 0.004  # m the fingers close past the handle's sides when nothing is between them
 HELD_BACK = 1e-3  # of an action: an applied action this far from the commanded one was cut short
 HELD_WAIT = 25  # steps the turn waits for an arm held back before steering on regardless
+# rad the pitch may change, nearest first, to back off as far as asked
+RETREAT_PITCH_CHANGES = sorted(np.arange(-0.5, 0.501, 0.05), key=abs)
+RETREAT_JUMP = 0.3  # rad a joint may move in a retreat step: more is the other elbow branch, not the way back
 
 
 class Phase(enum.Enum):
@@ -77,6 +82,8 @@ class ScriptedExpert:
         self.grasp_pitch = 0.0
         self.grasp_angle = 0.0
         self.turn_command = self._lever_angle(obs)
+        self._last_angle = self.turn_command
+        self.released_at = self.target  # where the gripper let go of the handle
         gripping = obs["observation"][0] < CLAMPED_FINGERS + 0.002
         self.phase = Phase.TURN if gripping else Phase.REACH
         if gripping:
@@ -100,6 +107,7 @@ class ScriptedExpert:
         self._integrate_last_action()
         goal = float(obs["desired_goal"][0])
         angle = self._lever_angle(obs)
+        drift, self._last_angle = abs(angle - self._last_angle), angle
         gripper, wanted = 0.0, self.target
         if self.phase is Phase.REACH:
             gripper = 1.0
@@ -129,19 +137,21 @@ class ScriptedExpert:
                 self._enter(Phase.REACH)  # the fingers closed on nothing: the grasp missed, try again
                 return self._command(1.0, self.target)
             wanted = self._turn(angle, goal)
-            self.settled = self.settled + 1 if abs(angle - goal) < SETTLED else 0
+            self.settled = self.settled + 1 if abs(angle - goal) < SETTLED and drift < SETTLED_DRIFT else 0
             if self.settled >= SETTLED_STEPS:
                 self._enter(Phase.RELEASE)
         elif self.phase is Phase.RELEASE:
             gripper = 1.0  # the env may hold the gripper shut for a while: wait until it opens
             if self.counter >= RELEASE_STEPS and obs["observation"][0] > OPENED:
+                self.released_at = self.target.copy()
                 self._enter(Phase.RETREAT)
         elif self.phase is Phase.RETREAT:
             gripper = 1.0
-            back_off = APPROACH_BACK_OFF * min(1.0, self.counter / RETREAT_STEPS)
-            wanted = self._grasp(self.turn_command, self._turn_pitch(self.turn_command), back_off)
+            wanted = self._pulled_back(APPROACH_BACK_OFF * min(1.0, self.counter / RETREAT_STEPS))
             if self.counter >= RETREAT_STEPS:
                 self._enter(Phase.DONE)
+        elif self.phase is Phase.DONE and abs(angle - goal) > lever.SUCCESS_THRESHOLD:
+            self._enter(Phase.REACH)  # the lever ran on after it was let go: take it again
         self.counter += 1
         return self._command(gripper, wanted)
 
@@ -163,6 +173,22 @@ class ScriptedExpert:
         except omx.UnreachableError:
             return goal
 
+    def _pulled_back(self, distance: float) -> np.ndarray:
+        """The pose `distance` straight back along the gripper from where it let go: the way out
+        that does not sweep the fingers across the handle. Where the wrist cannot keep its pitch
+        that far back (bent to its limit over a lever leaning toward the arm), the nearest pitch
+        that can on the same elbow branch."""
+        frame = omx.forward_kinematics(self.released_at)
+        target, pitch = frame[:3, 3] - distance * frame[:3, 0], omx.tool_pitch(self.released_at)
+        for change in RETREAT_PITCH_CHANGES:
+            try:
+                q = omx.inverse_kinematics(target, pitch + change, seed=self.target)
+            except omx.UnreachableError:
+                continue
+            if omx.within_limits(q, LIMIT_MARGIN) and np.abs(q - self.target).max() <= RETREAT_JUMP:
+                return q
+        return self.target
+
     def _turn_pitch(self, angle: float) -> float:
         """The grip is firm, so the gripper turns with the handle."""
         return self.grasp_pitch - (angle - self.grasp_angle)
@@ -170,15 +196,18 @@ class ScriptedExpert:
     def _turn(self, angle: float, goal: float) -> np.ndarray:
         # steer the commanded handle angle so the observed one comes to the goal; while the arm is held
         # back from where the last command asked, the command waits for it (no wind-up past the goal),
-        # for a while: what holds the arm may be in the way of this pose but not of one further on
+        # for a while: what holds the arm may be in the way of this pose but not of one further on.
+        # The lead is capped past the goal only: from a lever further off than that, the command sets
+        # out from where the lever is
         if not 0 < self._held_back <= HELD_WAIT:
             error = goal - angle
             self.turn_command = float(np.clip(self.turn_command + np.clip(0.5 * error, -TURN_RATE, TURN_RATE),
-                                              goal - MAX_LEAD, goal + MAX_LEAD))
-        return self._grasp(self.turn_command, self._turn_pitch(self.turn_command), 0.0)
+                                              min(goal - MAX_LEAD, angle), max(goal + MAX_LEAD, angle)))
+        return self._grasp(self.turn_command, self._turn_pitch(self.turn_command), 0.0, HELD_HANDLE_CLEARANCE)
 
-    def _grasp(self, angle: float, pitch: float, back_off: float) -> np.ndarray:
-        found = self.planner.configuration(angle, pitch, back_off, fingers=CLAMPED_FINGERS, seed=self.target)
+    def _grasp(self, angle: float, pitch: float, back_off: float, handle_clearance: float = CLEARANCE) -> np.ndarray:
+        found = self.planner.configuration(angle, pitch, back_off, fingers=CLAMPED_FINGERS, seed=self.target,
+                                           handle_clearance=handle_clearance)
         return self.target if found is None else found[0]
 
     def _command(self, gripper: float, wanted: np.ndarray) -> np.ndarray:

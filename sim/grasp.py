@@ -24,6 +24,9 @@ PITCH_WINDOW = (-0.5, 1.6)  # rad, pitches worth trying
 PITCH_STEP = 0.05
 LIMIT_MARGIN = 0.035  # rad kept from the joint limits, so a safety filter's limit margin never blocks a grasp
 CLEARANCE = 0.016  # m kept from everything but the handle: more than the safety filter's d_safe
+# m kept from a handle held in the hand by what is not a pad: just over the safety filter's d_safe
+# (turning the handle brings the wrist near it; CLEARANCE there stalls a turn short of its goal)
+HELD_HANDLE_CLEARANCE = 0.013
 
 CLAMPED_FINGERS = HANDLE_HALF_WIDTH - FINGER_INNER_OFFSET  # finger position that just touches
 # m: fingers stopped this near CLAMPED_FINGERS hold the handle; squeezed, they sink up to 4 mm past
@@ -97,7 +100,8 @@ class GraspPlanner:
             model.geom_margin[g] = CLEARANCE
 
     def configuration(self, lever_angle: float, preferred_pitch: float, back_off: float = 0.0,
-                      fingers: float = omx.GRIPPER_RANGE[1], seed: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
+                      fingers: float = omx.GRIPPER_RANGE[1], seed: np.ndarray | None = None,
+                      handle_clearance: float = CLEARANCE) -> tuple[np.ndarray, float] | None:
         """(q, pitch) of the first pitch, nearest the preferred, that reaches the handle without
         touching anything (the pads may touch the handle); None if there is none."""
         grip_point = handle_point(self._lever_base(), lever_angle)
@@ -106,15 +110,17 @@ class GraspPlanner:
                 q = omx.inverse_kinematics(tool_target(grip_point, pitch, back_off), pitch, seed=seed)
             except omx.UnreachableError:
                 continue
-            if omx.within_limits(q, LIMIT_MARGIN) and self.is_clear(q, fingers, lever_angle):
+            if omx.within_limits(q, LIMIT_MARGIN) and self.is_clear(q, fingers, lever_angle, handle_clearance):
                 return q, float(pitch)
         return None
 
     def _lever_base(self) -> np.ndarray:
         return self.rig.body_pos[self._lever_body].copy()
 
-    def is_clear(self, q: np.ndarray, fingers: float, lever_angle: float) -> bool:
-        """True when no arm geometry comes within CLEARANCE of anything but the pads of the handle."""
+    def is_clear(self, q: np.ndarray, fingers: float, lever_angle: float,
+                 handle_clearance: float = CLEARANCE) -> bool:
+        """True when no arm geometry comes within CLEARANCE of anything, nor within `handle_clearance`
+        of the handle (whose pads may touch it)."""
         self.model.body_pos[self._lever_body] = self.rig.body_pos[self._lever_body]
         self.data.qpos[self._arm_qpos] = q
         self.data.qpos[self._finger_qpos] = fingers
@@ -125,7 +131,7 @@ class GraspPlanner:
             pair = {contact.geom1, contact.geom2}
             if not pair & self._arm_geoms or (pair <= self._arm_geoms and contact.dist >= 0.0):
                 continue  # the margin is for the scene; arm parts may pass near each other
-            if self._handle in pair and pair & self._allowed:
+            if self._handle in pair and (pair & self._allowed or contact.dist >= handle_clearance):
                 continue
             return False
         return True
