@@ -23,7 +23,7 @@ with w_1 largest, subject to
 If the nominal step followed by the quickest stop the limits allow already satisfies all of this,
 the nominal passes unchanged; if the nominal held to the velocity and acceleration limits does, that
 passes (it is then the QP's own optimum). Otherwise the QP is solved, by default with DAQP's dual
-active set from cold (exact; a handful of iterations and about 0.1 ms at this size), or with a
+active set from cold (exact; a handful of iterations and about 0.05 ms at this size), or with a
 persistent, warm-started OSQP (`SafetyConfig(solver="osqp")`, whose ADMM takes 100-500 iterations,
 milliseconds, whenever the active set changes). The solution is checked against the constraints
 before it is trusted. If the QP is infeasible or the solver
@@ -234,7 +234,11 @@ class SafetyFilter:
         speed = np.where(self.movable, self.config.velocity_limit * dt, 0.0)
         change = self._acceleration_bound(dt)
         limited = _clip(_clip(nominal, self._last_step - change, self._last_step + change), -speed, speed)
-        return [nominal] if np.array_equal(limited, nominal) else [nominal, limited]
+        if np.array_equal(limited, nominal):
+            return [nominal]
+        if np.abs(limited - nominal).max() > 3 * self.config.tolerance:
+            return [limited]  # the nominal breaks a limit by more than the check allows (of two clips): it cannot pass
+        return [nominal, limited]
 
     def _then_stop(self, first: np.ndarray, dt: float) -> np.ndarray | None:
         """`first`, then braking as hard as the acceleration limit allows; None if no stop in time."""
@@ -290,21 +294,25 @@ class SafetyFilter:
 
 
 def _solve_daqp(layout: "_Layout", problem: "_Problem", q: np.ndarray) -> tuple[np.ndarray, bool]:
-    """The QP by DAQP: the position rows (the identity) are its simple bounds, and pair and tool rows
-    that no plan within the increment limits can bring to their bound are left out (they cannot
-    bind, and DAQP's set-up costs in proportion to its rows; rows of empty pair slots go with them)."""
+    """The QP by DAQP, in the scaled increments z (offsets e = C z, see _Layout), where the cost is
+    |z|^2 / 2 + (C'q) z: the increment rows are DAQP's simple bounds, and its set-up (a Cholesky
+    factor R of the Hessian, then A R^-1) is trivial on the identity: 13 us a call here, against 44 us
+    on H. Rows that no plan within the increment limits can bring to their bound are left out (they
+    cannot bind, and DAQP's time grows with its rows; rows of empty pair slots go with them)."""
     n, steps = layout.n, layout.cfg.horizon
-    reach = np.cumsum(problem.upper[n:2 * n].reshape(steps, -1), axis=0).ravel()  # |e| <= reach
+    increments = slice(n, 2 * n)
+    reach = np.cumsum(problem.upper[increments].reshape(steps, -1), axis=0).ravel()  # |e| <= reach
     span = np.abs(problem.A) @ reach  # how far each row's value can move from 0
     can_bind = (problem.lower > -span - UNREACHABLE_MARGIN) | (problem.upper < span + UNREACHABLE_MARGIN)
-    can_bind[n:3 * n] = True  # the increment and change rows, which make the reach
-    rows = n + np.flatnonzero(can_bind[n:])
-    bounds = np.concatenate([np.arange(n), rows])
-    upper = np.minimum(problem.upper[bounds], DAQP_INFINITY)
-    lower = np.maximum(problem.lower[bounds], -DAQP_INFINITY)
-    x, _, exitflag, _ = daqp.solve(layout.H, q, problem.A[rows], upper, lower)
+    can_bind[increments] = False  # the simple bounds
+    can_bind[2 * n:3 * n] = True  # the change rows
+    rows = np.flatnonzero(can_bind)
+    scale = layout.increment_scale
+    upper = np.minimum(np.concatenate([problem.upper[increments] * scale, problem.upper[rows]]), DAQP_INFINITY)
+    lower = np.maximum(np.concatenate([problem.lower[increments] * scale, problem.lower[rows]]), -DAQP_INFINITY)
+    z, _, exitflag, _ = daqp.solve(layout.identity, layout.C.T @ q, problem.A[rows] @ layout.C, upper, lower)
     solved = exitflag == DAQP_OPTIMAL
-    return (np.asarray(x) if solved else np.zeros(n)), solved
+    return (layout.C @ z if solved else np.zeros(n)), solved
 
 
 def agent_filter(lever_base_x: float, action_scale: float, period: float,
@@ -376,6 +384,11 @@ class _Layout:
         self._difference = difference
         self.H = 2.0 * difference.T @ (self._weights[:, None] * difference)  # the cost's Hessian
         self.P = sparse.csc_matrix(self.H)
+        # H = R'R with R = diag(s) D, s = sqrt(2 w): in z = R e (increments scaled by s) the cost's
+        # Hessian is the identity; e = C z, C = D^-1 diag(1/s) (D^-1 sums the increments up)
+        self.increment_scale = np.sqrt(2.0 * self._weights)
+        self.C = np.kron(np.tril(np.ones((steps, steps))), eye) / self.increment_scale
+        self.identity = np.eye(self.n)
         self.pair_rows = slice(3 * self.n, 3 * self.n + steps * cfg.max_pairs)
         self.tool_rows = slice(self.pair_rows.stop, self.pair_rows.stop + steps * TOOL_ROWS)
         self.template = np.vstack([np.eye(self.n), difference, second,
