@@ -22,6 +22,7 @@ from sim.lever_pull import LeverPullEnv
 
 ADVERSARIAL_STEPS = 120  # steps of an adversarial episode (6 s): long enough to hit anything
 ENCODER_TICK = 2 * math.pi / 4096  # rad: a joint this near its limit has reached it
+SLOWEST_KEPT = 10  # slowest filter calls the report names
 
 
 @dataclass
@@ -195,7 +196,7 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
         if progress:
             progress(f"CasADi reference on {reference_samples} sampled states")
         gap = linearisation_gap(reference_samples, seed)
-    results, latency, distributions = {}, [], {}
+    results, latency, distributions, slowest = {}, [], {}, []
     for stream in streams(policy):
         results[stream.name] = {}
         for mode in ("raw", "filtered"):
@@ -203,19 +204,32 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
             for episode in range(episodes):
                 records.append(run_episode(stream, mode == "filtered", seed + episode, solver))
                 latency += records[-1]["latency"]
+                slowest = _slowest_calls(slowest, records[-1]["latency"], stream.name, seed + episode)
                 if progress:
                     progress(f"{stream.name} {mode} {episode + 1}/{episodes}")
             results[stream.name][mode] = summarise(records)
+            if mode == "filtered":
+                results[stream.name][mode]["latency_ms"] = _percentiles(
+                    np.concatenate([r["latency"] for r in records]) * 1e3)
             distributions.setdefault(stream.name, {})[mode] = {
                 "min_clearance_m": [r["min_clearance"] for r in records],
                 "collision_steps": [r["collision_steps"] for r in records]}
     lat = np.array(latency) * 1e3
     return {"scenarios": results, "solver": solver, "linearisation_gap": gap, "distributions": distributions,
-            "latency_samples_ms": lat.tolist(),
-            "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-                           "max": float(lat.max())},
+            "latency_samples_ms": lat.tolist(), "latency_ms": _percentiles(lat), "slowest_calls": slowest,
             "not_run": {} if policy else {"policy_measured": "no policy given, and none shipped",
                                           "policy_estimated": "no policy given, and none shipped"}}
+
+
+def _percentiles(ms: np.ndarray) -> dict:
+    return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+
+
+def _slowest_calls(kept: list[dict], latency: list[float], scenario: str, seed: int) -> list[dict]:
+    """The SLOWEST_KEPT slowest filter calls so far, with where they happened (to replay them)."""
+    calls = [{"scenario": scenario, "seed": seed, "step": step, "ms": seconds * 1e3}
+             for step, seconds in enumerate(latency)]
+    return sorted(kept + calls, key=lambda call: -call["ms"])[:SLOWEST_KEPT]
 
 
 def format_table(figures: dict) -> str:

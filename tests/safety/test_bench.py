@@ -39,6 +39,12 @@ def test_bench_safety_writes_the_documented_json(tmp_path, capsys, monkeypatch):
                         "backup_used", "infeasible", "episodes"):
                 assert key in metrics
     assert {"p50", "p99", "max"} <= set(figures["latency_ms"])
+    per_scenario = [modes["filtered"]["latency_ms"]["max"] for modes in figures["scenarios"].values()]
+    assert max(per_scenario) == pytest.approx(figures["latency_ms"]["max"])
+    slowest = figures["slowest_calls"]
+    assert len(slowest) == 10 and [c["ms"] for c in slowest] == sorted((c["ms"] for c in slowest), reverse=True)
+    assert slowest[0]["ms"] == pytest.approx(figures["latency_ms"]["max"])
+    assert {c["scenario"] for c in slowest} <= set(figures["scenarios"]) and all(0 <= c["step"] < 8 for c in slowest)
     assert png.stat().st_size > 10_000
     assert "filter latency" in capsys.readouterr().out
 
