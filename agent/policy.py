@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from agent.her import Actor
-
+from models.errors import InvalidValue
 
 SHIPPED = Path(__file__).resolve().parent.parent / "models" / "policies" / "lever_pull"  # LeverPull's policy
 
@@ -75,7 +75,7 @@ class Policy:
         differences = [f"{key}: policy {ours.get(key)}, environment {theirs.get(key)}"
                        for key in sorted(set(ours) | set(theirs)) if ours.get(key) != theirs.get(key)]
         if differences:
-            raise ValueError("this policy does not fit the environment's observations: " + "; ".join(differences))
+            raise InvalidValue("this policy does not fit the environment's observations: " + "; ".join(differences))
 
     def save(self, path: str | Path) -> tuple[Path, Path]:
         weights, meta = _paths(path)
@@ -93,7 +93,7 @@ class Policy:
         weights, meta_path = _paths(path)
         for file in (weights, meta_path):
             if not file.exists():
-                raise ValueError(f"no policy file {file}: give the path of a saved policy (NAME, NAME.pt or NAME.json)")
+                raise InvalidValue(f"no policy file {file}: give the path of a saved policy (NAME, NAME.pt or NAME.json)")
         meta = json.loads(meta_path.read_text())
         tensors = torch.load(weights, weights_only=True)
         layout = meta["layout"]
@@ -108,12 +108,12 @@ def average(policies: list[Policy]) -> Policy:
     epochs: averaged, its weights sit nearer the middle of the flat region the updates wander in,
     as in stochastic weight averaging); the normalizer statistics are the last one's."""
     if not policies:
-        raise ValueError("average needs at least one policy")
+        raise InvalidValue("average needs at least one policy")
     first, last = policies[0], policies[-1]
     for other in policies[1:]:
         same = ("env_id", "layout", "hidden", "layers")
         if any(other.meta.get(k) != first.meta.get(k) for k in same):
-            raise ValueError(f"only policies of one environment and network shape average; they differ in "
+            raise InvalidValue(f"only policies of one environment and network shape average; they differ in "
                              f"{[k for k in same if other.meta.get(k) != first.meta.get(k)]}")
     states = [p.actor.state_dict() for p in policies]
     actor = copy.deepcopy(last.actor)

@@ -16,6 +16,7 @@ import torch
 
 from agent.her import DDPG, EpisodeBuffer, HerConfig
 from agent.policy import Policy, observation_layout, wilson_interval
+from models.errors import InvalidValue
 
 
 def import_env_module(module: str | None) -> None:
@@ -24,14 +25,14 @@ def import_env_module(module: str | None) -> None:
         try:
             importlib.import_module(module)
         except ImportError as error:
-            raise ValueError(f"cannot import the environment module {module!r} ({error})") from None
+            raise InvalidValue(f"cannot import the environment module {module!r} ({error})") from None
 
 
 def make_env(env_id: str, env_kwargs: dict):
     try:
         return gym.make(env_id, **env_kwargs)
     except gym.error.Error as error:
-        raise ValueError(f"cannot make environment {env_id!r} ({error}); give the module that registers it "
+        raise InvalidValue(f"cannot make environment {env_id!r} ({error}); give the module that registers it "
                          f"with --env-module") from None
 
 
@@ -71,7 +72,7 @@ def rollout(envs, act: Callable[[dict], np.ndarray], seed: int | None = None,
                       if not k.startswith("_") and np.asarray(v).dtype.kind in "biuf" and np.ndim(v) == 1})
         if np.any(terminated | truncated):
             if not np.all(terminated | truncated):
-                raise ValueError("HER needs episodes of one length: the envs did not all end together")
+                raise InvalidValue("HER needs episodes of one length: the envs did not all end together")
             success = np.asarray(info.get("is_success", np.zeros(len(action))), dtype=float)
             break
     keys = set.intersection(*(set(i) for i in infos))
@@ -87,7 +88,7 @@ def load_expert(spec: str) -> Callable:
     try:
         return getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError, ValueError) as error:
-        raise ValueError(f"cannot load the expert {spec!r} ({error}); give MODULE:NAME, "
+        raise InvalidValue(f"cannot load the expert {spec!r} ({error}); give MODULE:NAME, "
                          f"e.g. sim.expert:ScriptedExpert") from None
 
 
@@ -108,7 +109,7 @@ def demonstrations(env_id: str, env_kwargs: dict, make_expert: Callable, episode
                 return kept
     finally:
         envs.close()
-    raise ValueError(f"the expert succeeded in {len(kept)} of {2 * episodes} episodes, fewer than the "
+    raise InvalidValue(f"the expert succeeded in {len(kept)} of {2 * episodes} episodes, fewer than the "
                      f"{episodes} demonstrations asked for; ask for fewer or use a better expert")
 
 
@@ -138,7 +139,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     demo_buffer, recording_began = None, time.perf_counter()
     if config.demo_episodes:
         if not expert:
-            raise ValueError("demo_episodes needs an expert (MODULE:NAME, e.g. sim.expert:ScriptedExpert)")
+            raise InvalidValue("demo_episodes needs an expert (MODULE:NAME, e.g. sim.expert:ScriptedExpert)")
         demos = demonstrations(env_id, env_kwargs, load_expert(expert), config.demo_episodes,
                                seed=10_000_000 + 1000 * config.seed)
         demo_buffer = EpisodeBuffer(len(demos), demos[0]["action"].shape[1], dims, list(demos[0]["info"]))
@@ -152,7 +153,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     first_epoch = 0
     if resume:
         if state_dir is None or not (Path(state_dir) / "progress.json").exists():
-            raise ValueError(f"nothing to resume in {state_dir}: train with a state folder first")
+            raise InvalidValue(f"nothing to resume in {state_dir}: train with a state folder first")
         buffer, history, first_epoch = _load_state(Path(state_dir), agent, rng, config, dims)
     began = time.perf_counter() - (history[-1]["elapsed"] if history else recording)
     try:

@@ -17,9 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models import ArmState, Command, CommandSource, LeverReading, lever, omx
-from safety.commands import FASTEST, OperatorRates, agent_action, agent_command, operator_command
-from sim.lever_pull import LeverPullConfig, observe
+from models import ArmState, Command, CommandSource, LeverReading, omx, task
+from safety.commands import FASTEST, OperatorRates, operator_command
 
 ALIGNED = 0.005  # m of |y_EF - y_lever| that counts as aligned
 PRECISION_RANGE = 0.05  # m: within this, align at the slow rate
@@ -54,20 +53,26 @@ class Phase(enum.Enum):
 
 @dataclass(frozen=True)
 class AiConfig:
+    """AI control's settings; the task's (period, action scales, start noise) are the ones the policy
+    was trained with (models.task)."""
+
     settle_time: float = 0.5  # s the lever must stay within the threshold to count as success
-    time_limit: float = 20.0  # s the agent gets (LeverPull's episode: 400 steps at 20 Hz)
+    time_limit: float = task.TIME_LIMIT  # s the agent gets: one LeverPull episode
+    period: float = task.CONTROL_PERIOD
+    action_scale: float = task.ACTION_SCALE
+    gripper_action_scale: float = task.GRIPPER_ACTION_SCALE
+    home_noise: float = task.HOME_NOISE
 
 
 class AiControl:
     """One tick at a time: `command(state, reading, goal, now) -> Command` (nominal; the loop filters
     it and reports the filtered one back with `applied`)."""
 
-    def __init__(self, agent, env_config: LeverPullConfig | None = None, config: AiConfig | None = None):
+    def __init__(self, agent, config: AiConfig | None = None):
         self.agent = agent
-        self.env_config = env_config or LeverPullConfig()
         self.config = config or AiConfig()
-        self.period = self.env_config.control_period
-        self._gripper_step = self.env_config.gripper_action_scale * (omx.GRIPPER_RANGE[1] - omx.GRIPPER_RANGE[0])
+        self.period = self.config.period
+        self._gripper_step = task.gripper_step(self.config.gripper_action_scale)
         self.reset()
 
     def reset(self) -> None:
@@ -116,7 +121,7 @@ class AiControl:
     def applied(self, command: Command) -> None:
         """The filtered command that went to the arm, so the agent's idea of its targets stays true."""
         if self._last_action is not None and hasattr(self.agent, "applied"):
-            self.agent.applied(agent_action(command, float(self._last_action[0]), self.env_config.action_scale))
+            self.agent.applied(task.command_to_action(command, float(self._last_action[0]), self.config.action_scale))
 
     # --- phases --------------------------------------------------------------------------------
     def _enter(self, phase: Phase, now: float) -> None:
@@ -158,7 +163,7 @@ class AiControl:
         """The nearest pose the policy was trained to start from: joint 1 facing the lever exactly
         (the policy knows the lever only in the arm's plane), joints 2-4 within the training noise
         of home."""
-        spread = START_SPREAD * self.env_config.home_noise
+        spread = START_SPREAD * self.config.home_noise
         start = np.asarray(q, dtype=float).copy()
         start[0] = _bearing(lever_position)
         start[1:] = np.clip(start[1:], omx.HOME[1:] - spread, omx.HOME[1:] + spread)
@@ -170,10 +175,10 @@ class AiControl:
 
     def _observe(self, state: ArmState, reading: LeverReading, goal: float) -> dict:
         tool = omx.forward_kinematics(state.q)[:3, 3]
-        return observe(state, reading.angle, reading.position, tool, goal, self._reference)
+        return task.observe(state, reading.angle, reading.position, tool, goal, self._reference)
 
     def _run(self, state: ArmState, reading: LeverReading, goal: float, now: float) -> Command:
-        if abs(reading.angle - goal) <= lever.SUCCESS_THRESHOLD:
+        if task.is_success(reading.angle, goal):
             self._settled_since = now if self._settled_since is None else self._settled_since
             if now - self._settled_since >= self.config.settle_time - 1e-9:
                 self.success = True
@@ -188,7 +193,7 @@ class AiControl:
         action = np.clip(np.asarray(self.agent.act(self._observe(state, reading, goal)), dtype=float), -1.0, 1.0)
         self._gripper = float(np.clip(self._gripper + action[0] * self._gripper_step, *omx.GRIPPER_RANGE))
         self._last_action = action
-        return agent_command(action, self._gripper, self.env_config.action_scale, self.period)
+        return task.action_to_command(action, self._gripper, self.config.action_scale, self.period)
 
     def _retract(self, state: ArmState, now: float) -> Command:
         """Let go, back away from the handle, go home: each step filtered like any other."""

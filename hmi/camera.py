@@ -14,12 +14,14 @@ from typing import Callable
 
 import numpy as np
 
+from models.errors import DeviceFault
+
 # focal length of the operator camera as a share of the image width (D435 RGB: fx 954.3 px at 1920)
 OPERATOR_FOCAL_SHARE = 954.318 / 1920.0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
 
-class CameraError(RuntimeError):
+class CameraError(DeviceFault):
     """A camera that is missing or stopped delivering; the message names the device and the fix."""
 
 

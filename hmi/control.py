@@ -9,9 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hmi.camera import OPERATOR_FOCAL_SHARE
 from hmi.fsm import State
 from hmi.hand import Hand
-from hmi.camera import OPERATOR_FOCAL_SHARE
 from models import ArmState, Command, CommandSource, omx
 from safety.commands import FASTEST, OperatorRates, operator_command
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from hmi.hand import Gesture
 from hmi.zones import Zone
+from models.errors import InvalidValue
 
 
 class State(enum.Enum):
@@ -56,7 +57,7 @@ class FsmConfig:
 
     def __post_init__(self) -> None:
         if self.confirm_time < 0 or self.max_frame_age <= 0:
-            raise ValueError(f"confirm_time must be >= 0 and max_frame_age > 0 s, got {self}")
+            raise InvalidValue(f"confirm_time must be >= 0 and max_frame_age > 0 s, got {self}")
 
 
 def state_for(gesture: Gesture | None, zone: Zone | None) -> State:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from models.errors import InvalidValue
+
 WRIST = 0
 FINGERS = {"thumb": (1, 2, 3, 4), "index": (5, 6, 7, 8), "middle": (9, 10, 11, 12), "ring": (13, 14, 15, 16),
            "pinky": (17, 18, 19, 20)}
@@ -58,13 +60,13 @@ class Hand:
         if landmarks.shape[-1] == 2:
             landmarks = np.column_stack([landmarks, np.zeros(len(landmarks))])
         if landmarks.shape != (21, 3):
-            raise ValueError(f"a hand has 21 landmarks of (x, y[, z]); got an array of shape {landmarks.shape}")
+            raise InvalidValue(f"a hand has 21 landmarks of (x, y[, z]); got an array of shape {landmarks.shape}")
         if world is not None:
             world = np.asarray(world, dtype=float)
             if world.shape != (21, 3):
-                raise ValueError(f"world landmarks must be 21 points of (x, y, z) m; got shape {world.shape}")
+                raise InvalidValue(f"world landmarks must be 21 points of (x, y, z) m; got shape {world.shape}")
         if handedness not in ("Right", "Left"):
-            raise ValueError(f"handedness must be 'Right' or 'Left', got {handedness!r}")
+            raise InvalidValue(f"handedness must be 'Right' or 'Left', got {handedness!r}")
         return cls(landmarks, world, handedness, float(score))
 
     def as_right_hand(self) -> np.ndarray:

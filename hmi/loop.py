@@ -1,13 +1,13 @@
 """The cooperation loop: camera frame -> hand -> gesture + zone -> state machine -> (operator
 controller | AI control) -> safety filter -> arm, one tick per control period.
 
-Everything the arm does passes `SafetyFilter.filter`; the arm is sent the filter's certified set
-point, never a command of its own. The operator's commands go through a filter that may use all
+Everything the arm does passes `SafetyFilter.filter`; the arm is sent the set point the filtered
+command carries, never a command of its own. The operator's commands go through a filter that may use all
 four joints; the policy's through one with joint 1 held (the policy knows the lever only in the
 arm's plane, so the filter may not turn it out of that plane). Both are the same filter with the
 same configuration; when the policy starts, its filter starts from the measured joints (where the
-policy's targets start), and when it stops the operator's starts from the policy's set point. What each tick saw and did is returned as a `Tick` (the run
-log's record).
+policy's targets start), and when it stops the operator's starts from the policy's set point. What
+each tick saw and did is returned as a `Tick` (the run log's record).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from hmi.fsm import FsmConfig, State, StateMachine
 from hmi.hand import DEFAULT_THRESHOLDS, Gesture, Hand, Thresholds, classify
 from hmi.zones import Zone, zone_of
 from models import Arm, ArmState, Command, LeverReading, lever, omx
+from models.errors import InvalidValue
 from safety.filter import SafetyFilter, SafetyReport
 
 
@@ -82,7 +83,7 @@ class CooperationLoop:
                  safety: SafetyFilter, agent_safety: SafetyFilter, clock: Callable[[], float],
                  wait: Callable[[float], None], settings: LoopSettings | None = None, goal: float = 0.0):
         if agent_safety.movable[0]:
-            raise ValueError("the agent's safety filter must hold joint 1: SafetyFilter(movable=(False, True, True, True))")
+            raise InvalidValue("the agent's safety filter must hold joint 1: SafetyFilter(movable=(False, True, True, True))")
         self.arm, self.read_lever, self.ai = arm, read_lever, ai
         self.safety, self.agent_safety = safety, agent_safety
         self.clock, self.wait = clock, wait
@@ -92,11 +93,12 @@ class CooperationLoop:
         self.goal = self.set_goal(goal)
         self._was_ai = False
         self._policy_was_acting = False
+        self._sent: np.ndarray | None = None  # the set point the arm was last sent
 
     def set_goal(self, angle: float) -> float:
         """The lever's goal angle (rad), as the operator enters it on the panel."""
         if not math.isfinite(angle) or abs(angle) > lever.LEVER_RANGE:
-            raise ValueError(f"goal {math.degrees(angle):.1f} deg is outside the lever's range "
+            raise InvalidValue(f"goal {math.degrees(angle):.1f} deg is outside the lever's range "
                              f"+-{math.degrees(lever.LEVER_RANGE):.0f} deg")
         self.goal = float(angle)
         self.ai.reset()
@@ -110,8 +112,8 @@ class CooperationLoop:
         state = self.fsm.step(gesture, zone, frame.timestamp, now)
         reading = self.read_lever()
         if reading is not None:
-            self.safety.set_lever_angle(reading.angle)
-            self.agent_safety.set_lever_angle(reading.angle)
+            self.safety.set_lever(reading)
+            self.agent_safety.set_lever(reading)
         if state is State.AI_CONTROL:
             nominal = self.ai.command(arm, reading, self.goal, now, self._setpoint(arm))
         else:
@@ -120,15 +122,16 @@ class CooperationLoop:
             distance = hand_distance(frame.hand, frame.width, frame.height, frame.depth) if frame.hand else None
             nominal = self.controller.command(state, arm, distance)
         policy_acting = state is State.AI_CONTROL and self.ai.policy_acting
-        guard, other = (self.agent_safety, self.safety) if policy_acting else (self.safety, self.agent_safety)
+        guard = self.agent_safety if policy_acting else self.safety
         if policy_acting and not self._policy_was_acting:
             guard.reset(setpoint=arm.q)  # the policy's joint targets start at the measured pose, as in training
         elif self._policy_was_acting and not policy_acting:
-            guard.reset(setpoint=other.setpoint)
+            guard.reset(setpoint=self._sent)  # where the policy's filter left the arm
         self._policy_was_acting = policy_acting
         self._was_ai = state is State.AI_CONTROL
         safe, report = guard.filter(arm, nominal)
-        self.arm.move(guard.setpoint, nominal.duration)
+        self._sent = safe.setpoint
+        self.arm.move(safe.setpoint, nominal.duration)
         self.arm.grip(safe.gripper)
         if state is State.AI_CONTROL:
             self.ai.applied(safe)
@@ -141,9 +144,8 @@ class CooperationLoop:
                     collisions=collisions)
 
     def _setpoint(self, arm: ArmState) -> np.ndarray:
-        """Where the arm is being sent: the set point the filter last certified, else the measured joints."""
-        guard = self.agent_safety if self._policy_was_acting else self.safety
-        return guard.setpoint if guard.setpoint is not None else arm.q.copy()
+        """Where the arm is being sent: the set point it was last sent, else the measured joints."""
+        return self._sent.copy() if self._sent is not None else arm.q.copy()
 
     def stop(self) -> None:
         """Hold the arm where it is (on any error, and at the end of a run). An arm whose driver

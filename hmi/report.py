@@ -12,7 +12,8 @@ import numpy as np
 
 from hmi.loop import state_name, visited
 from hmi.runlog import read_log
-from models import lever, omx
+from models import omx, task
+from models.errors import InvalidValue
 
 FIGURES = {
     "path_3d.png": "End-effector path and the lever tip's path in 3D, coloured by time (Fig. 5.5)",
@@ -35,7 +36,7 @@ def load(path: Path) -> dict:
     log = read_log(path)
     ticks = min(len(v) for v in log.values())
     if ticks == 0:
-        raise ValueError(f"{path} holds no complete tick; is it a run log written by mimir?")
+        raise InvalidValue(f"{path} holds no complete tick; is it a run log written by mimir?")
     return {topic: messages[:ticks] for topic, messages in log.items()}
 
 
@@ -98,7 +99,7 @@ def draw(log: dict, out: Path) -> list[Path]:
     side.set_theta_zero_location("N")
     side.scatter(measured, np.full_like(measured, 1.0), c=t, cmap="autumn", s=6, label="lever (measured)")
     final_goal = goal[-1]
-    side.fill_between(np.linspace(final_goal - lever.SUCCESS_THRESHOLD, final_goal + lever.SUCCESS_THRESHOLD, 20),
+    side.fill_between(np.linspace(final_goal - task.SUCCESS_THRESHOLD, final_goal + task.SUCCESS_THRESHOLD, 20),
                       0, 1.1, color="tab:green", alpha=0.3, label="goal threshold")
     side.set_ylim(0, 1.15)
     side.set_yticklabels([])

@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 from mcap.exceptions import McapError
-from mcap.stream_reader import StreamReader
 from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from hmi.loop import Tick
-from models import lever, omx, scene
+from models import lever, omx, task
 
 _NUMBER = {"type": ["number", "null"]}
 _VECTOR = {"type": ["array", "null"], "items": {"type": "number"}}
@@ -33,17 +33,12 @@ TOPICS = {
               "bulb": _FLAG, "success": _FLAG, "reward": _NUMBER, "collisions": _NUMBER},
     "/command/nominal": _COMMAND,
     "/command/filtered": _COMMAND,
-    "/safety": {"intervened": _FLAG, "delta_norm": _NUMBER, "min_clearance": _NUMBER, "closest_pair": _PAIR, "solve_time": _NUMBER, "backup_used": _FLAG, "infeasible": _FLAG},
+    "/safety": {"intervened": _FLAG, "delta_norm": _NUMBER, "min_clearance": _NUMBER, "closest_pair": _PAIR,
+                "solve_time": _NUMBER, "backup_used": _FLAG, "infeasible": _FLAG},
     "/arm": {"q": _VECTOR, "dq": _VECTOR, "gripper": _NUMBER, "tool": _VECTOR, "pitch": _NUMBER},
     "/lever": {"angle_measured": _NUMBER, "position_measured": _VECTOR, "angle_estimated": _NUMBER,
                "position_estimated": _VECTOR, "tip": _VECTOR, "age": _NUMBER},
 }
-HANDLE_LENGTH = float(scene.site_offset("lever_tip")[1][2])  # m from the hinge to the handle's tip
-
-
-def lever_tip(angle: float, hinge: np.ndarray) -> np.ndarray:
-    """The handle's tip: the hinge axis is -Y, so a positive angle leans the tip toward the arm (-X)."""
-    return np.asarray(hinge, dtype=float) + HANDLE_LENGTH * np.array([-math.sin(angle), 0.0, math.cos(angle)])
 
 
 def _plain(value):
@@ -66,7 +61,7 @@ def tick_messages(tick: Tick, success: bool, estimate=None) -> dict[str, dict]:
     reading = tick.lever
     reward = None
     if reading is not None:
-        reward = 0.0 if abs(reading.angle - tick.goal) <= lever.SUCCESS_THRESHOLD else -1.0  # thesis eq. 3.3
+        reward = float(task.reward("sparse", [reading.angle], [tick.goal]))
     command = lambda c: {"dq": c.dq, "gripper": c.gripper, "source": c.source, "duration": c.duration}  # noqa: E731
     report = tick.report
     return {
@@ -85,7 +80,7 @@ def tick_messages(tick: Tick, success: bool, estimate=None) -> dict[str, dict]:
                    "position_measured": reading.position if reading else None,
                    "angle_estimated": estimate[0] if estimate else None,
                    "position_estimated": estimate[1] if estimate else None,
-                   "tip": lever_tip(reading.angle, reading.position) if reading else None,
+                   "tip": lever.handle_tip(reading.position, reading.angle) if reading else None,
                    "age": reading.age(tick.time) if reading else None},
     }
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from hmi.hand import Hand
+from models.errors import InvalidValue
 
 CONFIDENCE = 0.5  # detection and tracking confidence (FACTS §5)
 
@@ -22,7 +23,7 @@ class HandTracker:
     def track(self, rgb: np.ndarray) -> Hand | None:
         """The most confident hand in an RGB image (uint8, height x width x 3), or None."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(f"track() needs an RGB uint8 image of shape (height, width, 3), got "
+            raise InvalidValue(f"track() needs an RGB uint8 image of shape (height, width, 3), got "
                              f"{rgb.dtype} {rgb.shape}")
         result = self._hands.process(np.ascontiguousarray(rgb))
         if not result.multi_hand_landmarks:

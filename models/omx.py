@@ -19,9 +19,10 @@ import math
 import numpy as np
 
 from models import scene
+from models.errors import InvalidValue
 
 
-class UnreachableError(ValueError):
+class UnreachableError(InvalidValue):
     """The asked-for tool pose cannot be reached within the joint limits."""
 
 

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from models.errors import InvalidValue
+
 RIG_XML = Path(__file__).parent / "rig.xml"
 
 ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4")
@@ -171,5 +173,5 @@ def quiet_drake_parser():
 def check_lever_base_x(x: float) -> float:
     low, high = LEVER_BASE_X_RANGE
     if not low <= x <= high:
-        raise ValueError(f"lever base x = {x} m is outside [{low}, {high}] m; choose a value in that range")
+        raise InvalidValue(f"lever base x = {x} m is outside [{low}, {high}] m; choose a value in that range")
     return float(x)

@@ -43,17 +43,21 @@ class Arm(Protocol):
 class LeverSource(str, enum.Enum):
     MEASURED = "measured"
     ESTIMATED = "estimated"
+    VISION = "vision"
     GROUND_TRUTH = "ground_truth"
 
 
 @dataclass(frozen=True)
 class LeverReading:
-    """The lever angle (rad, negative when pointing away from the arm) and hinge position (m, world)."""
+    """The lever angle (rad, negative when pointing away from the arm), hinge position (m, world),
+    who says so, when, and how far the angle may be off (rad, 0 for the potentiometer: half a count
+    moves the handle's tip 0.2 mm)."""
 
     angle: float
     position: np.ndarray
     source: LeverSource
     timestamp: float
+    uncertainty: float = 0.0
 
     def age(self, now: float) -> float:
         return now - self.timestamp
@@ -67,9 +71,11 @@ class CommandSource(str, enum.Enum):
 
 @dataclass(frozen=True)
 class Command:
-    """The desired joint motion over the next control step."""
+    """The desired joint motion over the next control step. A command the safety filter let
+    through carries the set point it certified (q_0 + dq): that is what the arm is sent."""
 
     dq: np.ndarray
     gripper: float
     source: CommandSource
     duration: float
+    setpoint: np.ndarray | None = None

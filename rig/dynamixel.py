@@ -25,8 +25,9 @@ import numpy as np
 from serial import SerialException
 
 from models import ArmState, omx
+from models.errors import DeviceFault, InvalidValue
 from models.profile import ACCEL_SHARE
-from rig import emulator as table
+from rig import control_table as table
 
 JOINT_IDS = (11, 12, 13, 14)
 GRIPPER_ID = 15
@@ -42,7 +43,7 @@ RETRIES = 3
 ERROR_BITS = {0: "input voltage", 2: "overheating", 3: "motor encoder", 4: "electrical shock", 5: "overload"}
 
 
-class DynamixelError(RuntimeError):
+class DynamixelError(DeviceFault):
     """A bus or servo fault; the arm is no longer commanded until reconnected (or rebooted)."""
 
 
@@ -217,10 +218,10 @@ class DynamixelArm:
         self._check_usable()
         q_target = np.asarray(q_target, dtype=float)
         if q_target.shape != (4,) or not np.all(np.isfinite(q_target)) or not omx.within_limits(q_target):
-            raise ValueError(f"joint target {q_target!r} is not 4 angles within the limits "
+            raise InvalidValue(f"joint target {q_target!r} is not 4 angles within the limits "
                              f"{omx.LOWER.round(4).tolist()} .. {omx.UPPER.round(4).tolist()}: not sent")
         if not 0.0 < duration <= 30.0:
-            raise ValueError(f"move duration {duration} s must be in (0, 30] s")
+            raise InvalidValue(f"move duration {duration} s must be in (0, 30] s")
         total_ms = max(1, round(duration * 1000))
         ramp_ms = round(total_ms * ACCEL_SHARE)
         self._motion.clearParam()
@@ -233,7 +234,7 @@ class DynamixelArm:
         self._check_usable()
         low, high = omx.GRIPPER_RANGE
         if not low <= width <= high:
-            raise ValueError(f"gripper position {width} m is outside [{low}, {high}] m: not sent")
+            raise InvalidValue(f"gripper position {width} m is outside [{low}, {high}] m: not sent")
         self._write(GRIPPER_ID, table.GOAL_POSITION, 4, rad_to_ticks(gripper_to_rad(width)) & 0xFFFFFFFF)
 
     def stop(self) -> None:

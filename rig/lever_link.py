@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models import LeverReading, LeverSource
+from models.errors import DeviceFault, InvalidValue
 from models.lever import ADC_BITS, LEVER_RANGE, Calibration
 
 PORT = 20000
@@ -43,21 +44,21 @@ DATAGRAM_SIZE = _BODY.size + 4
 def decode_mcp3001(data: bytes | list[int]) -> int:
     """The 10-bit count from the two bytes of one MCP3001 transfer."""
     if len(data) != 2:
-        raise ValueError(f"an MCP3001 transfer is 2 bytes, got {len(data)}")
+        raise InvalidValue(f"an MCP3001 transfer is 2 bytes, got {len(data)}")
     high, low = data
     if high & 0x20:
-        raise ValueError(f"MCP3001 null bit is set (bytes {high:#04x} {low:#04x}): check the wiring and SPI mode")
+        raise InvalidValue(f"MCP3001 null bit is set (bytes {high:#04x} {low:#04x}): check the wiring and SPI mode")
     raw = (high & 0x1F) << 5 | low >> 3
     repeat = (low >> 2 & 1) | (low >> 1 & 1) << 1 | (low & 1) << 2  # B1 B2 B3, least significant first
     if repeat != (raw >> 1) & 0b111:
-        raise ValueError(f"MCP3001 transfer garbled: LSB-first repeat {repeat:03b} does not match {raw:#x}")
+        raise InvalidValue(f"MCP3001 transfer garbled: LSB-first repeat {repeat:03b} does not match {raw:#x}")
     return raw
 
 
 def encode_mcp3001(raw: int) -> bytes:
     """What the ADC puts on the wire for `raw` (the two unknown bits read as 1): for fake devices."""
     if not 0 <= raw < 2 ** ADC_BITS:
-        raise ValueError(f"raw count {raw} is outside 10 bits")
+        raise InvalidValue(f"raw count {raw} is outside 10 bits")
     b1, b2, b3 = raw >> 1 & 1, raw >> 2 & 1, raw >> 3 & 1
     return bytes([0xC0 | raw >> 5, (raw & 0x1F) << 3 | b1 << 2 | b2 << 1 | b3])
 
@@ -77,12 +78,12 @@ def open_spi(bus: int = 0, device: int = 0):
     try:
         import spidev
     except ImportError:
-        raise RuntimeError("the lever sensor needs the spidev package on the Raspberry Pi: pip install spidev") from None
+        raise DeviceFault("the lever sensor needs the spidev package on the Raspberry Pi: pip install spidev") from None
     spi = spidev.SpiDev()
     try:
         spi.open(bus, device)
     except OSError as error:
-        raise RuntimeError(f"cannot open /dev/spidev{bus}.{device} ({error}); enable SPI with raspi-config") from None
+        raise DeviceFault(f"cannot open /dev/spidev{bus}.{device} ({error}); enable SPI with raspi-config") from None
     spi.mode, spi.max_speed_hz = SPI_MODE, SPI_SPEED
     return spi
 
@@ -104,19 +105,19 @@ def encode_datagram(reading: Datagram) -> bytes:
 def decode_datagram(data: bytes) -> Datagram:
     """The datagram's fields, or ValueError naming what is wrong with it (its first word is the reason)."""
     if len(data) != DATAGRAM_SIZE:
-        raise ValueError(f"size: {len(data)} bytes, not {DATAGRAM_SIZE}")
+        raise InvalidValue(f"size: {len(data)} bytes, not {DATAGRAM_SIZE}")
     body, (crc,) = data[:-4], struct.unpack("!I", data[-4:])
     if zlib.crc32(body) != crc:
-        raise ValueError("crc: the checksum does not match")
+        raise InvalidValue("crc: the checksum does not match")
     magic, session, sequence, sent_at, angle, raw = _BODY.unpack(body)
     if magic != MAGIC:
-        raise ValueError(f"magic: {magic!r} is not {MAGIC!r}")
+        raise InvalidValue(f"magic: {magic!r} is not {MAGIC!r}")
     if not (math.isfinite(angle) and math.isfinite(sent_at)):
-        raise ValueError("value: the angle or the time is not a finite number")
+        raise InvalidValue("value: the angle or the time is not a finite number")
     if abs(angle) > LEVER_RANGE + RANGE_TOLERANCE:
-        raise ValueError(f"range: {angle} rad is outside the lever's range")
+        raise InvalidValue(f"range: {angle} rad is outside the lever's range")
     if raw >= 2 ** ADC_BITS:
-        raise ValueError(f"range: raw count {raw} is outside 10 bits")
+        raise InvalidValue(f"range: raw count {raw} is outside 10 bits")
     return Datagram(session, sequence, sent_at, angle, raw)
 
 
@@ -166,7 +167,7 @@ class LeverReceiver:
             self.socket.bind(bind)
         except OSError as error:
             self.socket.close()
-            raise RuntimeError(f"cannot listen for the lever sensor on {bind[0]}:{bind[1]} ({error}); "
+            raise DeviceFault(f"cannot listen for the lever sensor on {bind[0]}:{bind[1]} ({error}); "
                                f"is another listener running?") from None
         self.socket.settimeout(0.1)
         self.address = self.socket.getsockname()

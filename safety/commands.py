@@ -1,7 +1,7 @@
-"""Every source's request as a joint `Command`, so one filter serves them all.
+"""The operator's requests as a joint `Command`, so one filter serves them all (the agent's actions
+become commands through the task contract, models.task).
 
-The agent's actions become joint increments through the environment's action scaling; the
-operator's task-space rates (thesis Table 4.2: r, beta, z, tilt) become joint increments through
+The operator's task-space rates (thesis Table 4.2: r, beta, z, tilt) become joint increments through
 the kinematics (FABRIK inverse kinematics of the moved tool pose).
 """
 
@@ -29,18 +29,6 @@ SERVO_SPEED = 4.8  # rad/s, the XM430's no-load speed in the ROBOTIS URDF (the f
 
 # thesis Table 4.2, the fast states; height: up to 0.035 m per 0.6 s path time (FACTS §5, §7)
 FASTEST = OperatorRates(radius=0.0833, bearing=math.radians(19.10), height=0.035 / 0.6, tilt=math.radians(14.32))
-
-
-def agent_command(action: np.ndarray, gripper: float, action_scale: float, duration: float) -> Command:
-    """LeverPull's action (gripper, joints 2-4 in [-1, 1]) as joint increments; joint 1 stays."""
-    action = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
-    return Command(dq=np.array([0.0, *action[1:4]]) * action_scale, gripper=gripper,
-                   source=CommandSource.AGENT, duration=duration)
-
-
-def agent_action(command: Command, gripper_action: float, action_scale: float) -> np.ndarray:
-    """Back from a (filtered) command to LeverPull's action space."""
-    return np.array([gripper_action, *(command.dq[1:4] / action_scale)], dtype=np.float32)
 
 
 def operator_command(q: np.ndarray, rates: OperatorRates, gripper: float, duration: float) -> Command:

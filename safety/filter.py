@@ -47,8 +47,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
-from models import ArmState, Command, lever, omx, scene
-from safety.commands import SERVO_SPEED, agent_action, agent_command
+from models import ArmState, Command, LeverReading, lever, omx, scene, task
+from models.errors import InvalidValue
+from safety.commands import SERVO_SPEED
 from safety.model import SafetyModel
 
 JOINTS = 4
@@ -85,16 +86,16 @@ class SafetyConfig:
 
     def __post_init__(self) -> None:
         if self.horizon < 2:
-            raise ValueError(f"horizon must be at least 2 steps, got {self.horizon}")
+            raise InvalidValue(f"horizon must be at least 2 steps, got {self.horizon}")
         for name in ("d_safe", "influence", "velocity_limit", "acceleration_limit", "first_step_weight"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"safety setting {name} must be positive, got {getattr(self, name)}")
+                raise InvalidValue(f"safety setting {name} must be positive, got {getattr(self, name)}")
         if self.solver not in QP_SOLVERS:
-            raise ValueError(f"safety solver must be one of {', '.join(QP_SOLVERS)}, got {self.solver!r}")
+            raise InvalidValue(f"safety solver must be one of {', '.join(QP_SOLVERS)}, got {self.solver!r}")
         if not 0.0 <= self.recovery < 1.0:
-            raise ValueError(f"safety setting recovery must be in [0, 1), got {self.recovery}")
+            raise InvalidValue(f"safety setting recovery must be in [0, 1), got {self.recovery}")
         if self.influence <= self.d_safe:
-            raise ValueError(f"influence ({self.influence} m) must exceed d_safe ({self.d_safe} m)")
+            raise InvalidValue(f"influence ({self.influence} m) must exceed d_safe ({self.d_safe} m)")
 
 
 @dataclass(frozen=True)
@@ -130,16 +131,20 @@ class SafetyFilter:
 
     @property
     def setpoint(self) -> np.ndarray | None:
-        """The set point the last filtered command leads to: what to send the arm."""
+        """The set point the last filtered command leads to (None before the first)."""
         return None if self._setpoint is None else self._setpoint.copy()
 
-    def set_lever_angle(self, angle: float, uncertainty: float = 0.0) -> None:
-        """Place the lever handle as the latest lever reading has it; with `uncertainty` (rad the
-        reading may be off by), the arm keeps d_safe from wherever within it the handle may be."""
-        if not uncertainty >= 0:
-            raise ValueError(f"a lever angle's uncertainty must be >= 0 rad, got {uncertainty}")
-        self.model.set_lever_angle(angle)
-        self._handle_slack = min(uncertainty, np.pi) * lever.HANDLE_LENGTH
+    def set_lever(self, reading: LeverReading) -> None:
+        """Place the lever handle as the latest lever reading has it; the arm keeps d_safe from
+        wherever within the reading's uncertainty the handle may be."""
+        if not reading.uncertainty >= 0:
+            raise InvalidValue(f"a lever reading's uncertainty must be >= 0 rad, got {reading.uncertainty}")
+        self.model.set_lever_angle(reading.angle)
+        self._handle_slack = min(reading.uncertainty, np.pi) * lever.HANDLE_LENGTH
+
+    def set_lever_base_x(self, x: float) -> None:
+        """The lever stands at `x` (m) on the rig's rail now (a new episode, a re-built rig)."""
+        self.model.set_lever_base_x(x)
 
     # --- the filter --------------------------------------------------------------------------
     def filter(self, state: ArmState, command: Command) -> tuple[Command, SafetyReport]:
@@ -155,10 +160,10 @@ class SafetyFilter:
         began = time.perf_counter()
         nominal = np.asarray(command.dq, dtype=float)
         if nominal.shape != (JOINTS,) or not np.isfinite(nominal).all():
-            raise ValueError(f"a command needs 4 finite joint increments (rad), got {command.dq!r}")
+            raise InvalidValue(f"a command needs 4 finite joint increments (rad), got {command.dq!r}")
         nominal = np.where(self.movable, nominal, 0.0)  # joints this filter may not move stay put
         if command.duration <= 0:
-            raise ValueError(f"a command's duration must be positive, got {command.duration} s")
+            raise InvalidValue(f"a command's duration must be positive, got {command.duration} s")
         q0 = self._start(state)
         measured = np.asarray(state.q, dtype=float)
         self._last_step = np.where(self.movable, np.asarray(state.dq, dtype=float) * command.duration, 0.0)
@@ -178,7 +183,7 @@ class SafetyFilter:
         report = SafetyReport(
             intervened=delta > 1e-6, delta_norm=delta, min_clearance=closest, closest_pair=pair,
             solve_time=time.perf_counter() - began, backup_used=backup, infeasible=infeasible)
-        return replace(command, dq=step), report
+        return replace(command, dq=step, setpoint=self._setpoint.copy()), report
 
     def _start(self, state: ArmState) -> np.ndarray:
         q = np.asarray(state.q, dtype=float)
@@ -315,7 +320,7 @@ def _solve_daqp(layout: "_Layout", problem: "_Problem", q: np.ndarray) -> tuple[
     return (layout.C @ z if solved else np.zeros(n)), solved
 
 
-def agent_filter(lever_base_x: float, action_scale: float, period: float,
+def agent_filter(lever_base_x: float, action_scale: float = task.ACTION_SCALE, period: float = task.CONTROL_PERIOD,
                  solver: str = SafetyConfig.solver) -> SafetyFilter:
     """The filter for LeverPull's agent: joint 1 held, and no faster than the env moves its joint
     targets (action_scale a step), so the env's targets stay the set points the filter certified."""
@@ -323,14 +328,13 @@ def agent_filter(lever_base_x: float, action_scale: float, period: float,
     return SafetyFilter(config, lever_base_x=lever_base_x, movable=(False, True, True, True))
 
 
-def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray, lever_angle: float,
-                        action_scale: float, period: float, lever_uncertainty: float = 0.0
-                        ) -> tuple[np.ndarray, SafetyReport]:
-    """A LeverPull action through `guard`, with the lever handle where the agent sees it (give or
-    take `lever_uncertainty` rad)."""
-    guard.set_lever_angle(lever_angle, lever_uncertainty)
-    safe, report = guard.filter(state, agent_command(action, state.gripper, action_scale, period))
-    return agent_action(safe, float(np.clip(action[0], -1.0, 1.0)), action_scale), report
+def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray, reading: LeverReading,
+                        action_scale: float, period: float) -> tuple[np.ndarray, SafetyReport]:
+    """A LeverPull action through `guard`, with the lever handle where the agent sees it (`reading`,
+    give or take its uncertainty): the one path by which an agent's action is filtered."""
+    guard.set_lever(reading)
+    safe, report = guard.filter(state, task.action_to_command(action, state.gripper, action_scale, period))
+    return task.command_to_action(safe, float(np.clip(action[0], -1.0, 1.0)), action_scale), report
 
 
 def _clip(values: np.ndarray, low, high) -> np.ndarray:

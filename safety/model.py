@@ -1,6 +1,8 @@
 """The safety filter's picture of the rig: Drake's MultibodyPlant + SceneGraph from models/rig.xml.
 
-Built once per lever position, one context kept and queried in the loop. `clearances(q)` gives the
+The plant is built once per process (Drake's way: one diagram, a context per user). The lever
+base, welded to the world in the MJCF file, stands on a prismatic joint along X here, so moving the
+lever to another position on the rig sets a position in the context, not a new plant. `clearances(q)` gives the
 signed distance of every arm geometry pair within the influence distance and its gradient with
 respect to the four arm joints, d' = n_BA . (J_A - J_B), from Drake's closest points and the
 arm's joint axes (a revolute joint's Jacobian column at p is w x (p - o)). Pairs Drake filters by
@@ -10,14 +12,15 @@ task) and pairs with no arm geometry in them are left out.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from pydrake.geometry import CollisionFilterDeclaration, GeometrySet, Role
+from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
-from pydrake.multibody.tree import JacobianWrtVariable
+from pydrake.multibody.tree import FixedOffsetFrame, JacobianWrtVariable, PrismaticJoint
 from pydrake.systems.framework import DiagramBuilder
 
 from models import omx, scene
@@ -38,15 +41,28 @@ class Clearances:
         return float(self.distance[i]), self.pairs[i]
 
 
-def _rig_xml(lever_base_x: float) -> str:
-    text = scene.RIG_XML.read_text()
-    base = scene.lever_base_position()
-    base[0] = scene.check_lever_base_x(lever_base_x)
-    placed, count = re.subn(r'(<body name="lever_base" pos=")[^"]*(")',
-                            lambda m: f"{m.group(1)}{base[0]:.6f} {base[1]:.6f} {base[2]:.6f}{m.group(2)}", text)
-    assert count == 1, "models/rig.xml has no lever_base body to place"
-    # Drake reads the string with no directory of its own: point it at the real asset folder
-    return placed.replace('texturedir="assets"', f'texturedir="{scene.RIG_XML.parent / "assets"}"')
+LEVER_BASE_JOINT = "lever_base_x"  # the prismatic joint the lever base stands on here
+
+
+@lru_cache(maxsize=1)
+def _rig_diagram():
+    """(diagram, plant, scene graph) of models/rig.xml, with the lever base free to slide along X
+    from where the file puts it; built once per process."""
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+    with scene.quiet_drake_parser():
+        Parser(plant).AddModels(str(scene.RIG_XML))
+    base = plant.GetBodyByName(scene.LEVER_BASE_BODY)
+    weld = next(plant.get_joint(index) for index in plant.GetJointIndices()
+                if plant.get_joint(index).child_body().index() == base.index())
+    placed = weld.frame_on_parent().GetFixedPoseInBodyFrame() @ weld.X_FM()  # the base in the world
+    rail = RigidTransform(placed.rotation(), placed.translation() * [0.0, 1.0, 1.0])  # x = 0 on the rail
+    plant.RemoveJoint(weld)
+    rail_frame = plant.AddFrame(FixedOffsetFrame("lever_rail", plant.world_frame(), rail))
+    plant.AddJoint(PrismaticJoint(LEVER_BASE_JOINT, rail_frame, base.body_frame(),
+                                  placed.rotation().inverse() @ np.array([1.0, 0.0, 0.0])))
+    plant.Finalize()
+    return builder.Build(), plant, scene_graph
 
 
 def _rotate(rotations: np.ndarray, vectors: np.ndarray) -> np.ndarray:
@@ -61,20 +77,16 @@ def _short(name: str) -> str:
 class SafetyModel:
     def __init__(self, lever_base_x: float | None = None, influence: float = 0.12):
         self.influence = influence
-        self.lever_base_x = float(scene.lever_base_position()[0] if lever_base_x is None else lever_base_x)
-        builder = DiagramBuilder()
-        self.plant, self.scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
-        with scene.quiet_drake_parser():
-            Parser(self.plant).AddModelsFromString(_rig_xml(self.lever_base_x), "xml")
-        self.plant.Finalize()
-        self.diagram = builder.Build()
+        self.diagram, self.plant, self.scene_graph = _rig_diagram()
         self.context = self.diagram.CreateDefaultContext()
         self.plant_context = self.plant.GetMyContextFromRoot(self.context)
         self._arm_index = [self.plant.GetJointByName(n).position_start() for n in scene.ARM_JOINTS]
         self._finger_index = [self.plant.GetJointByName(n).position_start() for n in scene.FINGER_JOINTS]
         self._lever_index = self.plant.GetJointByName(scene.LEVER_JOINT).position_start()
+        self._base_index = self.plant.GetJointByName(LEVER_BASE_JOINT).position_start()
         self._positions = np.zeros(self.plant.num_positions())
         self._classify_geometry()
+        self.set_lever_base_x(scene.lever_base_position()[0] if lever_base_x is None else lever_base_x)
         self.set_configuration(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
         self.clearances()  # Drake's first query sets up its geometry engine (~1 ms): not in a control step
 
@@ -98,10 +110,14 @@ class SafetyModel:
         by_name = dict(zip(self._names, ids))
         gripper = [by_name[n] for n in scene.GRIPPER_GEOMS]
         # link2 only turns about the vertical, so its distance to the ground never changes; the two
-        # fingers move only with each other
+        # fingers move only with each other; link1 and the lever base are both fixed to the world
+        # (the base's rail joint only places it)
+        lever_base = self.plant.GetBodyByName(scene.LEVER_BASE_BODY).index()
+        base_geometry = [geometry for geometry, body in zip(ids, bodies) if body.index() == lever_base]
         filters = [(gripper, [by_name["lever_handle"]]),
                    ([by_name["link2_servo"]], [by_name["floor"], by_name["platform"]]),
-                   ([by_name["finger_left"]], [by_name["finger_right"]])]
+                   ([by_name["finger_left"]], [by_name["finger_right"]]),
+                   ([by_name["link1_base"]], base_geometry)]
         context = self.scene_graph.GetMyMutableContextFromRoot(self.context)
         declaration = CollisionFilterDeclaration()
         for group_a, group_b in filters:
@@ -124,6 +140,12 @@ class SafetyModel:
             self.plant_context, JacobianWrtVariable.kQDot, body.body_frame(), np.zeros(3), world, world
         )[:3, self._arm_index]).sum(axis=0) > 0.5 for body in self._arm_bodies]
         self._moved_by_or_not = np.array(moved + [np.zeros(4, dtype=bool)], dtype=float)  # (bodies + 1, 4)
+
+    def set_lever_base_x(self, x: float) -> None:
+        """Stand the lever base at `x` (m, world) on the rig's rail."""
+        self.lever_base_x = scene.check_lever_base_x(float(x))
+        self._positions[self._base_index] = self.lever_base_x
+        self.plant.SetPositions(self.plant_context, self._positions)
 
     def set_configuration(self, q: np.ndarray, gripper: float, lever_angle: float) -> None:
         self._positions[self._arm_index] = q

@@ -1,16 +1,10 @@
-"""The simulated rig: MuJoCo arm and lever behind the `Arm` interface, and the LeverPull environment.
-
-Importing `sim` registers `mimir/LeverPull-v0` with gymnasium.
-"""
-
-import gymnasium
+"""The simulated rig: MuJoCo arm and lever behind the `Arm` interface, the LeverPull environment
+(its lever source handed in) and the scripted expert. The application (mimir.envs) registers the
+environment with gymnasium as `mimir/LeverPull-v0`, composed with its sensing and safety filter."""
 
 from sim.arm import Contact, SimArm
-from sim.lever_pull import EstimateNoise, LeverPullConfig, LeverPullEnv
+from sim.lever_pull import LeverPullConfig, LeverPullEnv
+from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, MeasuredLever
 
-ENV_ID = "mimir/LeverPull-v0"
-
-if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="sim.lever_pull:LeverPullEnv")
-
-__all__ = ["ENV_ID", "Contact", "EstimateNoise", "LeverPullConfig", "LeverPullEnv", "SimArm"]
+__all__ = ["Contact", "EstimateNoise", "EstimatedLever", "LeverPullConfig", "LeverPullEnv", "LeverSensor",
+           "MeasuredLever", "SimArm"]

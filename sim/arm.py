@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from models import ArmState, LeverReading, LeverSource, lever, omx, scene
+from models.errors import InvalidValue
 from models.profile import trapezoid_share
 
 SERVO_UPDATE = 0.01  # s: the profile's set point is updated at the servos' 100 Hz
@@ -98,20 +99,20 @@ class SimArm:
     def move(self, q_target: np.ndarray, duration: float) -> None:
         q_target = np.asarray(q_target, dtype=float)
         if q_target.shape != (4,) or not np.all(np.isfinite(q_target)):
-            raise ValueError(f"move needs 4 finite joint angles (rad), got {q_target!r}")
+            raise InvalidValue(f"move needs 4 finite joint angles (rad), got {q_target!r}")
         if not omx.within_limits(q_target):
-            raise ValueError(
+            raise InvalidValue(
                 f"joint target {np.round(q_target, 4).tolist()} rad is outside the limits "
                 f"{omx.LOWER.round(4).tolist()} .. {omx.UPPER.round(4).tolist()}; clip it or plan another pose")
         if duration <= 0.0:
-            raise ValueError(f"move duration must be positive, got {duration} s")
+            raise InvalidValue(f"move duration must be positive, got {duration} s")
         start = self.data.ctrl[self._arm_ctrl].copy()
         self._profile = _Profile(start, q_target, self.time, duration)
 
     def grip(self, width: float) -> None:
         low, high = omx.GRIPPER_RANGE
         if not low <= width <= high:
-            raise ValueError(f"gripper position {width} m is outside [{low}, {high}] m")
+            raise InvalidValue(f"gripper position {width} m is outside [{low}, {high}] m")
         self.data.ctrl[self._gripper_ctrl] = width
 
     def stop(self) -> None:
@@ -146,7 +147,7 @@ class SimArm:
         if source is LeverSource.MEASURED:
             angle = lever.quantize(angle)
         elif source is not LeverSource.GROUND_TRUTH:
-            raise ValueError(f"SimArm reads the lever as measured or ground_truth, not {source.value!r}")
+            raise InvalidValue(f"SimArm reads the lever as measured or ground_truth, not {source.value!r}")
         return LeverReading(angle=angle, position=self.lever_base, source=source, timestamp=self.time)
 
     def set_lever_angle(self, angle: float) -> None:

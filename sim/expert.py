@@ -12,9 +12,10 @@ import enum
 
 import numpy as np
 
-from models import lever, omx
-from sim.grasp import (CLAMPED_FINGERS, CLEARANCE, HELD_HANDLE_CLEARANCE, LIMIT_MARGIN, GraspPlanner,
-                        perpendicular_pitch)
+from models import omx, task
+from models.errors import InvalidValue
+from models.lever import CLAMPED_FINGERS
+from sim.grasp import CLEARANCE, HELD_HANDLE_CLEARANCE, LIMIT_MARGIN, GraspPlanner, perpendicular_pitch
 from sim.lever_pull import LeverPullEnv
 
 APPROACH_BACK_OFF = 0.05  # m short of the handle before going in
@@ -26,7 +27,7 @@ TURN_RATE = 0.04  # rad of lever a step
 MAX_LEAD = 1.0  # rad the commanded handle angle may run past the goal to drag the lever there
 REACH_SPEED = 0.015  # m of tool path a step on the way to the handle
 REACH_TURN = 0.08  # rad of tool pitch a step on the way
-SETTLED = 0.3 * lever.SUCCESS_THRESHOLD  # close enough to let go
+SETTLED = 0.3 * task.SUCCESS_THRESHOLD  # close enough to let go
 SETTLED_STEPS = 4
 SETTLED_DRIFT = 0.002  # rad a step: a lever still turning this fast has not settled (it runs on once let go)
 ARRIVED = 0.03  # rad: joints this near their target count as there
@@ -59,7 +60,7 @@ class ScriptedExpert:
         if env is not None:
             model, action_scale = env.unwrapped.arm.model, env.unwrapped.config.action_scale
         if model is None or action_scale is None:
-            raise ValueError("ScriptedExpert needs an env, or the rig's model and the action scale")
+            raise InvalidValue("ScriptedExpert needs an env, or the rig's model and the action scale")
         self.planner = GraspPlanner(model)
         self.scale = action_scale
         self.phase = Phase.REACH
@@ -150,7 +151,7 @@ class ScriptedExpert:
             wanted = self._pulled_back(APPROACH_BACK_OFF * min(1.0, self.counter / RETREAT_STEPS))
             if self.counter >= RETREAT_STEPS:
                 self._enter(Phase.DONE)
-        elif self.phase is Phase.DONE and abs(angle - goal) > lever.SUCCESS_THRESHOLD:
+        elif self.phase is Phase.DONE and abs(angle - goal) > task.SUCCESS_THRESHOLD:
             self._enter(Phase.REACH)  # the lever ran on after it was let go: take it again
         self.counter += 1
         return self._command(gripper, wanted)

@@ -1,9 +1,8 @@
 """Where the gripper holds the lever handle, as joint angles: used by the scripted expert and to
 start episodes with the lever already in hand.
 
-The fingers clamp the handle's sides (the handle lies in the X-Z plane, the fingers close along
-Y), so any pitch whose finger pads straddle the handle holds it; pitches perpendicular to the
-handle are preferred and the rest tried nearest first.
+The fingers clamp the handle's sides (models.lever), so any pitch whose finger pads straddle the
+handle holds it; pitches perpendicular to the handle are preferred and the rest tried nearest first.
 """
 
 from __future__ import annotations
@@ -15,11 +14,8 @@ import mujoco
 import numpy as np
 
 from models import omx, scene
+from models.lever import PAD_CENTRE, handle_point
 
-GRASP_HEIGHT = 0.078  # m along the handle from the hinge
-PAD_CENTRE = 0.105  # m along the gripper from joint 4: where the handle sits between the pads
-HANDLE_HALF_WIDTH = 0.017  # m, the handle's half width across Y (models/rig.xml)
-FINGER_INNER_OFFSET = 0.020  # m: a finger's inner face is at this + finger position from the centre
 PITCH_WINDOW = (-0.5, 1.6)  # rad, pitches worth trying
 PITCH_STEP = 0.05
 LIMIT_MARGIN = 0.035  # rad kept from the joint limits, so a safety filter's limit margin never blocks a grasp
@@ -27,40 +23,6 @@ CLEARANCE = 0.016  # m kept from everything but the handle: more than the safety
 # m kept from a handle held in the hand by what is not a pad: just over the safety filter's d_safe
 # (turning the handle brings the wrist near it; CLEARANCE there stalls a turn short of its goal)
 HELD_HANDLE_CLEARANCE = 0.013
-
-CLAMPED_FINGERS = HANDLE_HALF_WIDTH - FINGER_INNER_OFFSET  # finger position that just touches
-# m: fingers stopped this near CLAMPED_FINGERS hold the handle; squeezed, they sink up to 4 mm past
-# it (empty, they close to the end of their range, 7 mm past)
-HOLD_FINGERS_BAND = (CLAMPED_FINGERS - 0.004, CLAMPED_FINGERS + 0.002)
-HOLD_AXIS_DISTANCE = 0.02  # m: the point between the pads this near the handle's axis holds it
-HANDLE_GRIP_SPAN = (0.02, 0.13)  # m along the handle from the hinge where the pads can hold it
-
-
-def handle_point(lever_base: np.ndarray, angle: float, height: float = GRASP_HEIGHT) -> np.ndarray:
-    """A point on the handle's axis `height` above the hinge (a positive angle leans toward the arm)."""
-    return np.asarray(lever_base, dtype=float) + height * np.array([-math.sin(angle), 0.0, math.cos(angle)])
-
-
-def pad_centre(q: np.ndarray) -> np.ndarray:
-    """The point between the finger pads (world), from the kinematics."""
-    frame = omx.forward_kinematics(q)
-    return frame[:3, 3] - (omx.A4 - PAD_CENTRE) * frame[:3, 0]
-
-
-def held_lever_angle(q: np.ndarray, fingers: float, hinge: np.ndarray, angle: float) -> float | None:
-    """The lever angle when the gripper holds the handle: the handle turns with the gripper, so its
-    axis runs from the hinge through the point between the pads. None when the gripper does not
-    hold it: the fingers are not stopped at the handle's width, or the pads are off the handle's
-    axis as it stood at `angle`."""
-    if not HOLD_FINGERS_BAND[0] <= fingers <= HOLD_FINGERS_BAND[1]:
-        return None
-    relative = pad_centre(q) - np.asarray(hinge, dtype=float)
-    axis = np.array([-math.sin(angle), 0.0, math.cos(angle)])
-    along = float(relative @ axis)
-    if not HANDLE_GRIP_SPAN[0] <= along <= HANDLE_GRIP_SPAN[1] or \
-            np.linalg.norm(relative - along * axis) > HOLD_AXIS_DISTANCE:
-        return None
-    return math.atan2(-relative[0], relative[2])
 
 
 def tool_target(grip_point: np.ndarray, pitch: float, back_off: float = 0.0) -> np.ndarray:

@@ -15,7 +15,7 @@ def untrained_policy(tmp_path):
     norms = {"obs_mean": np.zeros(10), "obs_std": np.ones(10), "goal_mean": np.zeros(1), "goal_std": np.ones(1)}
 
     def save(name: str, env_kwargs: dict):
-        meta = {"env_id": "mimir/LeverPull-v0", "env_module": "sim", "env_kwargs": env_kwargs, "layout": layout,
+        meta = {"env_id": "mimir/LeverPull-v0", "env_module": "mimir.envs", "env_kwargs": env_kwargs, "layout": layout,
                 "hidden": 8, "layers": 1, "clip_obs": 200.0, "clip_range": 5.0}
         Policy(Actor(11, 4, 8, 1), norms, meta).save(tmp_path / name)
         return tmp_path / name

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from models import omx
+from models.errors import InvalidValue
 from vision.estimator import Intrinsics, LeverEstimator, marker_layout, transform
 
 
@@ -43,7 +44,7 @@ def views_from_images(images: list[np.ndarray], joints: list[np.ndarray], estima
 def calibrate_intrinsics(views: list[View], width: int, height: int, guess: Intrinsics | None = None) -> Intrinsics:
     """Zhang's method over the views: focal length, principal point, radial distortion (k1, k2)."""
     if len(views) < 3:
-        raise ValueError(f"intrinsics need at least 3 views of the markers from different poses, got {len(views)}")
+        raise InvalidValue(f"intrinsics need at least 3 views of the markers from different poses, got {len(views)}")
     guess = guess or Intrinsics.pinhole(np.radians(60.0), width, height)
     objects = [v.objects.astype(np.float32) for v in views]
     pixels = [v.pixels.astype(np.float32) for v in views]
@@ -63,7 +64,7 @@ def calibrate_mount(views: list[View], intrinsics: Intrinsics) -> np.ndarray:
     with the mount and the board's world pose as the unknowns: views taken from a small range of
     orientations leave AX = XB alone centimetres off, the reprojections pin it down."""
     if len(views) < 3:
-        raise ValueError(f"hand-eye calibration needs at least 3 views from different poses, got {len(views)}")
+        raise InvalidValue(f"hand-eye calibration needs at least 3 views from different poses, got {len(views)}")
     matrix, distortion = intrinsics.matrix(), np.array(intrinsics.distortion)
     tools, boards = [], []
     for view in views:
@@ -105,18 +106,18 @@ def load_views(folder: Path, estimator: LeverEstimator) -> tuple[list[View], tup
     folder = Path(folder)
     poses_file = folder / "poses.json"
     if not poses_file.exists():
-        raise ValueError(f"{poses_file} is missing: give a folder of images with poses.json "
+        raise InvalidValue(f"{poses_file} is missing: give a folder of images with poses.json "
                          f"({{\"image name\": [q1, q2, q3, q4]}})")
     poses = json.loads(poses_file.read_text())
     images, joints = [], []
     for name, q in sorted(poses.items()):
         image = cv2.imread(str(folder / name))
         if image is None:
-            raise ValueError(f"{folder / name} (named in poses.json) is not an image OpenCV can read")
+            raise InvalidValue(f"{folder / name} (named in poses.json) is not an image OpenCV can read")
         images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
         joints.append(np.asarray(q, dtype=float))
     if not images:
-        raise ValueError(f"{poses_file} names no images")
+        raise InvalidValue(f"{poses_file} names no images")
     return views_from_images(images, joints, estimator), (images[0].shape[1], images[0].shape[0])
 
 

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from models import ArmState, LeverReading, LeverSource, markers, omx, scene
+from models.errors import InvalidValue
 
 MAX_REPROJECTION_PX = 2.5  # a pose whose corners reproject worse than this (mean, px) is refused
 OUTLIER_PX, OUTLIER_SHARE = 2.0, 4.0  # a corner off by more than both (px, x the median) is dropped
@@ -145,7 +146,7 @@ class LeverEstimator:
     def detect(self, image: np.ndarray) -> Detection | None:
         """The markers' pose in the camera frame, or None (nothing seen, or a pose that does not fit)."""
         if image.shape[:2] != (self.intrinsics.height, self.intrinsics.width):
-            raise ValueError(f"image is {image.shape[1]}x{image.shape[0]}, the intrinsics are for "
+            raise InvalidValue(f"image is {image.shape[1]}x{image.shape[0]}, the intrinsics are for "
                              f"{self.intrinsics.width}x{self.intrinsics.height}; calibrate for this resolution")
         found = self.find_markers(image)
         if not found:
@@ -195,6 +196,6 @@ class LeverEstimator:
         right = to_world(corners[np.isclose(corners[:, 1], corners[:, 1].max())])
         left, right = left[np.argsort(left[:, 2])], right[np.argsort(right[:, 2])]
         angle = column_angle(left, right)
-        self.last = LeverReading(angle, to_world(self._hinge[None])[0], LeverSource.ESTIMATED, arm_state.timestamp)
+        self.last = LeverReading(angle, to_world(self._hinge[None])[0], LeverSource.VISION, arm_state.timestamp)
         self.last_detection = detection
         return self.last

@@ -4,7 +4,7 @@ The end-effector camera sees the markers only from a distance: once the gripper 
 it sees the handle's side (0 of 1,600 steps of held pulls showed a marker). So the tracker uses
 the camera whenever it finds the markers; while the gripper holds the handle, the handle turns
 with the gripper about the hinge the camera last saw, and the angle follows from the arm's
-kinematics (sim.grasp.held_lever_angle); otherwise it keeps the last reading, whose timestamp
+kinematics (models.lever.held_lever_angle); otherwise it keeps the last reading, whose timestamp
 says how old it is. The original reused its last detection the whole time.
 """
 
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from models import ArmState, LeverReading
-from sim.grasp import held_lever_angle
+from models.lever import held_lever_angle
 from vision.estimator import LeverEstimator
 
 

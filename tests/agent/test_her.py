@@ -170,7 +170,7 @@ def test_training_with_demonstrations_records_the_expert(tmp_path):
 
 
 def test_bench_agent_runs_both_learners_to_the_target_on_a_generic_env():
-    from agent.bench import benchmark, format_table
+    from mimir.bench.agent import benchmark, format_table
 
     config = HerConfig(epochs=4, cycles=10, batches=30, batch_size=64, num_envs=1, episodes_per_cycle=2,
                        test_episodes=10, seed=4)
@@ -188,7 +188,7 @@ def test_bench_agent_runs_both_learners_to_the_target_on_a_generic_env():
 
 
 def test_bench_agent_stops_each_learner_after_the_epoch_past_its_wall_clock_budget():
-    from agent.bench import benchmark, format_table
+    from mimir.bench.agent import benchmark, format_table
 
     config = HerConfig(epochs=5, cycles=2, batches=2, batch_size=16, num_envs=1, episodes_per_cycle=2,
                        test_episodes=2, seed=1)
@@ -198,7 +198,7 @@ def test_bench_agent_stops_each_learner_after_the_epoch_past_its_wall_clock_budg
 
 
 def test_bench_agent_runs_sb3_alone_on_subprocess_envs_of_a_module_registered_env():
-    from agent.bench import benchmark, format_table
+    from mimir.bench.agent import benchmark, format_table
 
     # SB3's SubprocVecEnv starts fresh interpreters: they must register the env themselves
     config = HerConfig(epochs=1, cycles=1, batches=2, batch_size=16, num_envs=2, episodes_per_cycle=2,
@@ -211,7 +211,7 @@ def test_bench_agent_runs_sb3_alone_on_subprocess_envs_of_a_module_registered_en
 
 
 def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path):
-    from hmi.cli import main
+    from mimir.cli import main
 
     out = tmp_path / "point"
     assert main(["train", "--env", "test/PointReach-v0", "--env-module", "point_env", "--epochs", "5",

@@ -3,13 +3,13 @@ import math
 import numpy as np
 import pytest
 
-from hmi import demo
 from hmi.ai import AiControl, Phase
 from hmi.fsm import State
 from hmi.hand import Gesture
 from hmi.loop import CooperationLoop, HandFrame
 from hmi.synthetic import POSES, landmarks
 from hmi.zones import Zone, zone_centre
+from mimir.session import SessionOptions, run_demo
 from models import ArmState, LeverReading, LeverSource, omx
 from safety.filter import SafetyFilter
 from sim.arm import SimArm
@@ -46,8 +46,8 @@ def frame(arm, gesture, zone=Zone.MISC):
     return HandFrame(hand, arm.time, 640, 480)
 
 
-def test_the_cooperation_challenge_succeeds_with_the_scripted_expert():
-    summary = demo.run(agent="expert")
+def test_the_cooperation_challenge_succeeds_with_the_scripted_expert(tmp_path):
+    summary = run_demo(SessionOptions(agent="expert", run_dir=tmp_path))
     assert summary["success"] and summary["bulb_lit"]
     assert abs(summary["final_angle_deg"] - summary["goal_deg"]) < 1.5
     assert summary["collisions"] == 0
@@ -103,7 +103,7 @@ def test_a_hand_over_from_an_untrained_pose_first_moves_to_a_trained_start():
     lever = np.array([0.245, 0.0, 0.04])
     far = np.array([0.3, 0.2, -0.6, 1.5])
     start = control.trained_start(far, lever)
-    spread = control.env_config.home_noise  # one sigma of the training noise
+    spread = control.config.home_noise  # one sigma of the training noise
     assert start[0] == pytest.approx(0.0)
     assert np.all(np.abs(start[1:] - omx.HOME[1:]) <= spread + 1e-12)
     state = ArmState(q=far, dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=0.0)
@@ -122,7 +122,7 @@ def test_a_goal_outside_the_levers_range_is_refused():
 
 
 def test_handover_bench_reports_each_pose():
-    from hmi.bench import handover
+    from mimir.bench.hmi import handover
 
     figures = handover(poses=2, seed=3, agent="expert")
     assert figures["poses"] == 2 and len(figures["results"]) == 2
@@ -132,7 +132,7 @@ def test_handover_bench_reports_each_pose():
 
 
 def test_auto_takes_only_a_policy_trained_through_the_safety_filter(untrained_policy):
-    from hmi.demo import make_agent
+    from mimir.session import make_agent
     from sim.arm import SimArm
 
     plain, filtered = untrained_policy("plain", {}), untrained_policy("filtered", {"safety_filter": True})

@@ -1,13 +1,13 @@
 import math
 
 import numpy as np
+from test_loop import Recorder, frame, make_loop
 
-from hmi.cli import main
 from hmi.hand import Gesture
 from hmi.panel import GREEN, GREY, Panel, draw_workspace
 from hmi.synthetic import POSES, landmarks
 from hmi.zones import Zone, zone_centre
-from test_loop import Recorder, frame, make_loop
+from mimir.cli import main
 
 
 def test_the_panel_shows_the_gesture_the_state_and_the_filter(qtbot):

@@ -3,16 +3,15 @@
 import numpy as np
 import pytest
 
-from hmi import demo
 from hmi.hand import Gesture
 from hmi.loop import HandFrame
-from hmi.rigs import omx_rig
 from hmi.synthetic import POSES, landmarks
 from hmi.zones import Zone, zone_centre
-from rig.dynamixel import DynamixelError
+from mimir.rigs import omx_rig
+from mimir.session import build_loop
+from rig import control_table as table
+from rig.dynamixel import ALL_IDS, DynamixelError, ticks_to_rad
 from rig.emulator import BusEmulator, Servo
-from rig.dynamixel import ALL_IDS, ticks_to_rad
-from rig import emulator as table
 
 
 @pytest.fixture()
@@ -31,7 +30,7 @@ def frame(rig, gesture, zone):
 
 def test_the_loop_turns_the_real_arm_and_stops_it_on_a_bus_fault(rig):
     bus, made = rig
-    loop, _ = demo.build_loop(made, agent="expert")
+    loop, _ = build_loop(made, agent="expert")
     start = made.arm.state().q.copy()
     for _ in range(12):
         tick = loop.tick(frame(made, Gesture.UNGRIP, Zone.TURN_LEFT))
@@ -48,14 +47,14 @@ def test_the_loop_turns_the_real_arm_and_stops_it_on_a_bus_fault(rig):
 
 
 def test_the_panel_on_the_real_arm_needs_its_port(capsys, tmp_path):
-    from hmi.cli import main
+    from mimir.cli import main
 
     assert main(["panel", "--rig", "omx", "--screenshot", str(tmp_path / "p.png")]) == 2
     assert "--port" in capsys.readouterr().err
 
 
 def test_the_panel_runs_on_the_emulated_arm(tmp_path):
-    from hmi.cli import main
+    from mimir.cli import main
 
     bus = BusEmulator([Servo(i) for i in ALL_IDS])
     try:

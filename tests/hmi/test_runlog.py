@@ -6,9 +6,9 @@ import sys
 import time
 from pathlib import Path
 
-from hmi import demo
 from hmi.report import FIGURES, load, report
 from hmi.runlog import TOPICS, read_log
+from mimir.session import SessionOptions, run_demo
 from models import lever
 
 WRITER = """
@@ -38,7 +38,7 @@ while True:
 
 
 def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(tmp_path):
-    summary = demo.run(agent="expert", log_path=tmp_path / "run.mcap")
+    summary = run_demo(SessionOptions(agent="expert", run_dir=tmp_path))
     log = read_log(tmp_path / "run.mcap")
     assert set(log) == set(TOPICS)
     assert all(len(messages) == summary["ticks"] for messages in log.values())

@@ -20,7 +20,7 @@ def drake_rig():
 
 
 def test_drake_and_mujoco_agree_on_the_tool_point():
-    from sim.bench import kinematics_agreement
+    from mimir.bench.sim import kinematics_agreement
 
     figures = kinematics_agreement(configurations=200, seed=3)
     assert figures["drake_vs_mujoco_max_m"] < 1e-9

@@ -5,11 +5,20 @@ import time
 import numpy as np
 import pytest
 
-from hmi.cli import main
-from rig import emulator as table
+from mimir.cli import main
+from rig import control_table as table
 from rig import protocol
-from rig.dynamixel import (ALL_IDS, GRIPPER_ID, DynamixelArm, DynamixelError, gripper_to_rad, rad_to_gripper,
-                           rad_to_ticks, signed, ticks_to_rad)
+from rig.dynamixel import (
+    ALL_IDS,
+    GRIPPER_ID,
+    DynamixelArm,
+    DynamixelError,
+    gripper_to_rad,
+    rad_to_gripper,
+    rad_to_ticks,
+    signed,
+    ticks_to_rad,
+)
 from rig.emulator import BusEmulator, Servo
 
 

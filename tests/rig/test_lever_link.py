@@ -9,8 +9,17 @@ import zlib
 import pytest
 
 from models import lever
-from rig.lever_link import (DATAGRAM_SIZE, Datagram, LeverReceiver, LeverSender, Mcp3001, decode_datagram,
-                            decode_mcp3001, encode_datagram, encode_mcp3001)
+from rig.lever_link import (
+    DATAGRAM_SIZE,
+    Datagram,
+    LeverReceiver,
+    LeverSender,
+    Mcp3001,
+    decode_datagram,
+    decode_mcp3001,
+    encode_datagram,
+    encode_mcp3001,
+)
 
 
 class FakeSpi:
@@ -181,7 +190,7 @@ def test_the_decoder_names_what_is_wrong():
 
 
 def test_listen_command_reports_a_sender(capsys):
-    from hmi.cli import main
+    from mimir.cli import main
 
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind(("127.0.0.1", 0))
@@ -210,7 +219,7 @@ def test_listen_command_reports_a_sender(capsys):
 
 
 def test_send_without_spi_hardware_says_what_is_missing(capsys):
-    from hmi.cli import main
+    from mimir.cli import main
 
     assert main(["lever-sensor", "send", "--to", "127.0.0.1"]) == 2
     assert "spidev" in capsys.readouterr().err

@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models import ArmState, Command, CommandSource, lever, omx
+from models import ArmState, Command, CommandSource, LeverReading, LeverSource, lever, omx, task
 from safety import SafetyConfig, SafetyFilter
+from safety.commands import FASTEST, OperatorRates, operator_command
 from safety.filter import QP_SOLVERS, SOLVER_SLACK, agent_filter
-from safety.commands import FASTEST, OperatorRates, agent_command, operator_command
 
 PERIOD = 0.05
 
@@ -25,6 +25,10 @@ def at(q, dq=None):
                     timestamp=0.0)
 
 
+def reading(angle, uncertainty=0.0):
+    return LeverReading(angle, np.array([0.25, 0.0, 0.04]), LeverSource.MEASURED, 0.0, uncertainty)
+
+
 def step(dq, source=CommandSource.AGENT):
     return Command(dq=np.asarray(dq, dtype=float), gripper=0.019, source=source, duration=PERIOD)
 
@@ -35,6 +39,7 @@ def test_a_safe_command_passes_unchanged(guard):
     safe, report = guard.filter(at(omx.HOME), step(nominal))
     assert np.linalg.norm(safe.dq - nominal) <= 1e-6
     assert not report.intervened and not report.backup_used
+    np.testing.assert_allclose(safe.setpoint, omx.HOME + safe.dq)  # what the arm is to be sent
 
 
 def test_driving_into_the_floor_stops_at_d_safe(guard):
@@ -116,7 +121,7 @@ def test_an_infeasible_step_uses_the_backup_plan(solver):
 def test_operator_and_agent_requests_pass_the_same_filter(guard):
     guard.reset()
     q = omx.HOME.copy()
-    agent = agent_command(np.array([0.0, 1.0, 1.0, 1.0]), 0.019, 0.2, PERIOD)
+    agent = task.action_to_command(np.array([0.0, 1.0, 1.0, 1.0]), 0.019, 0.2, PERIOD)
     operator = operator_command(q, OperatorRates(radius=FASTEST.radius, height=-FASTEST.height), 0.019, PERIOD)
     assert agent.source is CommandSource.AGENT and operator.source is CommandSource.OPERATOR
     for command in (agent, operator):
@@ -234,7 +239,7 @@ def handle_clearance_after_driving_into_it(guard, uncertainty):
     """The forearm 27 mm from the lever handle, driven straight at it: the handle clearance reached."""
     q, angle = np.array([0.0, 0.549, -0.352, -1.168]), 0.747
     guard.reset()
-    guard.set_lever_angle(angle, uncertainty)
+    guard.set_lever(reading(angle, uncertainty))
     start = guard.model.clearances(q)
     row = start.pairs.index(("link4_forearm", "lever_handle"))
     toward = -start.gradient[row] / np.linalg.norm(start.gradient[row]) * 0.01
@@ -254,7 +259,7 @@ def test_an_uncertain_lever_reading_keeps_the_arm_farther_from_the_handle(guard)
     _, uncertain = handle_clearance_after_driving_into_it(guard, 0.25)  # 0.25 rad x 0.09 m: 22 mm more
     assert uncertain >= min(start, guard.config.d_safe + 0.25 * lever.HANDLE_LENGTH) - 1e-3
     with pytest.raises(ValueError, match="uncertainty"):
-        guard.set_lever_angle(0.0, -0.1)
+        guard.set_lever(reading(0.0, -0.1))
 
 
 def clearance_pushing_past_the_lever(recovery):
@@ -263,12 +268,12 @@ def clearance_pushing_past_the_lever(recovery):
     the set points over 100 steps."""
     guard = agent_filter(lever_base_x=0.2325, action_scale=0.2, period=PERIOD)
     guard = SafetyFilter(replace(guard.config, recovery=recovery), lever_base_x=0.2325, movable=guard.movable)
-    guard.set_lever_angle(-0.762)
+    guard.set_lever(reading(-0.762))
     q = np.array([0.0, 0.775, 0.155, -1.692])
     guard.reset(setpoint=q)
     closest = np.inf
     for _ in range(100):
-        guard.filter(at(q), agent_command(np.array([0.0, 1.0, 0.0, 0.0]), 0.019, 0.2, PERIOD))
+        guard.filter(at(q), task.action_to_command(np.array([0.0, 1.0, 0.0, 0.0]), 0.019, 0.2, PERIOD))
         q = guard.setpoint
         closest = min(closest, guard.model.clearances(q).distance.min())
     return closest

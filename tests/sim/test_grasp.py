@@ -1,9 +1,9 @@
 import numpy as np
 
 from models import omx
+from models.lever import CLAMPED_FINGERS, handle_point
 from sim.arm import SimArm
-from sim.grasp import (CLAMPED_FINGERS, CLEARANCE, HELD_HANDLE_CLEARANCE, GraspPlanner, handle_point,
-                       tool_target)
+from sim.grasp import CLEARANCE, HELD_HANDLE_CLEARANCE, GraspPlanner, tool_target
 
 
 def test_a_held_handle_may_come_nearer_the_wrist_than_the_scene_may():

@@ -1,4 +1,3 @@
-import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -15,10 +14,8 @@ def env():
     environment.close()
 
 
-def test_registered_and_passes_the_gymnasium_checker():
-    environment = gym.make(sim.ENV_ID)
-    check_env(environment.unwrapped, skip_render_check=True)
-    environment.close()
+def test_passes_the_gymnasium_checker(env):
+    check_env(env, skip_render_check=True)
 
 
 def test_observation_layout(env):
@@ -176,29 +173,3 @@ def test_a_bad_config_file_names_the_problem(tmp_path, text, message):
         LeverPullConfig.from_toml(path)
     with pytest.raises(ValueError, match="does not exist"):
         LeverPullConfig.from_toml(tmp_path / "missing.toml")
-
-
-def test_a_vision_episode_starts_from_a_look_at_the_markers():
-    env = LeverPullEnv(lever_source="vision")
-    obs, _ = env.reset(seed=3, options={"lever_angle": -0.4, "goal": 0.2, "start_on_lever": False})
-    assert env._eyes.seen_frames == 1 and obs["achieved_goal"][0] == pytest.approx(-0.4, abs=0.03)
-    obs, _ = env.reset(seed=3, options={"lever_angle": 0.9, "goal": 0.2, "start_on_lever": False})
-    assert env._eyes.seen_frames == 0  # leaning 52 deg toward the arm, its markers face the floor
-    assert obs["achieved_goal"][0] == 0.0  # nothing seen: the nominal upright lever
-    env.close()
-
-
-def test_the_safety_filter_option_keeps_random_actions_off_the_rig():
-    def collision_steps(safety_filter: bool) -> int:
-        env = LeverPullEnv(safety_filter=safety_filter, max_episode_steps=120)
-        rng, steps = np.random.default_rng(5), 0
-        for seed in range(3):
-            env.reset(seed=seed)
-            for _ in range(120):
-                _, _, _, _, info = env.step(rng.uniform(-1.0, 1.0, 4))
-                steps += bool(info["collisions"])
-        env.close()
-        return steps
-
-    assert collision_steps(False) > 0  # the same random streams do hit the floor or the housing raw
-    assert collision_steps(True) == 0

@@ -86,7 +86,8 @@ def test_contact_report_names_the_floor_and_the_part(arm):
 
 
 def test_gripper_on_the_handle_is_a_contact_but_not_a_collision(arm):
-    from sim.grasp import CLAMPED_FINGERS, GraspPlanner
+    from models.lever import CLAMPED_FINGERS
+    from sim.grasp import GraspPlanner
 
     q, _ = GraspPlanner(arm.model).configuration(0.0, 0.0, fingers=CLAMPED_FINGERS)
     arm.reset(q, CLAMPED_FINGERS, 0.0)

@@ -4,9 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
+from mimir.sim_vision import place_in_view, rendered_views
 from models import scene
 from sim.arm import SimArm
-from vision.bench import place_in_view, rendered_views
 from vision.calibration import calibrate_intrinsics, calibrate_mount
 from vision.estimator import Intrinsics, LeverEstimator, column_angle, model_mount
 
@@ -117,7 +117,7 @@ def test_hand_eye_recovers_the_mount(calibration_views):
 def test_calibrate_and_bench_commands_write_their_files(tmp_path):
     import json
 
-    from hmi.cli import main
+    from mimir.cli import main
     from vision.estimator import LeverEstimator
 
     calibration = tmp_path / "camera.json"
@@ -139,7 +139,8 @@ def test_calibrate_and_bench_commands_write_their_files(tmp_path):
 
 def test_the_tracker_follows_a_held_handle_and_keeps_its_last_reading_otherwise(rendered):
     from models import ArmState, omx
-    from sim.grasp import CLAMPED_FINGERS, GraspPlanner, perpendicular_pitch
+    from models.lever import CLAMPED_FINGERS
+    from sim.grasp import GraspPlanner, perpendicular_pitch
     from vision.tracker import LeverTracker
 
     image, state, angle, hinge = rendered[1]
@@ -164,7 +165,8 @@ def test_the_tracker_follows_a_held_handle_and_keeps_its_last_reading_otherwise(
 
 def test_held_lever_angle_needs_closed_fingers_on_the_handle():
     from models import omx
-    from sim.grasp import CLAMPED_FINGERS, GraspPlanner, held_lever_angle, perpendicular_pitch
+    from models.lever import CLAMPED_FINGERS, held_lever_angle
+    from sim.grasp import GraspPlanner, perpendicular_pitch
 
     arm = SimArm()
     arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], -0.5, lever_base_x=0.25)
@@ -178,8 +180,8 @@ def test_held_lever_angle_needs_closed_fingers_on_the_handle():
 
 
 def test_renders_are_spared_only_when_no_marker_can_show():
+    from mimir.sim_vision import any_marker_may_show, markers_in_view
     from models import omx
-    from vision.bench import any_marker_may_show, markers_in_view
 
     arm, matrix = SimArm(), LeverEstimator().intrinsics.matrix()
     place_in_view(arm, np.random.default_rng(1), matrix, -0.3, 0.25)
@@ -193,7 +195,7 @@ def test_renders_are_spared_only_when_no_marker_can_show():
 
 
 def test_the_in_loop_benchmark_splits_the_steps_by_where_the_angle_came_from():
-    from vision.bench import format_in_loop, in_loop
+    from mimir.bench.vision import format_in_loop, in_loop
 
     figures = in_loop(1, seed=0)  # starts on the lever at -32 deg, which the look sees
     shares = {name: f["share"] for name, f in figures["by_source"].items()}

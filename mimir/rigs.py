@@ -10,6 +10,7 @@ from typing import Callable
 import numpy as np
 
 from models import Arm, LeverReading, LeverSource, omx, scene
+from models.errors import InvalidValue
 
 
 @dataclass
@@ -72,3 +73,15 @@ def omx_rig(port: str, baudrate: int = 1_000_000, lever_port: int | None = None,
         arm.close()
 
     return Rig(arm, read_lever, time.monotonic, Pacer(), float(hinge[0]), lambda: None, close)
+
+
+def open_rig(kind: str = "sim", port: str | None = None, baudrate: int = 1_000_000, lever_port: int | None = None,
+             lever_x: float | None = None) -> Rig:
+    """`kind` "sim": the simulated rig; "omx": the real arm on `port`."""
+    if kind == "omx":
+        if not port:
+            raise InvalidValue("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
+        return omx_rig(port, baudrate, lever_port, lever_x)
+    if kind != "sim":
+        raise InvalidValue(f"rig {kind!r} is not 'sim' or 'omx'")
+    return sim_rig(lever_x)

@@ -15,89 +15,10 @@ import time
 import cv2
 import numpy as np
 
-from models import omx, scene
+from mimir.sim_vision import HEIGHT, WIDTH, VisionLever, place_in_view
+from models import scene
 from sim.arm import SimArm
-from vision.estimator import Intrinsics, LeverEstimator, marker_layout
-
-WIDTH, HEIGHT = 640, 480
-MARGIN_PX = 15  # every marker corner this far inside the image
-MIN_FACING = 0.3  # cosine between a marker's normal and the direction to the camera
-POSE_LOW = np.array([-0.2, -1.3, -0.6, -0.9])  # where arm poses are drawn from (rad)
-POSE_HIGH = np.array([0.9, 0.3, 1.0, 1.2])
-
-
-def camera_pose(arm: SimArm) -> tuple[np.ndarray, np.ndarray]:
-    """The true OpenCV-frame camera pose (rotation, position) in the world, from MuJoCo."""
-    cam = arm.model.cam(scene.EE_CAMERA).id
-    return arm.data.cam_xmat[cam].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]), arm.data.cam_xpos[cam].copy()
-
-
-def _marker_views(arm: SimArm, matrix: np.ndarray) -> list[tuple[np.ndarray | None, float]]:
-    """Per marker, where its corners project (px; None when one is behind the camera) and the
-    cosine between its normal and the direction to the camera, from the simulator's truth."""
-    rotation, position = camera_pose(arm)
-    site = arm.model.site("marker_frame").id
-    frame_rotation, frame_origin = arm.data.site_xmat[site].reshape(3, 3), arm.data.site_xpos[site]
-    views = []
-    for corners in marker_layout().values():
-        world = corners @ frame_rotation.T + frame_origin
-        towards = position - world.mean(axis=0)
-        facing = float(frame_rotation[:, 0] @ towards / np.linalg.norm(towards))
-        seen = (world - position) @ rotation
-        if np.any(seen[:, 2] < 0.05):
-            views.append((None, facing))
-            continue
-        pixels = seen @ matrix.T
-        views.append((pixels[:, :2] / pixels[:, 2:], facing))
-    return views
-
-
-def _inside(pixels: np.ndarray, margin: float) -> np.ndarray:
-    return (pixels[:, 0] >= margin) & (pixels[:, 1] >= margin) & (pixels[:, 0] <= WIDTH - margin) & \
-        (pixels[:, 1] <= HEIGHT - margin)
-
-
-def markers_in_view(arm: SimArm, matrix: np.ndarray) -> tuple[bool, float]:
-    """(all corners inside the image and every marker facing the camera, camera distance to the hinge)."""
-    for pixels, facing in _marker_views(arm, matrix):
-        if pixels is None or not _inside(pixels, MARGIN_PX).all() or facing < MIN_FACING:
-            return False, 0.0
-    return True, float(np.linalg.norm(camera_pose(arm)[1] - arm.lever_base))
-
-
-def any_marker_may_show(arm: SimArm, matrix: np.ndarray) -> bool:
-    """False only when no marker can be in the frame: each has a corner behind the camera, all its
-    corners outside the image, or its back to the camera (occlusion is left to the image)."""
-    return any(pixels is not None and _inside(pixels, 0.0).any() and facing > 0.0
-               for pixels, facing in _marker_views(arm, matrix))
-
-
-def place_in_view(arm: SimArm, rng: np.random.Generator, matrix: np.ndarray, lever_angle: float,
-                  lever_x: float, tries: int = 5000) -> float | None:
-    """Put the arm in a random pose from which all markers are in view (the lever as given);
-    returns the camera's distance to the hinge, or None when `tries` poses found none (a handle
-    leaning far toward the arm faces the floor)."""
-    for _ in range(tries):
-        arm.reset(rng.uniform(POSE_LOW, POSE_HIGH), omx.GRIPPER_RANGE[1], lever_angle, lever_base_x=lever_x)
-        visible, distance = markers_in_view(arm, matrix)
-        if visible:
-            return distance
-    return None
-
-
-def rendered_views(count: int, seed: int, lever_angle: float = -0.4, lever_x: float = 0.25):
-    """`count` rendered views of one still lever from random arm poses that see all its markers,
-    as calibration views (the simulator's answer to a folder of images with poses.json)."""
-    from vision.calibration import views_from_images
-
-    arm, rng, truth = SimArm(), np.random.default_rng(seed), Intrinsics.simulated()
-    images, joints = [], []
-    for _ in range(count):
-        place_in_view(arm, rng, truth.matrix(), lever_angle, lever_x)
-        images.append(arm.render(scene.EE_CAMERA, WIDTH, HEIGHT))
-        joints.append(arm.state().q.copy())
-    arm.close()
-    return views_from_images(images, joints, LeverEstimator())
+from vision.estimator import LeverEstimator
 
 
 def vary(image: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
@@ -149,12 +70,13 @@ def in_loop(episodes: int, seed: int = 0) -> dict:
     from sim.expert import ScriptedExpert
     from sim.lever_pull import LeverPullEnv
 
-    env = LeverPullEnv(lever_source="vision")
+    sensor = VisionLever()
+    env = LeverPullEnv(lever_source="vision", sensor=sensor)
     errors: dict[str, list[float]] = {"camera": [], "grip": [], "stale": []}
     successes = unseen = 0
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
-        tracker = env._tracker()
+        tracker = sensor.tracker
         unseen += tracker.last is None
         expert = ScriptedExpert(env)
         expert.reset(obs)

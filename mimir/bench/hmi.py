@@ -12,19 +12,28 @@ runs the landmark model instead of the detector, which MediaPipe documents as th
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
-from hmi import demo
 from hmi.hand import classify
+from hmi.scripted_operator import CAMERA_SIZE
 from hmi.tracking import HandTracker
 from hmi.zones import zone_of
+from mimir.session import Session, SessionOptions, default_run_dir
 
 
-def benchmark(frames: int = 300, seed: int = 0, agent: str = "auto") -> dict:
+def benchmark(frames: int = 300, seed: int = 0, agent: str = "auto", run_dir: Path | None = None) -> dict:
     rng = np.random.default_rng(seed)
     tracker = HandTracker(video=True)
-    arm, loop, agent_name = demo.build(agent=agent)
+    with Session(SessionOptions(agent=agent, seed=seed, run_dir=run_dir), "bench-hmi") as session:
+        figures = _time_frames(session, tracker, frames, rng)
+    tracker.close()
+    return figures
+
+
+def _time_frames(session: Session, tracker: HandTracker, frames: int, rng: np.random.Generator) -> dict:
+    loop = session.loop
     advance = loop.wait
     stepped = {"time": 0.0}
 
@@ -36,7 +45,7 @@ def benchmark(frames: int = 300, seed: int = 0, agent: str = "auto") -> dict:
     loop.wait = timed_wait
     parts = {"mediapipe": [], "hand_model": [], "loop": [], "filter": []}
     base = rng.integers(40, 200, size=(480, 640, 3), dtype=np.uint8)
-    for i, frame in enumerate(demo.scripted_frames(lambda: arm.time, loop, -45.0, rng)):
+    for i, frame in enumerate(session.scripted_frames()):
         if i >= frames:
             break
         image = np.roll(base, i, axis=1)
@@ -53,15 +62,14 @@ def benchmark(frames: int = 300, seed: int = 0, agent: str = "auto") -> dict:
         tick = loop.tick(frame)  # classifies again inside: the hand model is counted in both
         parts["loop"].append(time.perf_counter() - began - stepped["time"])
         parts["filter"].append(tick.report.solve_time)
-    loop.stop()
-    arm.close()
-    tracker.close()
+        session.record(tick)
     ms = {k: np.array(v) * 1e3 for k, v in parts.items()}
     total = ms["mediapipe"] + ms["loop"]
     return {
         "frames": len(total),
         "image_size": [640, 480],
-        "agent": agent_name,
+        "agent": session.agent_name,
+        "run_log": str(session.log_path),
         "total_ms": {"p50": float(np.percentile(total, 50)), "p95": float(np.percentile(total, 95))},
         **{f"{k}_ms": {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))} for k, v in ms.items()},
         "mediapipe_share": float(ms["mediapipe"].sum() / total.sum()),
@@ -82,7 +90,8 @@ def format_table(figures: dict) -> str:
 OPERATOR_PITCH = np.pi / 2  # rad: the tool tilted at most straight up or down
 
 
-def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tuple[float, float] = (-1.0, 1.0)) -> dict:
+def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tuple[float, float] = (-1.0, 1.0),
+             run_dir: Path | None = None) -> dict:
     """AI control from poses an operator may leave the arm in: random joints within the limits
     with the tool clear of the floor and the lever, pointing no further back than straight up or
     down (|pitch| <= 90 deg: the operator's tilt gestures, not a gripper folded back over the
@@ -96,33 +105,34 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
     from safety.model import SafetyModel
 
     rng = np.random.default_rng(seed)
-    width, height = demo.CAMERA_SIZE
+    run_dir = run_dir or default_run_dir("bench-handover")
+    width, height = CAMERA_SIZE
     flip = landmarks(POSES[Gesture.FLIP_HAND], tuple(zone_centre(Zone.MISC, width, height)), 0.6, width, height)
+    clearance = SafetyModel()
     results = []
     while len(results) < poses:
-        arm, loop, agent_name = demo.build(agent=agent)
-        clearance = SafetyModel(float(arm.lever_base[0]))
         q = rng.uniform(omx.LOWER + 0.1, omx.UPPER - 0.1)
         clearance.set_configuration(q, omx.GRIPPER_RANGE[1], 0.0)
         tool = omx.forward_kinematics(q)[:3, 3]
         if (tool[2] < 0.05 or abs(omx.tool_pitch(q)) > OPERATOR_PITCH or np.hypot(tool[0] - omx.BASE_X, tool[1]) < 0.08
                 or clearance.clearances().closest()[0] < 0.03):
-            arm.close()
             continue
-        arm.reset(q, omx.GRIPPER_RANGE[1], 0.0)
-        arm.advance(0.3)
         goal = float(rng.uniform(*goal_range))
-        loop.set_goal(goal)
-        collisions = 0
-        for _ in range(int(60 / loop.settings.period)):
-            tick = loop.tick(HandFrame(flip, arm.time, width, height))
-            collisions += tick.collisions > 0
-            if tick.state is State.AI_CONTROL and loop.ai.phase.value in ("done", "timed_out"):
-                break
-        results.append({"q": q.round(3).tolist(), "goal": goal, "success": loop.ai.success,
-                        "final_error_deg": abs(float(np.degrees(arm.lever_angle() - goal))), "collision_ticks": collisions,
-                        "phase": loop.ai.phase.value})
-        loop.stop()
-        arm.close()
-    return {"poses": poses, "agent": agent_name, "successes": int(sum(r["success"] for r in results)),
+        options = SessionOptions(agent=agent, goal_deg=float(np.degrees(goal)), run_dir=run_dir / f"pose-{len(results):03d}")
+        with Session(options, "bench-handover") as session:
+            arm, loop = session.rig.arm, session.loop
+            agent_name = session.agent_name
+            arm.reset(q, omx.GRIPPER_RANGE[1], 0.0)
+            arm.advance(0.3)
+            loop.set_goal(goal)
+            collisions = 0
+            for _ in range(int(60 / loop.settings.period)):
+                tick = session.tick(HandFrame(flip, arm.time, width, height))
+                collisions += tick.collisions > 0
+                if tick.state is State.AI_CONTROL and loop.ai.phase.value in ("done", "timed_out"):
+                    break
+            results.append({"q": q.round(3).tolist(), "goal": goal, "success": loop.ai.success,
+                            "final_error_deg": abs(float(np.degrees(arm.lever_angle() - goal))),
+                            "collision_ticks": collisions, "phase": loop.ai.phase.value})
+    return {"poses": poses, "agent": agent_name, "run_logs": str(run_dir), "successes": int(sum(r["success"] for r in results)),
             "collision_ticks": int(sum(r["collision_ticks"] for r in results)), "results": results}

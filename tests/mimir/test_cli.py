@@ -1,6 +1,6 @@
 import json
 
-from hmi.cli import main
+from mimir.cli import main
 
 
 def test_bench_expert_prints_what_happened(capsys):
@@ -27,7 +27,7 @@ def test_bench_sim_writes_its_figures(tmp_path, capsys):
 
 
 def test_the_commands_lever_sources_are_the_environments():
-    from hmi import cli
+    from mimir.cli import common
     from sim.lever_pull import LEVER_SOURCES
 
-    assert cli.LEVER_SOURCES == LEVER_SOURCES
+    assert common.LEVER_SOURCES == LEVER_SOURCES

@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 
 from models import omx, scene
+from models.errors import InvalidValue
 from sim.lever_pull import LeverPullEnv
 
 
@@ -18,7 +19,7 @@ def benchmark(steps: int = 4000, seed: int = 0) -> dict:
     The raw run starts from the env's state after reset and sets the same joint and gripper
     targets once per control period, so both simulate the same contacts over the same time."""
     if steps < 1:
-        raise ValueError(f"steps must be at least 1, got {steps}")
+        raise InvalidValue(f"steps must be at least 1, got {steps}")
     env = LeverPullEnv(max_episode_steps=steps)
     env.reset(seed=seed)
     env.action_space.seed(seed)

@@ -13,10 +13,11 @@ from typing import Callable
 
 import numpy as np
 
-from models import omx
-from safety.commands import FASTEST, OperatorRates, agent_action, operator_command
-from safety.filter import SafetyConfig, agent_filter, filter_agent_action
+from models import omx, task
+from safety.commands import FASTEST, OperatorRates, operator_command
+from safety.filter import SafetyConfig
 from safety.model import SafetyModel
+from safety.wrapper import SafetyFilterWrapper
 from sim.expert import ScriptedExpert
 from sim.lever_pull import LeverPullEnv
 
@@ -66,11 +67,11 @@ def _constant(action):
 def _toward(position, pitch):
     """Drive the joints straight at the configuration that puts the tool at `position`."""
     def make(env, rng):
-        goal = _reachable(env.arm.lever_base + np.asarray(position), pitch)
+        goal = _reachable(env.unwrapped.arm.lever_base + np.asarray(position), pitch)
 
         def act(obs):
             q = np.array([0.0, *obs["observation"][1:4]])
-            return np.array([0.0, *np.clip((goal[1:] - q[1:]) / env.config.action_scale * 3, -1, 1)],
+            return np.array([0.0, *np.clip((goal[1:] - q[1:]) / env.unwrapped.config.action_scale * 3, -1, 1)],
                             dtype=np.float32)
         return act
     return make
@@ -95,14 +96,14 @@ def _operator(env, rng):
             signs = rng.choice([-1.0, 0.0, 1.0], size=3)
             state["rates"] = OperatorRates(radius=signs[0] * FASTEST.radius, height=signs[1] * FASTEST.height,
                                            tilt=signs[2] * FASTEST.tilt)
-            state["left"] = round(1.0 / env.config.control_period)
+            state["left"] = round(1.0 / env.unwrapped.config.control_period)
         state["left"] -= 1
         q = np.array([0.0, *obs["observation"][1:4]])
         try:
-            command = operator_command(q, state["rates"], 0.0, env.config.control_period)
+            command = operator_command(q, state["rates"], 0.0, env.unwrapped.config.control_period)
         except omx.UnreachableError:
             return np.zeros(4, dtype=np.float32)  # the motion controller refuses: hold
-        return agent_action(command, 0.0, env.config.action_scale)
+        return task.command_to_action(command, 0.0, env.unwrapped.config.action_scale)
     return act
 
 
@@ -132,35 +133,30 @@ def at_a_limit(q: np.ndarray) -> bool:
 
 def run_episode(stream: Stream, filtered: bool, seed: int, solver: str = SafetyConfig.solver) -> dict:
     rng = np.random.default_rng(seed)
-    env = LeverPullEnv(max_episode_steps=stream.steps or LeverPullEnv().config.max_episode_steps, **stream.env_options)
+    env = LeverPullEnv(max_episode_steps=stream.steps or task.EPISODE_STEPS, **stream.env_options)
+    if filtered:
+        env = SafetyFilterWrapper(env, solver)
     obs, info = env.reset(seed=seed)
     act = stream.make(env, rng)
-    lever_x = float(env.arm.lever_base[0])
-    measure = SafetyModel(lever_x, influence=0.3)
-    scale, period = env.config.action_scale, env.config.control_period
-    guard = agent_filter(lever_x, scale, period, solver) if filtered else None
-    if guard is not None:
-        guard.reset(setpoint=np.array([0.0, *obs["observation"][1:4]]))
+    arm = env.unwrapped.arm
+    measure = SafetyModel(float(arm.lever_base[0]), influence=0.3)
     record = {"collision_steps": 0, "limit_violations": 0, "min_clearance": math.inf, "deltas": [],
               "backup_used": 0, "infeasible": 0, "latency": []}
     truncated = False
     while not truncated:
-        action = np.asarray(act(obs), dtype=np.float32)
-        state = env.arm.state()
-        if guard is not None:
-            action, report = filter_agent_action(guard, state, action, float(obs["observation"][4]), scale, period,
-                                                 env.lever_uncertainty)
+        obs, _, _, truncated, info = env.step(np.asarray(act(obs), dtype=np.float32))
+        if filtered:
+            report = env.report
             if hasattr(act, "applied"):
-                act.applied(action)
+                act.applied(env.applied)
             record["deltas"].append(report.delta_norm)
             record["backup_used"] += report.backup_used
             record["infeasible"] += report.infeasible
             record["latency"].append(report.solve_time)
-        obs, _, _, truncated, info = env.step(action)
-        q = env.arm.state().q
+        q = arm.state().q
         record["collision_steps"] += bool(info["collisions"])
         record["limit_violations"] += at_a_limit(q)
-        measure.set_configuration(q, env.arm.state().gripper, info["lever_angle"])
+        measure.set_configuration(q, arm.state().gripper, info["lever_angle"])
         record["min_clearance"] = min(record["min_clearance"], measure.clearances().closest()[0])
     record["success"] = bool(info["is_success"])
     env.close()

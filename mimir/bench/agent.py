@@ -20,6 +20,7 @@ import numpy as np
 
 from agent.her import HerConfig
 from agent.train import import_env_module, make_env, train
+from models.errors import InvalidValue
 
 LEARNERS = ("mimir", "sb3")
 
@@ -42,7 +43,7 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
         from stable_baselines3.common.noise import NormalActionNoise
         from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
     except ImportError:
-        raise ValueError("mimir bench agent needs Stable-Baselines3: pip install 'mimir[bench]'") from None
+        raise InvalidValue("mimir bench agent needs Stable-Baselines3: pip install 'mimir[bench]'") from None
     make = _factory(env_id, env_kwargs, env_module)
     envs = (SubprocVecEnv if config.num_envs > 1 else DummyVecEnv)([make] * config.num_envs)
     test_env = make()
@@ -140,7 +141,7 @@ def benchmark(env_id: str, env_kwargs: dict, env_module: str | None, config: Her
     config.epochs. One learner alone is for redoing one side of a comparison."""
     unknown = set(learners) - set(LEARNERS)
     if unknown or not learners:
-        raise ValueError(f"learners must be among {', '.join(LEARNERS)}, got {', '.join(learners) or 'none'}")
+        raise InvalidValue(f"learners must be among {', '.join(LEARNERS)}, got {', '.join(learners) or 'none'}")
     figures = {"env_id": env_id, "target": target, "epochs_budget": config.epochs,
                "budget_s": None if math.isinf(budget_s) else budget_s, "demo_episodes": config.demo_episodes}
     if "mimir" in learners:

@@ -3,11 +3,11 @@ import json
 import numpy as np
 import pytest
 
-from hmi.cli import main
-from safety.bench import Stream, run_episode, streams
-from safety.reference import ReferenceMPC
-from safety import SafetyFilter
+from mimir.bench.safety import Stream, run_episode, streams
+from mimir.cli import main
 from models import ArmState, Command, CommandSource, omx
+from safety import SafetyFilter
+from safety.reference import ReferenceMPC
 
 
 def test_the_adversarial_suite_collides_raw_and_not_filtered():
@@ -21,7 +21,7 @@ def test_the_adversarial_suite_collides_raw_and_not_filtered():
 
 
 def test_bench_safety_writes_the_documented_json(tmp_path, capsys, monkeypatch):
-    import safety.bench as bench
+    import mimir.bench.safety as bench
 
     monkeypatch.setattr(bench, "ADVERSARIAL_STEPS", 8)
     few = [s for s in bench.streams() if s.name in ("random_full_speed", "joint2_limit_high")]
@@ -66,7 +66,7 @@ def test_the_nonlinear_reference_agrees_with_the_qp_in_free_space(movable):
 
 
 def test_a_policy_adds_its_scenarios_on_measured_and_estimated_input(untrained_policy):
-    from safety.bench import streams
+    from mimir.bench.safety import streams
 
     assert not [s for s in streams() if s.name.startswith("policy")]
     found = {s.name: s for s in streams(untrained_policy("p", {}))}

@@ -1,0 +1,53 @@
+"""DDPG + HER's settings: the one home of their numbers (the command line is made from them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from models.errors import InvalidValue
+
+
+@dataclass(frozen=True)
+class HerConfig:
+    epochs: int = 50
+    cycles: int = 50
+    episodes_per_cycle: int = 2  # "rollouts per mpi": one batch of the vector env when num_envs = 2
+    batches: int = 40
+    batch_size: int = 128
+    buffer_episodes: int = 1_000_000 // 400  # 1e6 transitions of 400-step episodes
+    gamma: float = 0.98
+    polyak: float = 0.95
+    lr_actor: float = 1e-3
+    lr_critic: float = 1e-3
+    hidden: int = 256
+    layers: int = 3
+    clip_obs: float = 200.0
+    clip_range: float = 5.0
+    std_floor: float = 0.01
+    clip_return: float = 50.0
+    action_l2: float = 1.0
+    random_eps: float = 0.18
+    noise_eps: float = 0.2  # divided by the epoch number (thesis eq. 3.1)
+    replay_k: int = 4  # "future" relabelling: k / (k + 1) of the goals are replaced
+    test_episodes: int = 30
+    num_envs: int = 2
+    seed: int = 0
+    # demonstrations (Nair et al. 2018, not in the thesis): episodes of an expert kept in their own
+    # buffer; each update adds demo_batch_size of them to the batch, and the actor is pulled toward
+    # the expert's action where the critic rates it above the actor's own (the Q-filter)
+    demo_episodes: int = 0
+    demo_batch_size: int = 128
+    bc_weight: float = 8.0
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "cycles", "episodes_per_cycle", "batches", "batch_size", "buffer_episodes",
+                     "hidden", "layers", "test_episodes", "num_envs", "demo_batch_size"):
+            if getattr(self, name) < 1:
+                raise InvalidValue(f"HER setting {name} must be at least 1, got {getattr(self, name)}")
+        if self.demo_episodes < 0 or self.bc_weight < 0:
+            raise InvalidValue("demo_episodes and bc_weight must not be negative")
+        if not 0 < self.gamma < 1 or not 0 <= self.polyak < 1:
+            raise InvalidValue("gamma must be in (0, 1) and polyak in [0, 1)")
+        if self.episodes_per_cycle % self.num_envs:
+            raise InvalidValue(f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of "
+                             f"num_envs ({self.num_envs})")

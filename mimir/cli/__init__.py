@@ -1,0 +1,47 @@
+"""The `mimir` command, its subcommands by group:
+
+  mimir demo / panel / report     sessions on the simulated or real rig, and their run logs (run.py)
+  mimir bench ...                 the benchmarks: sim, expert, safety, agent, vision, hmi, handover, rig
+  mimir train / eval / average    DDPG + HER on a goal environment, saved policies (learn.py)
+  mimir rig check, lever-sensor   the real hardware (hardware.py)
+  mimir vision calibrate          the end-effector camera (vision.py)
+
+A problem the user can fix (models.errors.UserError) ends as one line on stderr and exit code 2;
+anything else is a bug and shows its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+# Before numpy loads: every matrix here is small (the safety filter's QP rows are 310 x 40), and
+# OpenBLAS's threads cost more than they give; with two threads on two busy cores the filter's
+# p50 was 2.4 ms, with one 0.86 ms.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from mimir.cli import bench, hardware, learn, run, vision  # noqa: E402
+from models.errors import UserError  # noqa: E402
+
+
+def parser() -> argparse.ArgumentParser:
+    top = argparse.ArgumentParser(prog="mimir", description="Human-machine cooperation on an OpenManipulator-X.")
+    commands = top.add_subparsers(dest="command", required=True)
+    for group in (run, bench, learn, hardware, vision):
+        group.add_commands(commands)
+    return top
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering unless the user chose otherwise
+    args = parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except UserError as error:
+        print(f"mimir: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,192 @@
+"""`mimir bench ...`: the benchmarks, each printing a table and, with --json, writing its figures."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from mimir.cli.common import LEVER_SOURCES, positive_int, write_json
+from mimir.cli.learn import add_training_options, her_config
+from mimir.session import AGENTS
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from mimir.bench.sim import benchmark, format_table, kinematics_agreement
+
+    figures = benchmark(steps=args.steps, seed=args.seed)
+    figures["kinematics"] = kinematics_agreement(args.configurations, seed=args.seed)
+    print(format_table(figures))
+    write_json(args.json, figures)
+    return 0
+
+
+def _hmi(args: argparse.Namespace) -> int:
+    from mimir.bench.hmi import benchmark, format_table
+
+    figures = benchmark(frames=args.frames, seed=args.seed, agent=args.agent, run_dir=args.run_dir)
+    print(format_table(figures))
+    write_json(args.json, figures)
+    return 0
+
+
+def _handover(args: argparse.Namespace) -> int:
+    from mimir.bench.hmi import handover
+
+    figures = handover(poses=args.poses, seed=args.seed, agent=args.agent, run_dir=args.run_dir)
+    for i, r in enumerate(figures["results"]):
+        print(f"pose {i}: q {r['q']}, goal {math.degrees(r['goal']):+.1f} deg: "
+              f"{'SUCCESS' if r['success'] else 'FAILED (' + r['phase'] + ')'}, final error "
+              f"{r['final_error_deg']:.2f} deg, collision ticks {r['collision_ticks']}")
+    print(f"{figures['successes']}/{figures['poses']} hand-overs succeeded ({figures['agent']}); "
+          f"collision ticks {figures['collision_ticks']}; run logs in {figures['run_logs']}")
+    write_json(args.json, figures)
+    return 0
+
+
+def _vision(args: argparse.Namespace) -> int:
+    from mimir.bench.vision import benchmark, format_in_loop, format_table, in_loop, plot
+
+    figures = benchmark(frames=args.frames, seed=args.seed)
+    print(format_table(figures))
+    if args.in_loop:
+        figures["in_loop"] = in_loop(args.in_loop, seed=args.seed)
+        print(format_in_loop(figures["in_loop"]))
+    if args.png:
+        plot(figures, args.png)
+        print(f"wrote {args.png}")
+    if args.write_config:
+        fit = figures["estimate_noise_fit"]
+        args.write_config.parent.mkdir(parents=True, exist_ok=True)
+        args.write_config.write_text("# LeverPull's `estimated` lever source fitted by `mimir bench vision`\n"
+                                     "[lever_pull.estimate]\n" + "".join(f"{k} = {v:.6f}\n" for k, v in fit.items()))
+        print(f"wrote {args.write_config} (use it with --config)")
+    write_json(args.json, figures)
+    return 0
+
+
+def _rig(args: argparse.Namespace) -> int:
+    from mimir.bench.rig import benchmark, format_table
+
+    figures = benchmark(cycles=args.cycles)
+    print(format_table(figures))
+    write_json(args.json, figures)
+    return 0
+
+
+def _expert(args: argparse.Namespace) -> int:
+    from mimir.bench.expert import benchmark
+    from mimir.envs import options_from_toml
+    from sim.lever_pull import LeverPullConfig
+
+    config = options_from_toml(args.config)["config"] if args.config else LeverPullConfig()
+    if args.lever_source:
+        config = config.with_overrides(lever_source=args.lever_source)
+    goal = None if args.goal_deg is None else math.radians(args.goal_deg)
+    figures = benchmark(args.episodes, args.seed, config, goal, args.lever_x)
+    print(f"success {figures['successes']}/{args.episodes}")
+    write_json(args.json, figures)
+    return 0 if figures["successes"] == args.episodes else 1
+
+
+def _safety(args: argparse.Namespace) -> int:
+    from agent.policy import SHIPPED
+    from mimir.bench.safety import benchmark, format_table, plot
+
+    def progress(text: str) -> None:
+        print(f"\r{text:<60}", end="", file=sys.stderr, flush=True)
+
+    policy = args.policy or (SHIPPED if SHIPPED.with_suffix(".pt").exists() else None)
+    figures = benchmark(episodes=args.episodes, seed=args.seed, reference_samples=args.reference_samples,
+                        progress=progress, policy=policy, **({"solver": args.solver} if args.solver else {}))
+    print(file=sys.stderr)
+    print(format_table(figures))
+    args.png.parent.mkdir(parents=True, exist_ok=True)
+    plot(figures, args.png)
+    print(f"wrote {args.png}")
+    figures.pop("latency_samples_ms")  # drawn above; too many numbers for the JSON
+    write_json(args.json, figures)
+    return 0
+
+
+def _agent(args: argparse.Namespace) -> int:
+    from mimir.bench.agent import LEARNERS, benchmark, format_table
+    from mimir.cli.common import env_options
+
+    budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
+    figures = benchmark(args.env, env_options(args.env_option), args.env_module, her_config(args), args.target,
+                        args.expert, progress=lambda line: print(line, file=sys.stderr, flush=True),
+                        budget_s=budget_s, learners=LEARNERS if args.learner == "both" else (args.learner,))
+    print(format_table(figures))
+    write_json(args.json, figures)
+    return 0
+
+
+def add_commands(commands) -> None:
+    from mimir.cli.common import positive_float
+
+    bench = commands.add_parser("bench", help="benchmarks that print figures")
+    benches = bench.add_subparsers(dest="bench", required=True)
+
+    sim = benches.add_parser("sim", help="env steps/s and the ratio to raw mj_step")
+    sim.add_argument("--steps", type=positive_int, default=4000)
+    sim.add_argument("--configurations", type=positive_int, default=1000,
+                     help="random joint configurations for the kinematics agreement")
+    sim.set_defaults(run=_sim)
+
+    hmi = benches.add_parser("hmi", help="per-frame latency from image to filtered command")
+    hmi.add_argument("--frames", type=positive_int, default=300)
+    hmi.set_defaults(run=_hmi)
+
+    handover = benches.add_parser("handover", help="AI control from random poses an operator leaves")
+    handover.add_argument("--poses", type=positive_int, default=20)
+    handover.set_defaults(run=_handover)
+    for loop_bench in (hmi, handover):
+        loop_bench.add_argument("--agent", choices=AGENTS, default="auto")
+        loop_bench.add_argument("--run-dir", type=Path, help="where the run logs go (default runs/bench-...-TIME)")
+
+    vision = benches.add_parser("vision", help="the lever estimator against the simulator's truth")
+    vision.add_argument("--frames", type=positive_int, default=300)
+    vision.add_argument("--png", type=Path, help="errors against lever angle and camera distance")
+    vision.add_argument("--write-config", type=Path, help="write the fitted [lever_pull.estimate] table here")
+    vision.add_argument("--in-loop", type=int, default=0, metavar="EPISODES",
+                        help="also run the scripted expert on the vision source this many episodes")
+    vision.set_defaults(run=_vision)
+
+    rig = benches.add_parser("rig", help="the bus cycle through dynamixel-sdk against the bus emulator")
+    rig.add_argument("--cycles", type=positive_int, default=500)
+    rig.set_defaults(run=_rig)
+
+    expert = benches.add_parser("expert", help="the scripted expert on LeverPull episodes")
+    expert.add_argument("--episodes", type=positive_int, default=10)
+    expert.add_argument("--goal-deg", type=float, help="goal lever angle in degrees (default: drawn at random)")
+    expert.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
+    expert.add_argument("--config", type=Path, help="TOML file with a [lever_pull] table (see sim/lever_pull.toml)")
+    expert.add_argument("--lever-source", choices=LEVER_SOURCES,
+                        help="what the expert sees of the lever (default: the config's, measured)")
+    expert.set_defaults(run=_expert)
+
+    safety = benches.add_parser("safety", help="raw against filtered on the expert and adversarial streams")
+    safety.add_argument("--episodes", type=positive_int, default=5, help="episodes per scenario and mode")
+    safety.add_argument("--reference-samples", type=int, default=10,
+                        help="states on which the CasADi reference measures the linearisation gap (0: skip)")
+    safety.add_argument("--policy", type=Path, help="the policy for the policy scenarios (default: the shipped one)")
+    safety.add_argument("--solver", help="the filter's QP solver: daqp (dual active set, the default) or osqp")
+    safety.add_argument("--png", type=Path, default=Path("runs/bench_safety.png"),
+                        help="where to draw the distributions (default runs/bench_safety.png)")
+    safety.set_defaults(run=_safety)
+
+    agent = benches.add_parser("agent", help="this DDPG + HER against Stable-Baselines3's, to a test success")
+    add_training_options(agent)
+    agent.add_argument("--target", type=float, default=0.9, help="test success to reach (default 0.9)")
+    agent.add_argument("--learner", choices=("both", "mimir", "sb3"), default="both",
+                       help="run one side only (to redo it after a failure); default both")
+    agent.add_argument("--minutes", type=positive_float,
+                       help="wall-clock budget per learner: each stops after the epoch that ends past it")
+    agent.set_defaults(run=_agent)
+
+    for each in (sim, hmi, handover, vision, expert, safety):
+        each.add_argument("--seed", type=int, default=0)
+    for each in (sim, hmi, handover, vision, rig, expert, safety, agent):
+        each.add_argument("--json", type=Path, help="write the figures to this JSON file")

@@ -1,0 +1,95 @@
+"""What the command groups share: argument types, flags made from a config dataclass, JSON output."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import typing
+from pathlib import Path
+
+from models import LeverSource
+from models.errors import InvalidValue
+
+LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value)
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = finite_float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _argument_type(hint) -> typing.Callable[[str], object]:
+    """The argparse type of a dataclass field's annotation (int, float, str, Path, or X | None)."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    hint = args[0] if args else hint
+    return {int: int, float: finite_float, str: str, Path: Path}[hint]
+
+
+def add_fields(parser: argparse.ArgumentParser, config_class, helps: dict[str, str],
+               choices: dict[str, tuple] | None = None, skip: tuple[str, ...] = ()) -> None:
+    """One flag per field of `config_class` (--field-name), defaulting to None so the dataclass's own
+    default stays its one home; `dataclass_from(args, config_class)` builds the config back."""
+    hints = typing.get_type_hints(config_class)
+    for field in dataclasses.fields(config_class):
+        if field.name in skip:
+            continue
+        default = field.default if field.default is not dataclasses.MISSING else None
+        parser.add_argument(f"--{field.name.replace('_', '-')}", dest=field.name, type=_argument_type(hints[field.name]),
+                            choices=(choices or {}).get(field.name), default=None,
+                            help=f"{helps.get(field.name, '')} (default {default})".strip())
+
+
+def dataclass_from(args: argparse.Namespace, config_class, **extra):
+    """`config_class` from the flags `add_fields` made (those given), plus `extra`."""
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(config_class)
+             if getattr(args, f.name, None) is not None}
+    return config_class(**{**given, **extra})
+
+
+def env_options(pairs: list[str] | None) -> dict:
+    """KEY=VALUE environment options; values are read as JSON when they parse, else as text."""
+    options = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise InvalidValue(f"environment option {pair!r} is not KEY=VALUE")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
+
+def write_json(path: Path | None, figures: dict) -> None:
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(figures, indent=2) + "\n")
+    except OSError as error:
+        raise InvalidValue(f"cannot write {path} ({error.strerror}); give another --json path") from None
+    print(f"wrote {path}")

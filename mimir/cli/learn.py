@@ -1,0 +1,117 @@
+"""`mimir train`, `mimir eval`, `mimir average`: DDPG + HER on a goal environment, and saved policies."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from mimir.cli.common import add_fields, dataclass_from, env_options, positive_int, write_json
+
+ENV_MODULE = "mimir.envs"  # registers mimir/LeverPull-v0
+HER_HELP = {"epochs": "training epochs", "cycles": "cycles an epoch", "seed": "the run's seed",
+            "demo_episodes": "record N successful episodes of --expert first and learn from them too (DDPG + "
+                             "HER + demonstrations, Nair et al. 2018; 0: the thesis's method)"}
+
+
+def add_training_options(parser: argparse.ArgumentParser) -> None:
+    from agent.config import HerConfig
+
+    parser.add_argument("--env", default="mimir/LeverPull-v0", help="gymnasium id of a goal environment")
+    parser.add_argument("--env-module", default=ENV_MODULE, help=f"module that registers it (default: {ENV_MODULE})")
+    parser.add_argument("--env-option", action="append", help="KEY=VALUE passed to gymnasium.make (repeat)")
+    add_fields(parser, HerConfig, HER_HELP)
+    parser.add_argument("--demos", type=int, metavar="N", dest="demo_episodes", help="the same as --demo-episodes")
+    parser.add_argument("--expert", default="sim.expert:ScriptedExpert",
+                        help="MODULE:NAME of the expert for --demos (default: LeverPull's scripted expert)")
+
+
+def her_config(args: argparse.Namespace):
+    from agent.config import HerConfig
+
+    return dataclass_from(args, HerConfig)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from agent.train import plot_history, train
+
+    config = her_config(args)
+    began = time.perf_counter()
+
+    def progress(state: dict) -> None:
+        success = state.get("test_success")
+        print(f"\repoch {state['epoch']:>3}/{config.epochs} cycle {state.get('cycle', config.cycles):>3}/{config.cycles}"
+              f"  test success {'-' if success is None else f'{success:.2f}'}"
+              f"  reward {state.get('mean_reward', float('nan')):7.3f}  Q {state.get('mean_q', float('nan')):7.2f}"
+              f"  {time.perf_counter() - began:6.0f} s", end="", file=sys.stderr, flush=True)
+
+    def checkpoint(policy, history: list[dict]) -> None:
+        policy.save(args.out)
+        if args.keep_epochs:
+            policy.save(f"{args.out}.e{history[-1]['epoch']}")
+
+    state_dir = Path(str(args.out) + ".state")
+    policy, history = train(args.env, config, env_options(args.env_option), args.env_module, progress, checkpoint,
+                            state_dir=state_dir, resume=args.resume, expert=args.expert, until=args.until)
+    print(file=sys.stderr)
+    weights, meta = policy.save(args.out)
+    plot = weights.with_suffix(".png")
+    plot_history(history, plot)
+    print(f"trained {len(history)} epochs in {time.perf_counter() - began:.0f} s; final test success "
+          f"{history[-1]['test_success']:.2f}; wrote {weights}, {meta}, {plot}")
+    return 0
+
+
+def _average(args: argparse.Namespace) -> int:
+    from agent.policy import Policy, average
+
+    weights, meta = average([Policy.load(path) for path in args.policies]).save(args.out)
+    print(f"averaged {len(args.policies)} policies into {weights}, {meta}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from agent.policy import Policy
+    from agent.train import evaluate
+
+    policy = Policy.load(args.policy)
+    overrides = env_options(args.env_option)
+    if args.lever_source:
+        overrides["lever_source"] = args.lever_source
+    result = evaluate(policy, args.episodes, args.seed, overrides, args.env_module)
+    low, high = result["ci95"]
+    print(f"{result['env_id']}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.3f} "
+          f"(95 % Wilson interval {low:.3f}-{high:.3f})")
+    write_json(args.json, result)
+    return 0
+
+
+def add_commands(commands) -> None:
+    from mimir.cli.common import LEVER_SOURCES
+
+    train_cmd = commands.add_parser("train", help="train DDPG + HER on a goal environment")
+    add_training_options(train_cmd)
+    train_cmd.add_argument("--out", type=Path, default=Path("runs/policy"), help="policy path, without suffix")
+    train_cmd.add_argument("--keep-epochs", action="store_true",
+                           help="keep every epoch's policy as OUT.eN too (for mimir average)")
+    train_cmd.add_argument("--until", type=float, metavar="RATE",
+                           help="stop after the first epoch whose test success reaches RATE (e.g. 0.97)")
+    train_cmd.add_argument("--resume", action="store_true",
+                           help="continue the run saved in OUT.state (to --epochs in all)")
+    train_cmd.set_defaults(run=_train)
+
+    average_cmd = commands.add_parser("average", help="one policy from the mean weights of a run's epoch checkpoints")
+    average_cmd.add_argument("policies", nargs="+", type=Path, help="saved policies of one run (e.g. OUT.e90 ... OUT.e100)")
+    average_cmd.add_argument("--out", type=Path, required=True, help="where to save the average, without suffix")
+    average_cmd.set_defaults(run=_average)
+
+    eval_cmd = commands.add_parser("eval", help="success rate of a saved policy on its environment")
+    eval_cmd.add_argument("--policy", type=Path, required=True)
+    eval_cmd.add_argument("--episodes", type=positive_int, default=100)
+    eval_cmd.add_argument("--lever-source", choices=LEVER_SOURCES)
+    eval_cmd.add_argument("--env-module", help="module that registers the policy's environment")
+    eval_cmd.add_argument("--env-option", action="append", help="KEY=VALUE overriding the recorded options")
+    eval_cmd.add_argument("--seed", type=int, default=0)
+    eval_cmd.add_argument("--json", type=Path)
+    eval_cmd.set_defaults(run=_eval)

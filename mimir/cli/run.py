@@ -1,0 +1,89 @@
+"""`mimir demo`, `mimir panel`, `mimir report`: sessions on a rig, and what their logs say."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mimir.cli.common import add_fields, dataclass_from, positive_int, write_json
+from mimir.session import AGENTS, SessionOptions
+from models.errors import InvalidValue
+
+SESSION_HELP = {
+    "rig": "the simulated rig or the real arm",
+    "port": "the real arm's serial port (with --rig omx)",
+    "baudrate": "the arm's bus speed",
+    "lever_port": "UDP port the lever sensor sends to",
+    "lever_x": "the lever hinge's x in metres, within [0.23, 0.28]",
+    "agent": "who acts in AI control: the policy (models/policies/lever_pull, or --policy), the scripted "
+             "expert, or auto: the policy if it was trained through the safety filter, else the expert",
+    "policy": "a saved policy to use instead of the shipped one",
+    "goal_deg": "goal lever angle in degrees",
+    "seed": "the scripted operator's jitter",
+    "run_dir": "where the run log (run.mcap) and report go (default runs/<command>-TIME)",
+}
+SESSION_CHOICES = {"rig": ("sim", "omx"), "agent": AGENTS}
+
+
+def _demo(args: argparse.Namespace) -> int:
+    options = dataclass_from(args, SessionOptions)
+    if args.gui:
+        from mimir.gui import run_panel
+
+        return run_panel(options, "scripted", kind="demo")
+    from hmi.report import report
+    from mimir.session import run_demo
+
+    summary = run_demo(options)
+    print(f"cooperation challenge on the {'real' if options.rig == 'omx' else 'simulated'} rig ({summary['agent']}):")
+    final = summary["final_angle_deg"]
+    final = "no lever reading" if final is None else f"final lever angle {final:+.2f} deg"
+    print(f"  goal {summary['goal_deg']:+.1f} deg, {final}: "
+          f"{'SUCCESS' if summary['success'] else 'FAILED'}; bulb {'lit' if summary['bulb_lit'] else 'never lit'}")
+    print(f"  states: {' -> '.join(summary['states_visited'])}")
+    print(f"  {summary['duration_s']:.1f} s of rig time in {summary['wall_time_s']:.1f} s; collisions "
+          f"{summary['collisions']}; filter interventions {summary['interventions']} of {summary['ticks']} ticks, "
+          f"backup plan {summary['backup_used']}, closest approach {summary['min_clearance_m'] * 1e3:.1f} mm")
+    log = Path(summary["run_log"])
+    page = report(log, log.parent / "report")
+    print(f"  run log {log} (open it in Foxglove); report {page}")
+    write_json(args.json, summary)
+    return 0 if summary["success"] else 1
+
+
+def _panel(args: argparse.Namespace) -> int:
+    from mimir.gui import run_panel
+
+    return run_panel(dataclass_from(args, SessionOptions), args.camera, args.screenshot, args.ticks)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from hmi.report import report
+
+    if not args.log.is_file():
+        raise InvalidValue(f"no run log {args.log}; give the run.mcap a `mimir demo` run wrote")
+    page = report(args.log, args.out or args.log.parent / "report")
+    print(f"wrote {page} and its figures")
+    return 0
+
+
+def add_commands(commands) -> None:
+    demo = commands.add_parser("demo", help="the cooperation challenge on the simulated rig, scripted operator")
+    add_fields(demo, SessionOptions, SESSION_HELP, SESSION_CHOICES)
+    demo.add_argument("--json", type=Path, help="write the summary here")
+    demo.add_argument("--gui", action="store_true", help="show the run in the operator panel (needs a display)")
+    demo.set_defaults(run=_demo)
+
+    panel = commands.add_parser("panel", help="the operator panel on the simulated or the real rig")
+    add_fields(panel, SessionOptions, SESSION_HELP, SESSION_CHOICES)
+    panel.add_argument("--camera", default="scripted",
+                       help="'scripted' (the demo's scripted operator), a webcam index, 'realsense', a video "
+                            "file or an image folder")
+    panel.add_argument("--screenshot", type=Path, help="run --ticks ticks, save the panel as a PNG and exit")
+    panel.add_argument("--ticks", type=positive_int, default=260)
+    panel.set_defaults(run=_panel)
+
+    report_cmd = commands.add_parser("report", help="the figures of a run from its log")
+    report_cmd.add_argument("log", type=Path, help="a run log (run.mcap)")
+    report_cmd.add_argument("--out", type=Path, help="folder for the PNGs and index.html (default: beside the log)")
+    report_cmd.set_defaults(run=_report)

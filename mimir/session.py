@@ -1,0 +1,190 @@
+"""The session runner: a rig (simulated or real), the cooperation loop on it with the agent and the
+two safety filters, and its run log, opened together and always closed together. `mimir demo`,
+`mimir panel` and the loop benchmarks all run through it, so every run writes its log and every
+rig option means the same headless or with the panel.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hmi.ai import AiControl
+from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick, state_name, visited
+from hmi.runlog import RunLog
+from mimir.rigs import Rig, open_rig
+from models import task
+from models.errors import InvalidValue
+from safety.filter import SafetyFilter, agent_filter
+
+AGENTS = ("auto", "policy", "expert")  # who acts in AI control
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """Everything a session is opened with; the command line is made from these fields."""
+
+    rig: str = "sim"  # "sim" or "omx" (the real arm)
+    port: str | None = None  # the real arm's serial port
+    baudrate: int = 1_000_000
+    lever_port: int | None = None  # UDP port the lever sensor sends to (default: the link's)
+    lever_x: float | None = None  # m, the lever hinge's x on the rig
+    agent: str = "auto"
+    policy: Path | None = None  # a saved policy instead of the shipped one
+    goal_deg: float = -45.0
+    seed: int = 0
+    run_dir: Path | None = None  # where the run log goes (default runs/<kind>-TIME)
+
+    def __post_init__(self) -> None:
+        if self.rig not in ("sim", "omx"):
+            raise InvalidValue(f"rig {self.rig!r} is not 'sim' or 'omx'")
+        if self.rig == "omx" and not self.port:
+            raise InvalidValue("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
+        if self.agent not in AGENTS:
+            raise InvalidValue(f"agent {self.agent!r} is not one of {', '.join(AGENTS)}")
+        if not math.isfinite(self.goal_deg):
+            raise InvalidValue(f"goal {self.goal_deg} deg is not a number; give degrees within the lever's range")
+
+
+def make_agent(model, choice: str, policy_path: Path | None):
+    """The policy (shipped or given), or the scripted expert (planning with the rig's MuJoCo
+    `model`); returns (agent, its name)."""
+    from agent.policy import SHIPPED, Policy
+    from sim.expert import ScriptedExpert
+
+    path = policy_path or SHIPPED
+    have_policy = path.with_suffix(".pt").exists()
+    if choice == "policy" and not have_policy:
+        raise InvalidValue(f"no policy at {path}.pt; train one with `mimir train` or use --agent expert")
+    policy = Policy.load(path) if have_policy and choice != "expert" else None
+    # auto takes a policy only if it learned through the safety filter it runs through here: one
+    # trained without it leans on motions the filter forbids (swats the lever; seen failing 6/6)
+    if choice == "policy" or (policy is not None and policy.meta.get("env_kwargs", {}).get("safety_filter")):
+        return policy, f"policy {path}"
+    return ScriptedExpert(model=model, action_scale=task.ACTION_SCALE), "scripted expert"
+
+
+def build_loop(rig: Rig, agent: str = "auto", policy: Path | None = None) -> tuple[CooperationLoop, str]:
+    """The cooperation loop on a rig, with the operator's filter and the agent's (the one LeverPull
+    trains through: joint 1 held, no faster than its action scale)."""
+    from sim.arm import SimArm
+
+    model = getattr(rig.arm, "model", None) or SimArm().model  # the expert plans on the rig's model
+    actor, agent_name = make_agent(model, agent, policy)
+    settings = LoopSettings()
+    safety = SafetyFilter(lever_base_x=rig.lever_x)
+    agent_safety = agent_filter(rig.lever_x, task.ACTION_SCALE, settings.period)
+    loop = CooperationLoop(rig.arm, rig.read_lever, AiControl(actor), safety, agent_safety,
+                           clock=rig.clock, wait=rig.wait, settings=settings)
+    return loop, agent_name
+
+
+def default_run_dir(kind: str) -> Path:
+    return Path("runs") / time.strftime(f"{kind}-%Y%m%d-%H%M%S")
+
+
+class Session:
+    """Open with `Session(options)`, feed it camera frames with `tick`, `close()` it (or use `with`):
+    the arm is held, the log closed and the rig released on every way out."""
+
+    def __init__(self, options: SessionOptions, kind: str = "demo"):
+        self.options = options
+        self.run_dir = options.run_dir or default_run_dir(kind)
+        self.log_path = self.run_dir / "run.mcap"
+        self.ticks: list[Tick] = []
+        self.began = time.perf_counter()
+        self.final_angle = math.nan
+        self._closed = False
+        self.rig = open_rig(options.rig, options.port, options.baudrate, options.lever_port, options.lever_x)
+        try:
+            self.loop, self.agent_name = build_loop(self.rig, options.agent, options.policy)
+            self.loop.set_goal(math.radians(options.goal_deg))
+            self.log = RunLog(self.log_path)
+        except BaseException:
+            self.rig.close()
+            raise
+
+    def __enter__(self) -> "Session":
+        return self
+
+    def __exit__(self, *_) -> None:
+        self.close()
+
+    def scripted_frames(self):
+        """The demo's scripted operator, frame by frame (hmi.scripted_operator)."""
+        from hmi.scripted_operator import scripted_frames
+
+        return scripted_frames(self.rig.clock, self.loop, self.options.goal_deg,
+                               np.random.default_rng(self.options.seed))
+
+    def tick(self, frame: HandFrame, estimate=None) -> Tick:
+        """One control tick on this camera frame; logged before it is returned."""
+        return self.record(self.loop.tick(frame), estimate)
+
+    def record(self, tick: Tick, estimate=None) -> Tick:
+        """Log a tick the loop made (a benchmark times `loop.tick` alone, then records it)."""
+        self.ticks.append(tick)
+        self.log.write(tick, self.loop.ai.success, estimate)
+        return tick
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.loop.stop()
+        finally:
+            try:
+                self.log.close()
+            finally:
+                self.final_angle = self._final_angle()
+                self.rig.close()
+
+    def _final_angle(self) -> float:
+        """The lever's true angle on the simulated rig; on the real one, its last reading."""
+        if hasattr(self.rig.arm, "lever_angle"):
+            return float(self.rig.arm.lever_angle())
+        readings = [t.lever.angle for t in self.ticks if t.lever is not None]
+        return readings[-1] if readings else math.nan
+
+    def summary(self) -> dict:
+        summary = summarise(self.ticks, self.options.goal_deg, self.final_angle, self.loop.ai.success,
+                            self.agent_name)
+        summary["wall_time_s"] = round(time.perf_counter() - self.began, 2)
+        summary["run_log"] = str(self.log_path)
+        return summary
+
+
+def run_demo(options: SessionOptions, on_tick=None) -> dict:
+    """The cooperation challenge with the scripted operator, headless; its summary."""
+    with Session(options, "demo") as session:
+        for frame in session.scripted_frames():
+            tick = session.tick(frame)
+            if on_tick:
+                on_tick(tick, frame)
+    return session.summary()
+
+
+def summarise(ticks: list[Tick], goal_deg: float, final_angle: float, success: bool, agent_name: str) -> dict:
+    states = visited(state_name(t.state.value, t.ai_phase.value if t.ai_phase else None) for t in ticks)
+    latency = np.array([t.report.solve_time for t in ticks]) * 1e3
+    return {
+        "success": bool(success and task.is_success(final_angle, math.radians(goal_deg))),
+        "goal_deg": goal_deg,
+        "final_angle_deg": None if math.isnan(final_angle) else round(math.degrees(final_angle), 2),
+        "states_visited": states,
+        "collisions": int(sum(t.collisions > 0 for t in ticks)),
+        "interventions": int(sum(t.report.intervened for t in ticks)),
+        "backup_used": int(sum(t.report.backup_used for t in ticks)),
+        "min_clearance_m": round(float(min(t.report.min_clearance for t in ticks)), 4) if ticks else math.inf,
+        "bulb_lit": bool(any(t.bulb for t in ticks)),
+        "duration_s": round(ticks[-1].time - ticks[0].time + task.CONTROL_PERIOD, 2) if ticks else 0.0,
+        "ticks": len(ticks),
+        "filter_ms_p50": round(float(np.percentile(latency, 50)), 3) if ticks else 0.0,
+        "filter_ms_p99": round(float(np.percentile(latency, 99)), 3) if ticks else 0.0,
+        "agent": agent_name,
+    }

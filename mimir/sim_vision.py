@@ -1,0 +1,135 @@
+"""The end-effector camera on the simulated rig: which views show the lever's markers, poses that
+see them, calibration views rendered by MuJoCo, and LeverPull's `vision` lever source (each step's
+lever from a rendered frame through vision.LeverTracker). It combines sim and vision, so it lives
+above both.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models import LeverReading, LeverSource, omx, scene
+from sim.arm import SimArm
+from sim.lever_sources import EstimateNoise
+from vision.estimator import Intrinsics, LeverEstimator, marker_layout
+from vision.tracker import LeverTracker
+
+LOOK_TRIES = 2000  # random poses tried for a view of the markers before a vision episode
+WIDTH, HEIGHT = 640, 480
+MARGIN_PX = 15  # every marker corner this far inside the image
+MIN_FACING = 0.3  # cosine between a marker's normal and the direction to the camera
+POSE_LOW = np.array([-0.2, -1.3, -0.6, -0.9])  # where arm poses are drawn from (rad)
+POSE_HIGH = np.array([0.9, 0.3, 1.0, 1.2])
+
+
+def camera_pose(arm: SimArm) -> tuple[np.ndarray, np.ndarray]:
+    """The true OpenCV-frame camera pose (rotation, position) in the world, from MuJoCo."""
+    cam = arm.model.cam(scene.EE_CAMERA).id
+    return arm.data.cam_xmat[cam].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]), arm.data.cam_xpos[cam].copy()
+
+
+def _marker_views(arm: SimArm, matrix: np.ndarray) -> list[tuple[np.ndarray | None, float]]:
+    """Per marker, where its corners project (px; None when one is behind the camera) and the
+    cosine between its normal and the direction to the camera, from the simulator's truth."""
+    rotation, position = camera_pose(arm)
+    site = arm.model.site("marker_frame").id
+    frame_rotation, frame_origin = arm.data.site_xmat[site].reshape(3, 3), arm.data.site_xpos[site]
+    views = []
+    for corners in marker_layout().values():
+        world = corners @ frame_rotation.T + frame_origin
+        towards = position - world.mean(axis=0)
+        facing = float(frame_rotation[:, 0] @ towards / np.linalg.norm(towards))
+        seen = (world - position) @ rotation
+        if np.any(seen[:, 2] < 0.05):
+            views.append((None, facing))
+            continue
+        pixels = seen @ matrix.T
+        views.append((pixels[:, :2] / pixels[:, 2:], facing))
+    return views
+
+
+def _inside(pixels: np.ndarray, margin: float) -> np.ndarray:
+    return (pixels[:, 0] >= margin) & (pixels[:, 1] >= margin) & (pixels[:, 0] <= WIDTH - margin) & \
+        (pixels[:, 1] <= HEIGHT - margin)
+
+
+def markers_in_view(arm: SimArm, matrix: np.ndarray) -> tuple[bool, float]:
+    """(all corners inside the image and every marker facing the camera, camera distance to the hinge)."""
+    for pixels, facing in _marker_views(arm, matrix):
+        if pixels is None or not _inside(pixels, MARGIN_PX).all() or facing < MIN_FACING:
+            return False, 0.0
+    return True, float(np.linalg.norm(camera_pose(arm)[1] - arm.lever_base))
+
+
+def any_marker_may_show(arm: SimArm, matrix: np.ndarray) -> bool:
+    """False only when no marker can be in the frame: each has a corner behind the camera, all its
+    corners outside the image, or its back to the camera (occlusion is left to the image)."""
+    return any(pixels is not None and _inside(pixels, 0.0).any() and facing > 0.0
+               for pixels, facing in _marker_views(arm, matrix))
+
+
+def place_in_view(arm: SimArm, rng: np.random.Generator, matrix: np.ndarray, lever_angle: float,
+                  lever_x: float, tries: int = 5000) -> float | None:
+    """Put the arm in a random pose from which all markers are in view (the lever as given);
+    returns the camera's distance to the hinge, or None when `tries` poses found none (a handle
+    leaning far toward the arm faces the floor)."""
+    for _ in range(tries):
+        arm.reset(rng.uniform(POSE_LOW, POSE_HIGH), omx.GRIPPER_RANGE[1], lever_angle, lever_base_x=lever_x)
+        visible, distance = markers_in_view(arm, matrix)
+        if visible:
+            return distance
+    return None
+
+
+def rendered_views(count: int, seed: int, lever_angle: float = -0.4, lever_x: float = 0.25):
+    """`count` rendered views of one still lever from random arm poses that see all its markers,
+    as calibration views (the simulator's answer to a folder of images with poses.json)."""
+    from vision.calibration import views_from_images  # OpenCV's calibration: only this needs it
+
+    arm, rng, truth = SimArm(), np.random.default_rng(seed), Intrinsics.simulated()
+    images, joints = [], []
+    for _ in range(count):
+        place_in_view(arm, rng, truth.matrix(), lever_angle, lever_x)
+        images.append(arm.render(scene.EE_CAMERA, WIDTH, HEIGHT))
+        joints.append(arm.state().q.copy())
+    arm.close()
+    return views_from_images(images, joints, LeverEstimator())
+
+
+
+
+class VisionLever:
+    """LeverPull's `vision` source. Before an episode the arm looks at the lever from a pose that shows
+    all its markers (as the thesis's operator did before handing over); a lever leaning toward the
+    arm by more than about 30 deg shows them from nowhere, and the episode starts unseen. Each step
+    the tracker reads the camera when a marker may show (else spares the render), follows a held
+    handle by the kinematics, or keeps its last reading; before it has any, the model's nominal
+    lever (upright, at the model's hinge). Its uncertainty is the estimated model's bound, until
+    the camera's own errors are fitted."""
+
+    name = LeverSource.VISION.value
+
+    def __init__(self, tracker: LeverTracker | None = None, noise: EstimateNoise | None = None):
+        self.tracker = tracker or LeverTracker()
+        self.uncertainty = (noise or EstimateNoise()).angle_bound()
+
+    def _frame(self, arm: SimArm) -> np.ndarray:
+        size = self.tracker.estimator.intrinsics
+        return arm.render(scene.EE_CAMERA, size.width, size.height)
+
+    def start(self, arm: SimArm, rng: np.random.Generator) -> None:
+        tracker = self.tracker
+        tracker.reset()
+        angle, base_x = arm.lever_angle(), float(arm.lever_base[0])
+        if place_in_view(arm, rng, tracker.estimator.intrinsics.matrix(), angle, base_x, tries=LOOK_TRIES) is not None:
+            tracker.update(self._frame(arm), arm.state())
+
+    def read(self, arm: SimArm, rng: np.random.Generator) -> LeverReading:
+        tracker, state = self.tracker, arm.state()
+        if any_marker_may_show(arm, tracker.estimator.intrinsics.matrix()):
+            seen = tracker.update(self._frame(arm), state)
+        else:
+            seen = tracker.update(None, state)
+        if seen is None:
+            return LeverReading(0.0, scene.lever_base_position(), LeverSource.VISION, state.timestamp, self.uncertainty)
+        return LeverReading(seen.angle, seen.position, LeverSource.VISION, seen.timestamp, self.uncertainty)

@@ -1,0 +1,96 @@
+"""The LeverPull task contract (thesis §3.5): what an agent sees, what its actions mean, how often it
+acts, when it has succeeded and what it is rewarded. Plain numpy: the simulated env, the safety
+filter's agent path, AI control on the real rig, the scripted expert and the benchmarks all speak
+it, so a policy trained in one runs in the others.
+
+Observation (dict, as Gymnasium-Robotics' goal environments):
+  observation   (10) gripper finger position (m), joints 2-4 (rad), lever angle (rad), lever hinge
+                    minus tool point along X^W and Z^W (m), joint 2-4 targets minus the measured
+                    joints (rad)
+  achieved_goal (1) the lever angle as the agent sees it
+  desired_goal  (1) the goal angle
+Action (4, in [-1, 1]): gripper, joints 2-4. Each step the joint targets move by action *
+action_scale rad and the finger target by action * gripper_action_scale * the finger stroke;
+joint 1 stays where it is, aligned with the lever.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models import omx
+from models.errors import InvalidValue
+from models.types import ArmState, Command, CommandSource
+
+CONTROL_PERIOD = 0.05  # s, one agent step (20 Hz)
+EPISODE_STEPS = 400  # steps of an episode: 20 s, the thesis's length
+TIME_LIMIT = CONTROL_PERIOD * EPISODE_STEPS  # s an agent gets for one pull
+ACTION_SCALE = 0.2  # rad of joint target per step at |action| = 1
+GRIPPER_ACTION_SCALE = 0.2  # share of the finger stroke per step at |action| = 1
+SUCCESS_THRESHOLD = 0.025  # rad: the lever is at its goal within this (thesis eq. 3.3)
+# rad, sigma of the noise on joints 2-4 about home where episodes not begun on the lever start: AI
+# control brings the arm within it before the policy takes over
+HOME_NOISE = 0.2
+
+OBSERVATION_NAMES = ("gripper", "joint2", "joint3", "joint4", "lever_angle", "lever_dx", "lever_dz",
+                     "joint2_lead", "joint3_lead", "joint4_lead")
+LEVER_ANGLE = OBSERVATION_NAMES.index("lever_angle")
+ACTION_NAMES = ("gripper", "joint2", "joint3", "joint4")
+REWARDS = ("sparse", "dense")
+
+
+def observe(state: ArmState, lever_angle: float, lever_position: np.ndarray, tool_position: np.ndarray,
+            goal: float, joint_targets: np.ndarray) -> dict:
+    """The observation from the arm's state, the lever as seen and the joint targets the arm is being
+    sent to. The targets' lead over the measured joints is part of it: an arm held back by the lever
+    or the floor has targets ahead of it, and an agent that could not see them would act on a state
+    it only half knows."""
+    relative = np.asarray(lever_position, dtype=float) - np.asarray(tool_position, dtype=float)
+    lead = np.asarray(joint_targets, dtype=float)[1:] - state.q[1:]
+    return {
+        "observation": np.array([state.gripper, *state.q[1:], lever_angle, relative[0], relative[2], *lead]),
+        "achieved_goal": np.array([lever_angle]),
+        "desired_goal": np.array([goal]),
+    }
+
+
+def gripper_step(gripper_action_scale: float = GRIPPER_ACTION_SCALE) -> float:
+    """m the finger target moves per step at |action| = 1."""
+    return gripper_action_scale * (omx.GRIPPER_RANGE[1] - omx.GRIPPER_RANGE[0])
+
+
+def action_to_command(action: np.ndarray, gripper: float, action_scale: float = ACTION_SCALE,
+                      duration: float = CONTROL_PERIOD) -> Command:
+    """An action's joint part as joint increments (joint 1 stays), with the finger target `gripper`."""
+    action = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+    return Command(dq=np.array([0.0, *action[1:4]]) * action_scale, gripper=gripper,
+                   source=CommandSource.AGENT, duration=duration)
+
+
+def command_to_action(command: Command, gripper_action: float, action_scale: float = ACTION_SCALE) -> np.ndarray:
+    """Back from a (filtered) command to the action space; the gripper's part as given."""
+    return np.array([gripper_action, *(command.dq[1:4] / action_scale)], dtype=np.float32)
+
+
+def goal_error(achieved_goal, desired_goal) -> np.ndarray:
+    """rad between the lever and its goal, vectorised over leading axes."""
+    return np.abs(np.asarray(achieved_goal, dtype=float) - np.asarray(desired_goal, dtype=float)).max(axis=-1)
+
+
+def is_success(lever_angle, goal) -> np.ndarray | bool:
+    """The lever at its goal (thesis eq. 3.3), vectorised."""
+    at_goal = np.abs(np.asarray(lever_angle, dtype=float) - np.asarray(goal, dtype=float)) <= SUCCESS_THRESHOLD
+    return bool(at_goal) if at_goal.ndim == 0 else at_goal
+
+
+def reward(kind: str, achieved_goal, desired_goal, ee_lever_distance=None) -> np.ndarray:
+    """Sparse (thesis eq. 3.3: 0 at the goal, else -1) or dense (eq. 3.2: -1 - goal error - the tool's
+    distance to the lever hinge), vectorised over leading axes."""
+    error = goal_error(achieved_goal, desired_goal)
+    if kind == "sparse":
+        return -(error > SUCCESS_THRESHOLD).astype(np.float64)
+    if kind == "dense":
+        if ee_lever_distance is None:
+            raise InvalidValue("the dense reward needs the tool's distance to the lever (info['ee_lever_distance'])")
+        return -1.0 - error - np.asarray(ee_lever_distance, dtype=float)
+    raise InvalidValue(f"reward {kind!r} is not one of {REWARDS}")

@@ -1,0 +1,40 @@
+"""Every action of a LeverPull environment through the agent's safety filter before the arm, as in
+the cooperation loop: a policy trained so learns motions the filter lets through.
+
+The wrapper needs of the env it wraps (duck-typed, so safety imports no simulator): `arm` with
+`state()` and `lever_base`, `config` with `action_scale` and `control_period`, `lever_reading` (the
+lever as the agent saw it last, with its uncertainty) and `joint_targets` (where the arm is being
+sent). One filter serves every episode; a reset moves its lever to the episode's.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from safety.filter import SafetyConfig, SafetyReport, agent_filter, filter_agent_action
+
+
+class SafetyFilterWrapper(gym.Wrapper):
+    def __init__(self, env: gym.Env, solver: str = SafetyConfig.solver):
+        super().__init__(env)
+        rig = env.unwrapped
+        self.guard = agent_filter(float(rig.arm.lever_base[0]), rig.config.action_scale, rig.config.control_period,
+                                  solver)
+        self.applied: np.ndarray | None = None  # the last action as filtered, sent to the env
+        self.report: SafetyReport | None = None  # and what the filter said of it
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        rig = self.env.unwrapped
+        self.guard.set_lever_base_x(float(rig.arm.lever_base[0]))
+        self.guard.reset(setpoint=rig.joint_targets)
+        self.applied = self.report = None
+        return obs, info
+
+    def step(self, action):
+        rig = self.env.unwrapped
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(4), -1.0, 1.0)
+        self.applied, self.report = filter_agent_action(self.guard, rig.arm.state(), action, rig.lever_reading,
+                                                        rig.config.action_scale, rig.config.control_period)
+        return self.env.step(self.applied)
