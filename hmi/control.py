@@ -12,7 +12,7 @@ import numpy as np
 from hmi.camera import OPERATOR_FOCAL_SHARE
 from hmi.fsm import State
 from hmi.hand import Hand
-from models import ArmState, Command, CommandSource, omx
+from models import ArmState, Command, CommandSource, omx, task
 from safety.commands import FASTEST, OperatorRates, operator_command
 
 SLOW_SHARE = 0.2  # the slow states run at a fifth of the speed (8.33 -> 1.67 cm/s, 19.10 -> 3.82 deg/s)
@@ -66,7 +66,7 @@ def height_rate(distance: float | None) -> float:
 class MotionController:
     """Operator states to joint commands; keeps the gripper's reference between frames."""
 
-    period: float = 0.05  # s, one control tick
+    period: float = task.CONTROL_PERIOD  # s, one control tick
     gripper: float = omx.GRIPPER_RANGE[1]
     last_error: str | None = None
 

@@ -23,7 +23,7 @@ from hmi.control import MotionController, hand_distance
 from hmi.fsm import FsmConfig, State, StateMachine
 from hmi.hand import DEFAULT_THRESHOLDS, Gesture, Hand, Thresholds, classify
 from hmi.zones import Zone, zone_of
-from models import Arm, ArmState, Command, LeverReading, lever, omx
+from models import Arm, ArmState, Command, LeverReading, lever, omx, task
 from models.errors import InvalidValue
 from safety.filter import SafetyFilter, SafetyReport
 
@@ -73,7 +73,7 @@ def visited(names) -> list[str]:
 
 @dataclass
 class LoopSettings:
-    period: float = 0.05  # s, one tick (20 Hz, the agent's rate)
+    period: float = task.CONTROL_PERIOD  # s, one tick (the agent's rate)
     thresholds: Thresholds = DEFAULT_THRESHOLDS
     fsm: FsmConfig = field(default_factory=FsmConfig)
 

@@ -1,5 +1,11 @@
+import os
+
 import numpy as np
 import pytest
+
+# the panel's tests run Qt without a screen; the simulator renders headless
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 @pytest.fixture

@@ -121,10 +121,10 @@ def test_a_goal_outside_the_levers_range_is_refused():
     arm.close()
 
 
-def test_handover_bench_reports_each_pose():
+def test_handover_bench_reports_each_pose(tmp_path):
     from mimir.bench.hmi import handover
 
-    figures = handover(poses=2, seed=3, agent="expert")
+    figures = handover(poses=2, seed=3, agent="expert", run_dir=tmp_path)
     assert figures["poses"] == 2 and len(figures["results"]) == 2
     for result in figures["results"]:
         assert result["phase"] in {p.value for p in Phase}

@@ -44,7 +44,8 @@ def test_the_skeleton_is_drawn_over_the_camera_image():
 
 def test_panel_screenshot_writes_a_png(tmp_path):
     path = tmp_path / "panel.png"
-    assert main(["panel", "--screenshot", str(path), "--ticks", "5", "--agent", "expert"]) == 0
+    assert main(["panel", "--screenshot", str(path), "--ticks", "5", "--agent", "expert",
+                 "--run-dir", str(tmp_path)]) == 0
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -52,7 +53,8 @@ def test_bench_hmi_writes_its_figures(tmp_path):
     import json
 
     path = tmp_path / "hmi.json"
-    assert main(["bench", "hmi", "--frames", "8", "--agent", "expert", "--json", str(path)]) == 0
+    assert main(["bench", "hmi", "--frames", "8", "--agent", "expert", "--json", str(path),
+                 "--run-dir", str(tmp_path / "run")]) == 0
     figures = json.loads(path.read_text())
     assert figures["frames"] == 8
     assert figures["total_ms"]["p50"] >= figures["mediapipe_ms"]["p50"] > 0

@@ -60,7 +60,7 @@ def test_the_panel_runs_on_the_emulated_arm(tmp_path):
     try:
         path = tmp_path / "panel.png"
         assert main(["panel", "--rig", "omx", "--port", bus.port, "--lever-port", "0", "--agent", "expert",
-                     "--screenshot", str(path), "--ticks", "4"]) == 0
+                     "--screenshot", str(path), "--ticks", "4", "--run-dir", str(tmp_path)]) == 0
         assert path.read_bytes()[:4] == b"\x89PNG"
     finally:
         bus.close()

@@ -1,0 +1,88 @@
+"""The session runner: demo and panel on either rig, always a run log, every way out closed."""
+
+import os
+
+import numpy as np
+import pytest
+
+import hmi.scripted_operator as scripted_operator
+from hmi.hand import Gesture
+from hmi.runlog import read_log
+from hmi.scripted_operator import OperatorStep
+from hmi.synthetic import POSES
+from hmi.zones import Zone
+from mimir import session as session_module
+from mimir.cli import main
+from mimir.gui import NO_DISPLAY
+from models.errors import InvalidValue
+from rig import control_table as table
+from rig.dynamixel import ALL_IDS, ticks_to_rad
+from rig.emulator import BusEmulator, Servo
+
+
+@pytest.fixture
+def bus():
+    emulated = BusEmulator([Servo(i) for i in ALL_IDS])
+    yield emulated
+    emulated.close()
+
+
+def short_challenge():
+    return [OperatorStep("no hand", None, duration=0.2),
+            OperatorStep("turn left", POSES[Gesture.UNGRIP], Zone.TURN_LEFT, duration=0.8)]
+
+
+def test_demo_in_the_panel_drives_the_emulated_arm_and_logs_every_tick(bus, tmp_path, monkeypatch):
+    monkeypatch.setattr(scripted_operator, "challenge", short_challenge)
+    start = ticks_to_rad(bus.servos[11].get(table.PRESENT_POSITION, 4, signed=True))
+    assert main(["demo", "--gui", "--rig", "omx", "--port", bus.port, "--lever-port", "0", "--agent", "expert",
+                 "--run-dir", str(tmp_path)]) == 0
+    goal = ticks_to_rad(bus.servos[11].get(table.GOAL_POSITION, 4, signed=True))
+    assert goal > start + 0.03  # joint 1 turned left on the bus, through the filter
+    ticks = read_log(tmp_path / "run.mcap")["/tick"]
+    assert len(ticks) >= 8 and ticks[-1]["state"] == "turn_left"  # wall-clock ticks: about 1 s of them
+
+
+def test_the_panel_leaves_a_readable_log_in_its_run_dir(tmp_path):
+    assert main(["panel", "--screenshot", str(tmp_path / "panel.png"), "--ticks", "6", "--agent", "expert",
+                 "--run-dir", str(tmp_path / "run")]) == 0
+    log = read_log(tmp_path / "run" / "run.mcap")
+    assert len(log["/tick"]) == 6 and len(log["/arm"]) == 6
+
+
+def test_the_panel_without_a_display_says_what_to_do(monkeypatch, capsys, tmp_path):
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM"):
+        monkeypatch.delenv(name, raising=False)
+    assert main(["panel", "--run-dir", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip() == f"mimir: {NO_DISPLAY}"
+    assert not (tmp_path / "run.mcap").exists()  # refused before any rig was opened
+    assert "QT_QPA_PLATFORM" not in os.environ
+
+
+def test_a_session_that_cannot_start_releases_its_rig(monkeypatch, tmp_path):
+    closed = []
+    real_open = session_module.open_rig
+
+    def recording_open(*args):
+        rig = real_open(*args)
+        close = rig.close
+        rig.close = lambda: (closed.append(True), close())
+        return rig
+
+    monkeypatch.setattr(session_module, "open_rig", recording_open)
+    with pytest.raises(InvalidValue, match="no policy"):
+        session_module.Session(session_module.SessionOptions(agent="policy", policy=tmp_path / "none",
+                                                             run_dir=tmp_path))
+    assert closed == [True]
+
+
+def test_a_user_error_is_one_line_and_a_bug_a_traceback(monkeypatch, capsys, tmp_path):
+    assert main(["demo", "--goal-deg", "500", "--run-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "goal 500.0 deg" in err
+
+    def broken(options, on_tick=None):
+        return np.zeros(3)[5]  # an IndexError: a bug, not the user's
+    monkeypatch.setattr(session_module, "run_demo", broken)
+    with pytest.raises(IndexError):
+        main(["demo", "--run-dir", str(tmp_path)])
