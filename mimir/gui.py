@@ -14,6 +14,7 @@ from mimir.session import Session, SessionOptions
 from models.errors import DeviceFault, UserError
 
 NO_DISPLAY = "no display: use --screenshot PNG, or run it on a desktop"
+SCREENSHOT_TICKS = 260  # ticks run before a screenshot: the demo's hand-over is under way by then
 
 
 def prepare_display(screenshot: Path | None) -> None:
@@ -51,7 +52,7 @@ def frame_source(session: Session, camera: str):
 
 
 def run_panel(options: SessionOptions, camera: str = "scripted", screenshot: Path | None = None,
-              ticks: int = 260, kind: str = "panel") -> int:
+              ticks: int = SCREENSHOT_TICKS, kind: str = "panel") -> int:
     """The loop shown in the panel; with `screenshot`, run `ticks` ticks, save a PNG and return."""
     prepare_display(screenshot)
     from PySide6 import QtCore, QtWidgets

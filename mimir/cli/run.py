@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from mimir.cli.common import add_fields, dataclass_from, positive_int, write_json
+from mimir.gui import SCREENSHOT_TICKS
 from mimir.session import AGENTS, SessionOptions
 from models.errors import InvalidValue
 
@@ -80,7 +81,7 @@ def add_commands(commands) -> None:
                        help="'scripted' (the demo's scripted operator), a webcam index, 'realsense', a video "
                             "file or an image folder")
     panel.add_argument("--screenshot", type=Path, help="run --ticks ticks, save the panel as a PNG and exit")
-    panel.add_argument("--ticks", type=positive_int, default=260)
+    panel.add_argument("--ticks", type=positive_int, default=SCREENSHOT_TICKS, help="ticks before the screenshot")
     panel.set_defaults(run=_panel)
 
     report_cmd = commands.add_parser("report", help="the figures of a run from its log")

@@ -14,7 +14,7 @@ from hmi.zones import Zone
 from mimir import session as session_module
 from mimir.cli import main
 from mimir.gui import NO_DISPLAY
-from models.errors import InvalidValue
+from models.errors import InvalidValue, UserError
 from rig import control_table as table
 from rig.dynamixel import ALL_IDS, ticks_to_rad
 from rig.emulator import BusEmulator, Servo
@@ -57,6 +57,19 @@ def test_the_panel_without_a_display_says_what_to_do(monkeypatch, capsys, tmp_pa
     assert capsys.readouterr().err.strip() == f"mimir: {NO_DISPLAY}"
     assert not (tmp_path / "run.mcap").exists()  # refused before any rig was opened
     assert "QT_QPA_PLATFORM" not in os.environ
+
+
+def test_the_panel_names_the_library_qt_lacks_on_x11(monkeypatch):
+    import mimir.gui as gui
+
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.delenv("QT_QPA_PLATFORM", raising=False)
+    monkeypatch.setattr(gui.ctypes.util, "find_library", lambda name: None)
+    with pytest.raises(UserError, match="apt-get install libxcb-cursor0"):
+        gui.prepare_display(None)
+    monkeypatch.setattr(gui.ctypes.util, "find_library", lambda name: f"lib{name}.so.0")
+    gui.prepare_display(None)  # a desktop with the library: Qt may start
 
 
 def test_a_session_that_cannot_start_releases_its_rig(monkeypatch, tmp_path):
