@@ -1,6 +1,8 @@
 """The one-way structure of shared/DESIGN.md, held: import-linter's contracts (pyproject.toml), and
 what importing the real-rig side loads."""
 
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -8,6 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("models", "sim", "agent", "safety", "vision", "rig", "hmi", "mimir")
 
 
 def loaded_after(statement: str, *names: str) -> list[str]:
@@ -25,17 +28,15 @@ def test_the_import_contracts_hold():
 
 
 def test_a_broken_contract_is_seen(tmp_path):
-    """The check can fail: a module of sim importing safety breaks the independence contract."""
-    config = tmp_path / "contracts.toml"
-    config.write_text((ROOT / "pyproject.toml").read_text())
-    intruder = ROOT / "sim" / "_layering_probe.py"
-    intruder.write_text("import safety.filter\n")
-    try:
-        result = subprocess.run([str(Path(sys.executable).parent / "lint-imports"), "--no-logo", "--no-cache",
-                                 "--config", str(config)], cwd=ROOT, capture_output=True, text=True)
-    finally:
-        intruder.unlink()
-    assert result.returncode != 0 and "BROKEN" in result.stdout
+    """The check can fail: in a copy of the tree where a module of sim imports safety inside a
+    function, the independence contract breaks."""
+    for package in PACKAGES:
+        shutil.copytree(ROOT / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__", "*.pt"))
+    shutil.copy(ROOT / "pyproject.toml", tmp_path)
+    (tmp_path / "sim" / "intruder.py").write_text("def late():\n    import safety.filter\n")
+    result = subprocess.run([str(Path(sys.executable).parent / "lint-imports"), "--no-logo", "--no-cache"],
+                            cwd=tmp_path, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(tmp_path)})
+    assert result.returncode != 0 and "sim.intruder -> safety.filter" in result.stdout
 
 
 @pytest.mark.parametrize("statement", ["import hmi.loop", "import hmi.ai", "import hmi.runlog"])

@@ -49,3 +49,17 @@ def test_the_nearest_pairs_are_the_closest_of_all_with_the_same_gradients(model)
     assert nearest.pairs == [every.pairs[i] for i in order]
     assert np.array_equal(nearest.distance, every.distance[order])
     assert np.array_equal(nearest.gradient, every.gradient[order])
+
+
+def test_one_plant_serves_every_lever_position_and_moving_the_lever_moves_its_geometry():
+    near, far = SafetyModel(0.23, influence=0.3), SafetyModel(0.27, influence=0.3)
+    assert near.plant is far.plant  # built once per process; each model has its own context
+    q, pair = np.array([0.0, 0.6, 0.2, -0.8]), ("link2_servo", "lever_housing")  # facing each other about along X
+    for m in (near, far):
+        m.set_configuration(q, omx.GRIPPER_RANGE[1], 0.0)
+    at_far = _distances(far, q)[pair]
+    assert at_far - _distances(near, q)[pair] == pytest.approx(0.04, abs=1e-4)
+    near.set_lever_base_x(0.27)
+    assert _distances(near, q)[pair] == pytest.approx(at_far, abs=1e-12)
+    with pytest.raises(ValueError, match="lever base x"):
+        near.set_lever_base_x(0.5)
