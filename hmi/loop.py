@@ -131,7 +131,7 @@ class CooperationLoop:
         self._was_ai = state is State.AI_CONTROL
         safe, report = guard.filter(arm, nominal)
         self._sent = safe.setpoint
-        self.arm.move(safe.setpoint, nominal.duration)
+        self.arm.move(safe.setpoint, safe.duration)
         self.arm.grip(safe.gripper)
         if state is State.AI_CONTROL:
             self.ai.applied(safe)

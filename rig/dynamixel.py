@@ -222,6 +222,9 @@ class DynamixelArm:
                              f"{omx.LOWER.round(4).tolist()} .. {omx.UPPER.round(4).tolist()}: not sent")
         if not 0.0 < duration <= 30.0:
             raise InvalidValue(f"move duration {duration} s must be in (0, 30] s")
+        self._send_goals(q_target, duration)
+
+    def _send_goals(self, q_target: np.ndarray, duration: float) -> None:
         total_ms = max(1, round(duration * 1000))
         ramp_ms = round(total_ms * ACCEL_SHARE)
         self._motion.clearParam()
@@ -238,8 +241,10 @@ class DynamixelArm:
         self._write(GRIPPER_ID, table.GOAL_POSITION, 4, rad_to_ticks(gripper_to_rad(width)) & 0xFFFFFFFF)
 
     def stop(self) -> None:
-        """Hold where the arm is now: its present positions become the goals."""
-        self.move(self.state().q, 0.001)
+        """Hold where the arm is now: its present positions become the goals, wherever they are (an arm
+        forced past a limit is told to hold there, not refused)."""
+        self._check_usable()
+        self._send_goals(self.state().q, 0.001)
 
     def __enter__(self) -> "DynamixelArm":
         return self

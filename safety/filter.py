@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import copy
 import gc
+import math
 import time
 from dataclasses import dataclass, replace
 
@@ -58,6 +59,10 @@ QP_SOLVERS = ("daqp", "osqp")
 DAQP_INFINITY = 1e30  # what DAQP takes for an unbounded side
 DAQP_OPTIMAL = 1  # its exit flag for an optimal solution
 UNREACHABLE_MARGIN = 1e-9  # m or rad: a row this close to reachable is kept
+# rad a joint may be past its limit and still count as at it (a loaded joint sinks a little into a soft
+# limit); farther is outside, and the filter sends it back
+LIMIT_TOLERANCE = 0.01
+MAX_RECOVERY = 30.0  # s at most for the move back inside the limits (the servos' longest profiled move)
 HANDLE = scene.Touches.LEVER_HANDLE.value  # the geometry that may be nearer by the lever reading's uncertainty
 
 
@@ -107,6 +112,9 @@ class SafetyReport:
     solve_time: float  # s, the whole filter call
     backup_used: bool
     infeasible: bool
+    # the arm was found outside its joint limits: the set point goes straight back inside them, at no
+    # more than the velocity limit (the command's duration stretched to suit), and the plan restarts
+    outside_limits: bool = False
 
 
 class SafetyFilter:
@@ -137,7 +145,9 @@ class SafetyFilter:
     def set_lever(self, reading: LeverReading) -> None:
         """Place the lever handle as the latest lever reading has it; the arm keeps d_safe from
         wherever within the reading's uncertainty the handle may be."""
-        if not reading.uncertainty >= 0:
+        if not math.isfinite(reading.angle):
+            raise InvalidValue(f"a lever reading's angle must be a finite number of radians, got {reading.angle}")
+        if not (math.isfinite(reading.uncertainty) and reading.uncertainty >= 0):
             raise InvalidValue(f"a lever reading's uncertainty must be >= 0 rad, got {reading.uncertainty}")
         self.model.set_lever_angle(reading.angle)
         self._handle_slack = min(reading.uncertainty, np.pi) * lever.HANDLE_LENGTH
@@ -158,12 +168,11 @@ class SafetyFilter:
 
     def _filter(self, state: ArmState, command: Command) -> tuple[Command, SafetyReport]:
         began = time.perf_counter()
-        nominal = np.asarray(command.dq, dtype=float)
-        if nominal.shape != (JOINTS,) or not np.isfinite(nominal).all():
-            raise InvalidValue(f"a command needs 4 finite joint increments (rad), got {command.dq!r}")
-        nominal = np.where(self.movable, nominal, 0.0)  # joints this filter may not move stay put
-        if command.duration <= 0:
-            raise InvalidValue(f"a command's duration must be positive, got {command.duration} s")
+        _check(state, command)
+        command = replace(command, gripper=float(np.clip(command.gripper, *omx.GRIPPER_RANGE)))
+        if not omx.within_limits(np.asarray(state.q, dtype=float), -LIMIT_TOLERANCE):
+            return self._back_inside(state, command, began)
+        nominal = np.where(self.movable, np.asarray(command.dq, dtype=float), 0.0)  # joints it may not move stay put
         q0 = self._start(state)
         measured = np.asarray(state.q, dtype=float)
         self._last_step = np.where(self.movable, np.asarray(state.dq, dtype=float) * command.duration, 0.0)
@@ -172,7 +181,7 @@ class SafetyFilter:
         # while a load holds a joint near its end stop, no other set point may lead its joint by more
         # than it does now: the arm pushes no harder on whatever holds it
         max_lag = np.where(pushed | ~pushed.any(), self.config.max_lag, 0.0)
-        self.model.set_arm(q0, state.gripper)
+        self.model.set_arm(q0, float(np.clip(state.gripper, *omx.GRIPPER_RANGE)))
         problem = self._constraints(q0, measured, command.duration, max_lag)
         plan, backup, infeasible = self._certified_plan(problem, nominal, command.duration)
         step = plan[0]
@@ -184,6 +193,19 @@ class SafetyFilter:
             intervened=delta > 1e-6, delta_norm=delta, min_clearance=closest, closest_pair=pair,
             solve_time=time.perf_counter() - began, backup_used=backup, infeasible=infeasible)
         return replace(command, dq=step, setpoint=self._setpoint.copy()), report
+
+    def _back_inside(self, state: ArmState, command: Command, began: float) -> tuple[Command, SafetyReport]:
+        """The arm is outside its joint limits (a load forced it, or a reading is wrong): send it
+        straight back inside, to the margin, no faster than the velocity limit; plan afresh after."""
+        q = np.asarray(state.q, dtype=float)
+        margin = self.config.limit_margin
+        inside = np.clip(q, omx.LOWER + margin, omx.UPPER - margin)
+        duration = max(command.duration, min(np.abs(inside - q).max() / self.config.velocity_limit, MAX_RECOVERY))
+        self._setpoint, self._plan, self._last_step = inside.copy(), None, np.zeros(JOINTS)
+        report = SafetyReport(intervened=True, delta_norm=float(np.linalg.norm(inside - q - command.dq)),
+                              min_clearance=math.inf, closest_pair=None, solve_time=time.perf_counter() - began,
+                              backup_used=False, infeasible=False, outside_limits=True)
+        return replace(command, dq=inside - q, duration=duration, setpoint=inside), report
 
     def _start(self, state: ArmState) -> np.ndarray:
         q = np.asarray(state.q, dtype=float)
@@ -335,6 +357,23 @@ def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray
     guard.set_lever(reading)
     safe, report = guard.filter(state, task.action_to_command(action, state.gripper, action_scale, period))
     return task.command_to_action(safe, float(np.clip(action[0], -1.0, 1.0)), action_scale), report
+
+
+def _check(state: ArmState, command: Command) -> None:
+    """Shapes and finiteness of what the filter is given, each field named (Drake would otherwise
+    stop the process on a NaN)."""
+    for name, values, size, what in (("state.q", state.q, JOINTS, "joint angles (rad)"),
+                                     ("state.dq", state.dq, JOINTS, "joint velocities (rad/s)"),
+                                     ("state.gripper", state.gripper, 0, "finger position (m)"),
+                                     ("command.dq", command.dq, JOINTS, "joint increments (rad)"),
+                                     ("command.gripper", command.gripper, 0, "finger position (m)"),
+                                     ("command.duration", command.duration, 0, "duration (s)")):
+        array = np.asarray(values)
+        if array.dtype.kind not in "biuf" or array.shape != ((size,) if size else ()) or \
+                not np.isfinite(array.astype(float)).all():
+            raise InvalidValue(f"the safety filter needs {name} as {size or 'a'} finite {what}, got {values!r}")
+    if command.duration <= 0:
+        raise InvalidValue(f"the safety filter needs command.duration > 0 s, got {command.duration}")
 
 
 def _clip(values: np.ndarray, low, high) -> np.ndarray:

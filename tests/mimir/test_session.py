@@ -99,3 +99,24 @@ def test_a_user_error_is_one_line_and_a_bug_a_traceback(monkeypatch, capsys, tmp
     monkeypatch.setattr(session_module, "run_demo", broken)
     with pytest.raises(IndexError):
         main(["demo", "--run-dir", str(tmp_path)])
+
+
+def test_a_demo_on_an_arm_past_its_limit_brings_it_back_and_closes_everything(tmp_path, monkeypatch):
+    import threading
+
+    from models import omx
+    from rig.dynamixel import rad_to_ticks
+
+    monkeypatch.setattr(scripted_operator, "challenge", short_challenge)
+    threads = threading.active_count()
+    forced = BusEmulator([Servo(i, position=rad_to_ticks(2.2) if i == 12 else 2048) for i in ALL_IDS])
+    try:
+        code = main(["demo", "--rig", "omx", "--port", forced.port, "--lever-port", "0", "--agent", "expert",
+                     "--run-dir", str(tmp_path)])
+        goal = ticks_to_rad(forced.servos[12].get(table.GOAL_POSITION, 4, signed=True))
+    finally:
+        forced.close()
+    assert code == 1  # no lever, no success: but a whole run
+    assert goal <= omx.UPPER[1]  # sent back inside its limit by the filter
+    assert len(read_log(tmp_path / "run.mcap")["/tick"]) >= 8
+    assert threading.active_count() == threads  # the lever link's receiver is gone too

@@ -193,3 +193,16 @@ def test_bench_rig_times_the_bus_cycle(tmp_path):
     assert main(["bench", "rig", "--cycles", "20", "--json", str(path)]) == 0
     figures = json.loads(path.read_text())
     assert figures["cycles"] == 20 and 0 < figures["cycle_ms"]["p50"] <= figures["cycle_ms"]["p99"]
+
+
+def test_an_arm_forced_past_a_limit_can_still_be_told_to_hold():
+    forced = BusEmulator([Servo(i, position=rad_to_ticks(2.2) if i == 12 else 2048) for i in ALL_IDS])
+    try:
+        driver = DynamixelArm(forced.port)
+        assert driver.state().q[1] == pytest.approx(2.2, abs=1e-3)
+        driver.stop()  # never refused: the present position is where it holds
+        assert ticks_to_rad(forced.servos[12].get(table.GOAL_POSITION, 4, signed=True)) == pytest.approx(2.2, abs=1e-3)
+        driver.close()
+        assert forced.servos[12].get(table.TORQUE_ENABLE, 1) == 1
+    finally:
+        forced.close()

@@ -299,3 +299,44 @@ def test_a_pair_inside_d_safe_is_pushed_back_out(guard):
     safe, report = inside.filter(at(q), step(np.zeros(4)))  # asked to hold still 4 mm inside its d_safe
     after = inside.model.clearances(q + safe.dq).distance.min()
     assert report.intervened and after > before + 0.5 * cfg.recovery * (inside.config.d_safe - before)
+
+
+@pytest.mark.parametrize("field, state, command", [
+    ("state.q", dict(q=[0.0, np.nan, 0.0, 0.0]), {}),
+    ("state.dq", dict(dq=[np.inf, 0.0, 0.0, 0.0]), {}),
+    ("state.gripper", dict(gripper=np.nan), {}),
+    ("state.q", dict(q=[0.0, 0.0, 0.0]), {}),
+    ("command.dq", {}, dict(dq=[0.0, 0.0, np.nan, 0.0])),
+    ("command.gripper", {}, dict(gripper=np.inf)),
+    ("command.duration", {}, dict(duration=np.nan)),
+    ("command.duration", {}, dict(duration=0.0)),
+])
+def test_bad_input_is_one_value_error_naming_the_field_and_the_filter_goes_on(guard, field, state, command):
+    good_state, good_command = at(omx.HOME), step([0.0, 0.01, 0.0, 0.0])
+    bad_state = replace(good_state, **{k: np.asarray(v, dtype=float) for k, v in state.items()})
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        guard.filter(bad_state, replace(good_command, **command))
+    safe, report = guard.filter(good_state, good_command)  # usable after: no stuck state, no SystemExit
+    assert np.isfinite(safe.dq).all() and np.isfinite(safe.setpoint).all() and not report.outside_limits
+    with pytest.raises(ValueError, match="angle"):
+        guard.set_lever(reading(np.nan))
+
+
+def test_gripper_commands_leave_the_filter_within_the_gripper_range(guard):
+    guard.reset()
+    for asked, sent in ((5.0, omx.GRIPPER_RANGE[1]), (-1.0, omx.GRIPPER_RANGE[0]), (0.005, 0.005)):
+        safe, _ = guard.filter(at(omx.HOME), replace(step([0.0] * 4), gripper=asked))
+        assert safe.gripper == sent
+
+
+@pytest.mark.parametrize("q", [[0.0, 2.2, 0.0, 0.0], [0.0, 0.0, 999999.95, 0.0], [-4.0, 0.0, 0.0, 0.0]])
+def test_from_outside_the_limits_the_set_point_goes_back_inside_and_says_so(guard, q):
+    guard.reset()
+    safe, report = guard.filter(at(q), step([0.0, 0.05, 0.05, 0.0]))
+    assert omx.within_limits(safe.setpoint, guard.config.limit_margin - 1e-9)
+    assert report.outside_limits and report.intervened
+    np.testing.assert_allclose(safe.setpoint, np.asarray(q) + safe.dq)
+    speed = np.abs(safe.dq).max() / safe.duration
+    assert speed <= guard.config.velocity_limit + 1e-9 or safe.duration == pytest.approx(30.0)
+    inside, report = guard.filter(at(safe.setpoint), step([0.0, 0.01, 0.0, 0.0]))  # back inside: planning again
+    assert not report.outside_limits and np.isfinite(inside.setpoint).all()
