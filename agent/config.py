@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from models.errors import InvalidValue
+from models.errors import InvalidValue, check_fields
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,7 @@ class HerConfig:
     bc_weight: float = 8.0
 
     def __post_init__(self) -> None:
+        check_fields(self, "HER setting")
         for name in ("epochs", "cycles", "episodes_per_cycle", "batches", "batch_size", "buffer_episodes",
                      "hidden", "layers", "test_episodes", "num_envs", "demo_batch_size"):
             if getattr(self, name) < 1:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from hmi.hand import Gesture
 from hmi.zones import Zone
-from models.errors import InvalidValue
+from models.errors import InvalidValue, check_fields
 
 
 class State(enum.Enum):
@@ -56,6 +56,7 @@ class FsmConfig:
     max_frame_age: float = 0.2  # s: an older frame means the camera stalled: STOP
 
     def __post_init__(self) -> None:
+        check_fields(self, "state machine setting")
         if self.confirm_time < 0 or self.max_frame_age <= 0:
             raise InvalidValue(f"confirm_time must be >= 0 and max_frame_age > 0 s, got {self}")
 

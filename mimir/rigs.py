@@ -48,19 +48,23 @@ class Pacer:
 
 
 def omx_rig(port: str, baudrate: int = 1_000_000, lever_port: int | None = None,
-            lever_x: float | None = None) -> Rig:
-    """The real arm on `port`, the lever potentiometer heard on UDP `lever_port`. The potentiometer
-    gives the angle only; the hinge's position is where the rig's lever stands (`lever_x`)."""
+            lever_x: float | None = None, lever_bind: str = "0.0.0.0", lever_allow: tuple[str, ...] = (),
+            key=None, insecure: bool = False) -> Rig:
+    """The real arm on `port`, the lever potentiometer heard on UDP `lever_bind`:`lever_port` (from
+    `lever_allow` only, if given; authenticated by `key`). The potentiometer gives the angle only;
+    the hinge's position is where the rig's lever stands (`lever_x`)."""
     from rig.dynamixel import DynamixelArm
     from rig.lever_link import PORT, LeverReceiver
 
     hinge = scene.lever_base_position().copy()
     if lever_x is not None:
         hinge[0] = scene.check_lever_base_x(lever_x)
+    link = dict(allowed_senders=list(lever_allow) or None, key=key, insecure=insecure)
+    LeverReceiver.check(lever_bind, **link)  # before the arm is touched
     arm = DynamixelArm(port, baudrate)
     try:
-        receiver = LeverReceiver(("0.0.0.0", lever_port or PORT))
-    except RuntimeError:
+        receiver = LeverReceiver((lever_bind, PORT if lever_port is None else lever_port), **link)
+    except BaseException:
         arm.close()
         raise
 
@@ -75,13 +79,14 @@ def omx_rig(port: str, baudrate: int = 1_000_000, lever_port: int | None = None,
     return Rig(arm, read_lever, time.monotonic, Pacer(), float(hinge[0]), lambda: None, close)
 
 
-def open_rig(kind: str = "sim", port: str | None = None, baudrate: int = 1_000_000, lever_port: int | None = None,
-             lever_x: float | None = None) -> Rig:
-    """`kind` "sim": the simulated rig; "omx": the real arm on `port`."""
-    if kind == "omx":
-        if not port:
+def open_rig(options) -> Rig:
+    """The rig a session's options (mimir.session.SessionOptions) name: "sim", the simulated rig;
+    "omx", the real arm."""
+    if options.rig == "omx":
+        if not options.port:
             raise InvalidValue("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
-        return omx_rig(port, baudrate, lever_port, lever_x)
-    if kind != "sim":
-        raise InvalidValue(f"rig {kind!r} is not 'sim' or 'omx'")
-    return sim_rig(lever_x)
+        return omx_rig(options.port, options.baudrate, options.lever_port, options.lever_x, options.lever_bind,
+                       options.lever_allow, options.key, options.insecure)
+    if options.rig != "sim":
+        raise InvalidValue(f"rig {options.rig!r} is not 'sim' or 'omx'")
+    return sim_rig(options.lever_x)

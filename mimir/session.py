@@ -18,7 +18,7 @@ from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick, state_name,
 from hmi.runlog import RunLog
 from mimir.rigs import Rig, open_rig
 from models import task
-from models.errors import InvalidValue
+from models.errors import InvalidValue, check_fields
 from safety.filter import SafetyFilter, agent_filter
 
 AGENTS = ("auto", "policy", "expert")  # who acts in AI control
@@ -32,6 +32,10 @@ class SessionOptions:
     port: str | None = None  # the real arm's serial port
     baudrate: int = 1_000_000
     lever_port: int | None = None  # UDP port the lever sensor sends to (default: the link's)
+    lever_bind: str = "0.0.0.0"  # the address the lever link listens on
+    lever_allow: tuple[str, ...] = ()  # the lever sensor's addresses (none: any sender with the key)
+    key: Path | None = None  # the lever link's shared key (mimir lever-sensor keygen)
+    insecure: bool = False  # take unauthenticated lever readings from off this machine
     lever_x: float | None = None  # m, the lever hinge's x on the rig
     agent: str = "auto"
     policy: Path | None = None  # a saved policy instead of the shipped one
@@ -40,6 +44,7 @@ class SessionOptions:
     run_dir: Path | None = None  # where the run log goes (default runs/<kind>-TIME)
 
     def __post_init__(self) -> None:
+        check_fields(self, "session option")
         if self.rig not in ("sim", "omx"):
             raise InvalidValue(f"rig {self.rig!r} is not 'sim' or 'omx'")
         if self.rig == "omx" and not self.port:
@@ -99,7 +104,7 @@ class Session:
         self.began = time.perf_counter()
         self.final_angle = math.nan
         self._closed = False
-        self.rig = open_rig(options.rig, options.port, options.baudrate, options.lever_port, options.lever_x)
+        self.rig = open_rig(options)
         try:
             self.loop, self.agent_name = build_loop(self.rig, options.agent, options.policy)
             self.loop.set_goal(math.radians(options.goal_deg))

@@ -49,7 +49,7 @@ import osqp
 import scipy.sparse as sparse
 
 from models import ArmState, Command, LeverReading, lever, omx, scene, task
-from models.errors import InvalidValue
+from models.errors import InvalidValue, check_fields
 from safety.commands import SERVO_SPEED
 from safety.model import SafetyModel
 
@@ -90,6 +90,7 @@ class SafetyConfig:
     solver: str = "daqp"  # or "osqp"
 
     def __post_init__(self) -> None:
+        check_fields(self, "safety setting")
         if self.horizon < 2:
             raise InvalidValue(f"horizon must be at least 2 steps, got {self.horizon}")
         for name in ("d_safe", "influence", "velocity_limit", "acceleration_limit", "first_step_weight"):

@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 
 from models import LeverReading, LeverSource, omx, scene, task
-from models.errors import InvalidValue
+from models.errors import InvalidValue, check_fields
 from models.lever import CLAMPED_FINGERS, LEVER_RANGE
 from sim.arm import SimArm
 from sim.grasp import GraspPlanner, perpendicular_pitch
@@ -46,16 +46,16 @@ class LeverPullConfig:
     grip_lock_steps: int = 75
     home_noise: float = task.HOME_NOISE
     lever_base_x_range: tuple[float, float] = scene.LEVER_BASE_X_RANGE
-    goal_range: tuple[float, float] = (-1.2, 1.2)  # rad: the scripted expert reaches these (README)
+    goal_range: tuple[float, float] = (-1.2, 1.2)  # rad: the scripted expert reaches these
     min_goal_change: float = 0.1  # rad between the starting angle and the goal
     reward: str = "sparse"
-    lever_source: str = LeverSource.MEASURED.value
-    # every action through the agent's safety filter (safety.filter.agent_filter) before the arm, as
-    # in the cooperation loop: a policy trained so learns motions the filter lets through
-    safety_filter: bool = False
-    estimate: EstimateNoise = field(default_factory=EstimateNoise)
+    lever_source: str = LeverSource.MEASURED.value  # what the agent sees the lever by (LEVER_SOURCES)
+    estimate: EstimateNoise = field(default_factory=EstimateNoise)  # how the `estimated` source errs
 
     def __post_init__(self) -> None:
+        check_fields(self, "LeverPull option")
+        if not isinstance(self.estimate, EstimateNoise):
+            raise InvalidValue(f"LeverPull option estimate must be a table of {EstimateNoise.__name__} fields")
         if self.reward not in task.REWARDS:
             raise InvalidValue(f"reward {self.reward!r} is not one of {task.REWARDS}")
         if self.lever_source not in LEVER_SOURCES:
@@ -73,8 +73,9 @@ class LeverPullConfig:
                 raise InvalidValue(f"{name} must be positive, got {getattr(self, name)}")
         if self.max_episode_steps < 1 or self.grip_lock_steps < 0 or self.home_noise < 0:
             raise InvalidValue("max_episode_steps must be >= 1, grip_lock_steps and home_noise >= 0")
-        if not 0.0 <= self.estimate.dropout < 1.0:
-            raise InvalidValue(f"estimate.dropout {self.estimate.dropout} must be in [0, 1)")
+        if not 0.0 <= self.min_goal_change <= (high - low) / 2:
+            raise InvalidValue(f"min_goal_change {self.min_goal_change} rad cannot be met from every start in "
+                               f"goal_range {self.goal_range}: give at most half its width, {(high - low) / 2:.3f} rad")
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "LeverPullConfig":
@@ -86,8 +87,12 @@ class LeverPullConfig:
     def from_table(cls, table: dict, where: str = "config") -> "LeverPullConfig":
         """The config from a [lever_pull] table already read; `where` names it in errors."""
         path = where
+        if not isinstance(table, dict):
+            raise InvalidValue(f"{path}: [lever_pull] must be a table of LeverPull options, got {table!r}")
         table = dict(table)
         estimate = table.pop("estimate", {})
+        if not isinstance(estimate, dict):
+            raise InvalidValue(f"{path}: [lever_pull.estimate] must be a table, got {estimate!r}")
         known = {f.name for f in fields(EstimateNoise)}
         if set(estimate) - known:
             raise InvalidValue(f"{path}: unknown [lever_pull.estimate] key(s) {sorted(set(estimate) - known)}; "

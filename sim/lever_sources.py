@@ -9,12 +9,13 @@ for around the handle.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Protocol
 
 import numpy as np
 
 from models import LeverReading, LeverSource
+from models.errors import InvalidValue, check_fields
 from sim.arm import SimArm
 
 
@@ -36,6 +37,14 @@ class EstimateNoise:
     position_sigma: float = 0.003  # m, per reading and axis
     position_bias_sigma: float = 0.005  # m, per episode and axis
     dropout: float = 0.1  # chance a reading is lost and the previous one is kept
+
+    def __post_init__(self) -> None:
+        check_fields(self, "estimate")
+        for f in fields(self):
+            if getattr(self, f.name) < 0:
+                raise InvalidValue(f"estimate {f.name} must not be negative, got {getattr(self, f.name)}")
+        if not self.dropout < 1.0:
+            raise InvalidValue(f"estimate dropout {self.dropout} must be below 1: some readings must arrive")
 
     def angle_bound(self) -> float:
         """rad an estimate is off by, but for about 0.3 % of readings: 3 sigma of noise and bias."""

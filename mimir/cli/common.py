@@ -58,15 +58,21 @@ def add_fields(parser: argparse.ArgumentParser, config_class, helps: dict[str, s
         if field.name in skip:
             continue
         default = field.default if field.default is not dataclasses.MISSING else None
-        parser.add_argument(f"--{field.name.replace('_', '-')}", dest=field.name, type=_argument_type(hints[field.name]),
-                            choices=(choices or {}).get(field.name), default=None,
-                            help=f"{helps.get(field.name, '')} (default {default})".strip())
+        flag, hint, text = f"--{field.name.replace('_', '-')}", hints[field.name], helps.get(field.name, "")
+        if hint is bool:
+            parser.add_argument(flag, dest=field.name, action="store_true", default=None, help=text)
+        elif typing.get_origin(hint) is tuple:  # tuple[str, ...]: the flag repeated
+            parser.add_argument(flag, dest=field.name, action="append", default=None, help=f"{text} (repeat)")
+        else:
+            parser.add_argument(flag, dest=field.name, type=_argument_type(hint), default=None,
+                                choices=(choices or {}).get(field.name), help=f"{text} (default {default})".strip())
 
 
 def dataclass_from(args: argparse.Namespace, config_class, **extra):
     """`config_class` from the flags `add_fields` made (those given), plus `extra`."""
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(config_class)
              if getattr(args, f.name, None) is not None}
+    given = {name: tuple(value) if isinstance(value, list) else value for name, value in given.items()}
     return config_class(**{**given, **extra})
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from pathlib import Path
 
 from mimir.cli.common import positive_float
 from models.errors import InvalidValue
@@ -15,9 +16,22 @@ def _address(text: str, default_host: str) -> tuple[str, int]:
 
     host, _, port = text.rpartition(":") if ":" in text else (text, "", str(PORT))
     try:
-        return host or default_host, int(port)
+        number = int(port)
     except ValueError:
         raise InvalidValue(f"{text!r} is not HOST[:PORT]") from None
+    if not 0 <= number <= 65535:
+        raise InvalidValue(f"port {number} in {text!r} is not a UDP port (0-65535)")
+    return host or default_host, number
+
+
+def _keygen(args: argparse.Namespace) -> int:
+    from rig.lever_link import write_key
+
+    if args.out.exists() and not args.force:
+        raise InvalidValue(f"{args.out} exists; give another --out, or --force to replace it (the Pi then needs the "
+                           f"new one)")
+    print(f"wrote {write_key(args.out)}: copy it to the Raspberry Pi and give both sides --key {args.out}")
+    return 0
 
 
 def _lever_send(args: argparse.Namespace) -> int:
@@ -25,8 +39,10 @@ def _lever_send(args: argparse.Namespace) -> int:
 
     from rig.lever_link import LeverSender, Mcp3001, open_spi
 
-    sender = LeverSender(Mcp3001(open_spi(args.spi_bus, args.spi_device)), _address(args.to, "127.0.0.1"),
-                         rate=args.rate)
+    target = _address(args.to, "127.0.0.1")
+    LeverSender.check(target, args.rate, args.key, args.insecure)  # before the SPI device is opened
+    sender = LeverSender(Mcp3001(open_spi(args.spi_bus, args.spi_device)), target, rate=args.rate, key=args.key,
+                         insecure=args.insecure)
     print(f"sending the lever angle to {sender.target[0]}:{sender.target[1]} at {args.rate:g} Hz (Ctrl-C stops)")
     stop = threading.Event()
     try:
@@ -41,7 +57,8 @@ def _lever_send(args: argparse.Namespace) -> int:
 def _lever_listen(args: argparse.Namespace) -> int:
     from rig.lever_link import LeverReceiver
 
-    receiver = LeverReceiver(_address(args.bind, "0.0.0.0"), allowed_senders=args.allow or None)
+    receiver = LeverReceiver(_address(args.bind, "0.0.0.0"), allowed_senders=args.allow or None, key=args.key,
+                             insecure=args.insecure)
     print(f"listening on {receiver.address[0]}:{receiver.address[1]} (Ctrl-C stops)")
     end = time.monotonic() + args.seconds if args.seconds else float("inf")
     try:
@@ -92,8 +109,17 @@ def add_commands(commands) -> None:
     send.add_argument("--spi-device", type=int, default=0)
     send.add_argument("--rate", type=positive_float, default=10.0, help="readings a second")
     send.set_defaults(run=_lever_send)
+    keygen = sides.add_parser("keygen", help="a new shared key for the link: copy the file to the Pi")
+    keygen.add_argument("--out", type=Path, required=True, help="the key file to write")
+    keygen.add_argument("--force", action="store_true", help="replace an existing key file")
+    keygen.set_defaults(run=_keygen)
     listen = sides.add_parser("listen", help="on the host: receive, validate and print the lever angle")
     listen.add_argument("--bind", default="0.0.0.0:20000", help="HOST:PORT to listen on")
     listen.add_argument("--allow", action="append", help="a sender address to accept (repeat; default: any)")
     listen.add_argument("--seconds", type=positive_float, help="stop after this long")
     listen.set_defaults(run=_lever_listen)
+    for side in (send, listen):
+        side.add_argument("--key", type=Path, help="the link's shared key file (mimir lever-sensor keygen)")
+        side.add_argument("--insecure", action="store_true",
+                          help="no key although the other side is off this machine: anyone on the network can "
+                               "send lever readings")

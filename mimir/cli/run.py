@@ -15,6 +15,10 @@ SESSION_HELP = {
     "port": "the real arm's serial port (with --rig omx)",
     "baudrate": "the arm's bus speed",
     "lever_port": "UDP port the lever sensor sends to",
+    "lever_bind": "the address the lever link listens on",
+    "lever_allow": "the lever sensor's address: readings from others are refused",
+    "key": "the lever link's shared key file (mimir lever-sensor keygen); needed off loopback",
+    "insecure": "take unauthenticated lever readings from off this machine",
     "lever_x": "the lever hinge's x in metres, within [0.23, 0.28]",
     "agent": "who acts in AI control: the policy (models/policies/lever_pull, or --policy), the scripted "
              "expert, or auto: the policy if it was trained through the safety filter, else the expert",

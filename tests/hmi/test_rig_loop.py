@@ -17,7 +17,7 @@ from rig.emulator import BusEmulator, Servo
 @pytest.fixture()
 def rig():
     bus = BusEmulator([Servo(i) for i in ALL_IDS])
-    made = omx_rig(bus.port, lever_port=0)
+    made = omx_rig(bus.port, lever_port=0, lever_bind="127.0.0.1")
     yield bus, made
     made.close()
     bus.close()
@@ -59,7 +59,8 @@ def test_the_panel_runs_on_the_emulated_arm(tmp_path):
     bus = BusEmulator([Servo(i) for i in ALL_IDS])
     try:
         path = tmp_path / "panel.png"
-        assert main(["panel", "--rig", "omx", "--port", bus.port, "--lever-port", "0", "--agent", "expert",
+        assert main(["panel", "--rig", "omx", "--port", bus.port, "--lever-port", "0", "--lever-bind", "127.0.0.1",
+                 "--agent", "expert",
                      "--screenshot", str(path), "--ticks", "4", "--run-dir", str(tmp_path)]) == 0
         assert path.read_bytes()[:4] == b"\x89PNG"
     finally:

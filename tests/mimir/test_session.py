@@ -35,7 +35,8 @@ def short_challenge():
 def test_demo_in_the_panel_drives_the_emulated_arm_and_logs_every_tick(bus, tmp_path, monkeypatch):
     monkeypatch.setattr(scripted_operator, "challenge", short_challenge)
     start = ticks_to_rad(bus.servos[11].get(table.PRESENT_POSITION, 4, signed=True))
-    assert main(["demo", "--gui", "--rig", "omx", "--port", bus.port, "--lever-port", "0", "--agent", "expert",
+    assert main(["demo", "--gui", "--rig", "omx", "--port", bus.port, "--lever-port", "0", "--lever-bind", "127.0.0.1",
+                 "--agent", "expert",
                  "--run-dir", str(tmp_path)]) == 0
     goal = ticks_to_rad(bus.servos[11].get(table.GOAL_POSITION, 4, signed=True))
     assert goal > start + 0.03  # joint 1 turned left on the bus, through the filter
@@ -111,7 +112,8 @@ def test_a_demo_on_an_arm_past_its_limit_brings_it_back_and_closes_everything(tm
     threads = threading.active_count()
     forced = BusEmulator([Servo(i, position=rad_to_ticks(2.2) if i == 12 else 2048) for i in ALL_IDS])
     try:
-        code = main(["demo", "--rig", "omx", "--port", forced.port, "--lever-port", "0", "--agent", "expert",
+        code = main(["demo", "--rig", "omx", "--port", forced.port, "--lever-port", "0", "--lever-bind", "127.0.0.1",
+                 "--agent", "expert",
                      "--run-dir", str(tmp_path)])
         goal = ticks_to_rad(forced.servos[12].get(table.GOAL_POSITION, 4, signed=True))
     finally:

@@ -162,7 +162,16 @@ def malformed_datagrams(rng: random.Random, count: int):
         yield makers[i % len(makers)]()
 
 
-def test_fuzz_malformed_datagrams_are_never_accepted(receiver):
+@pytest.fixture()
+def patient_receiver():
+    """A receiver whose reading outlasts a long fuzz run (the run's length is the machine's)."""
+    rx = LeverReceiver(bind=("127.0.0.1", 0), allowed_senders=["127.0.0.1"], stale_after=600.0)
+    yield rx
+    rx.close()
+
+
+def test_fuzz_malformed_datagrams_are_never_accepted(patient_receiver):
+    receiver = patient_receiver
     rng = random.Random(1234)
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     good = encode_datagram(Datagram(1, 5, 0.0, 0.25, 500))
@@ -223,3 +232,121 @@ def test_send_without_spi_hardware_says_what_is_missing(capsys):
 
     assert main(["lever-sensor", "send", "--to", "127.0.0.1"]) == 2
     assert "spidev" in capsys.readouterr().err
+
+
+def test_with_a_key_a_forgery_is_refused_and_the_real_sender_goes_on(tmp_path):
+    from rig.lever_link import load_key, write_key
+
+    key = load_key(write_key(tmp_path / "lever.key"))
+    assert (tmp_path / "lever.key").stat().st_mode & 0o777 == 0o600 and len(key) == 32
+    clock = Clock()
+    rx = LeverReceiver(bind=("127.0.0.1", 0), clock=clock, key=tmp_path / "lever.key")
+    try:
+        assert rx.handle(encode_datagram(Datagram(77, 1, 0.0, 0.1, 500), key), "127.0.0.1")
+        forged = Datagram(77, 2 ** 32 - 1, 0.0, -1.5, 124)  # the session is plain on the wire
+        assert not rx.handle(encode_datagram(forged), "127.0.0.1")  # unkeyed
+        assert not rx.handle(encode_datagram(forged, b"guessed-key-guessed-key"), "127.0.0.1")
+        assert rx.handle(encode_datagram(Datagram(77, 2, 0.0, 0.2, 520), key), "127.0.0.1")
+        assert rx.latest().angle == 0.2
+        clock.now += 1.0  # the sender restarts: its new session takes over from the stale one
+        assert rx.handle(encode_datagram(Datagram(78, 1, 0.0, 0.3, 540), key), "127.0.0.1")
+        clock.now += 1.0  # and the old session, played back after another silence, is never taken again
+        assert not rx.handle(encode_datagram(Datagram(77, 3, 0.0, -1.0, 200), key), "127.0.0.1")
+        stats = rx.stats()
+        assert stats["rejected_size"] == 1 and stats["rejected_tag"] == 1
+        assert stats["rejected_replayed_or_reordered"] == 1 and stats["accepted"] == 3
+    finally:
+        rx.close()
+
+
+@pytest.mark.parametrize("options, message", [
+    (dict(bind=("0.0.0.0", 0)), "--insecure"),
+    (dict(allowed_senders="127.0.0.1"), "list of addresses"),
+    (dict(stale_after=float("nan")), "stale_after"),
+    (dict(key=b"short"), "16 bytes"),
+])
+def test_a_receiver_refuses_what_it_cannot_use(options, message):
+    with pytest.raises(ValueError, match=message):
+        LeverReceiver(**{"bind": ("127.0.0.1", 0), **options})
+    LeverReceiver(bind=("0.0.0.0", 0), insecure=True).close()  # said out loud: taken
+
+
+@pytest.mark.parametrize("rate", [-1.0, 0.0, float("nan"), float("inf"), 1e6])
+def test_a_sender_refuses_a_rate_it_cannot_keep(rate):
+    with pytest.raises(ValueError, match="rate"):
+        LeverSender(Mcp3001(FakeSpi(500)), ("127.0.0.1", 9), rate=rate)
+
+
+def test_a_sender_outlives_a_network_error():
+    from collections import Counter
+
+    sender = LeverSender(Mcp3001(FakeSpi(500)), ("127.0.0.1", 9), rate=200.0)
+    calls = Counter()
+    stop = threading.Event()
+    real = sender.socket.sendto
+
+    def flaky(data, target):
+        calls["sent"] += 1
+        if calls["sent"] <= 3:
+            raise OSError(101, "Network is unreachable")
+        if calls["sent"] >= 6:
+            stop.set()
+        return real(data, target)
+
+    sender.socket = type("Flaky", (), {"sendto": staticmethod(flaky), "close": sender.socket.close})()
+    errors = Counter()
+    sender.run(stop, errors)
+    sender.close()
+    assert errors["network"] == 3 and calls["sent"] >= 6
+
+
+def test_the_link_commands_authenticate_and_refuse_what_they_cannot_use(tmp_path, capsys):
+    from mimir.cli import main
+    from rig.lever_link import load_key
+
+    key_file = tmp_path / "lever.key"
+    assert main(["lever-sensor", "keygen", "--out", str(key_file)]) == 0
+    assert main(["lever-sensor", "keygen", "--out", str(key_file)]) == 2  # no silent replacement
+    key = load_key(key_file)
+    capsys.readouterr()
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    stop = threading.Event()
+
+    def send():
+        target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sequence = 0
+        while not stop.is_set():
+            sequence += 1
+            target.sendto(encode_datagram(Datagram(9, sequence, 0.0, math.radians(-20.0), 400), key), ("127.0.0.1", port))
+            target.sendto(encode_datagram(Datagram(9, sequence, 0.0, math.radians(80.0), 900)), ("127.0.0.1", port))
+            time.sleep(0.05)
+        target.close()
+
+    thread = threading.Thread(target=send)
+    thread.start()
+    try:
+        assert main(["lever-sensor", "listen", "--bind", f"127.0.0.1:{port}", "--key", str(key_file),
+                     "--seconds", "1.2"]) == 0
+    finally:
+        stop.set()
+        thread.join()
+    out = capsys.readouterr().out
+    assert "-20.00 deg" in out and "+80.00" not in out and "rejected_size" in out
+    for argv, message in ((["listen", "--bind", "0.0.0.0:0", "--seconds", "1"], "--insecure"),
+                          (["listen", "--bind", "127.0.0.1:99999", "--seconds", "1"], "not a UDP port"),
+                          (["listen", "--bind", "127.0.0.1:0", "--key", str(tmp_path / "none")], "keygen")):
+        assert main(["lever-sensor", *argv]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1
+    with pytest.raises(SystemExit):
+        main(["lever-sensor", "listen", "--seconds", "0"])  # argparse: must be > 0
+
+
+def test_the_real_rig_without_a_key_is_refused_before_the_arm_is_touched(capsys):
+    from mimir.cli import main
+
+    assert main(["demo", "--rig", "omx", "--port", "/dev/does-not-exist"]) == 2
+    assert "--insecure" in capsys.readouterr().err  # not the port's error: the link was checked first
