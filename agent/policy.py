@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -90,17 +91,54 @@ class Policy:
 
     @classmethod
     def load(cls, path: str | Path) -> "Policy":
+        """A saved policy; a missing, malformed or foreign file is one InvalidValue naming it (the
+        weights are read as tensors only: a pickle never runs)."""
         weights, meta_path = _paths(path)
         for file in (weights, meta_path):
             if not file.exists():
                 raise InvalidValue(f"no policy file {file}: give the path of a saved policy (NAME, NAME.pt or NAME.json)")
-        meta = json.loads(meta_path.read_text())
-        tensors = torch.load(weights, weights_only=True)
+        meta = _read_meta(meta_path)
+        try:
+            with warnings.catch_warnings():  # torch warns about a file it will refuse anyway
+                warnings.simplefilter("ignore")
+                tensors = torch.load(weights, weights_only=True)
+        except Exception:  # torch raises pickle's, zip's and its own errors here; none is ours to show
+            raise InvalidValue(f"{weights} is not a policy's weights (a file of tensors that `mimir train` "
+                               f"writes); it was not loaded") from None
         layout = meta["layout"]
         actor = Actor(layout["observation"] + layout["desired_goal"], layout["action"], meta["hidden"], meta["layers"])
-        actor.load_state_dict({k[len("actor."):]: v for k, v in tensors.items() if k.startswith("actor.")})
-        normalizers = {k: tensors[k].numpy() for k in ("obs_mean", "obs_std", "goal_mean", "goal_std")}
+        try:
+            actor.load_state_dict({k[len("actor."):]: v for k, v in tensors.items() if k.startswith("actor.")})
+            normalizers = {k: tensors[k].numpy() for k in ("obs_mean", "obs_std", "goal_mean", "goal_std")}
+        except (AttributeError, KeyError, RuntimeError, TypeError):
+            raise InvalidValue(f"{weights} does not hold the actor and normalizers {meta_path} describes") from None
         return cls(actor, normalizers, meta)
+
+
+def _read_meta(path: Path) -> dict:
+    """A policy's JSON, checked for the fields loading it needs."""
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise InvalidValue(f"{path} is not a policy's JSON ({error})") from None
+    layout = meta.get("layout") if isinstance(meta, dict) else None
+    sizes = ("observation", "desired_goal", "action")
+    if not isinstance(layout, dict) or not all(_whole(layout.get(key), 1) for key in sizes):
+        raise InvalidValue(f"{path} is not a policy's JSON: it needs a layout with whole-number sizes of "
+                           f"{', '.join(sizes)}")
+    for key, low in (("hidden", 1), ("layers", 1)):
+        if not _whole(meta.get(key), low):
+            raise InvalidValue(f"{path}: {key} must be a whole number >= {low}, got {meta.get(key)!r}")
+    for key in ("clip_obs", "clip_range"):
+        if not (isinstance(meta.get(key), (int, float)) and math.isfinite(meta[key]) and meta[key] > 0):
+            raise InvalidValue(f"{path}: {key} must be a finite number > 0, got {meta.get(key)!r}")
+    if not isinstance(meta.get("env_id"), str) or not isinstance(meta.get("env_kwargs", {}), dict):
+        raise InvalidValue(f"{path}: env_id must be text and env_kwargs a table")
+    return meta
+
+
+def _whole(value, low: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
 
 
 def average(policies: list[Policy]) -> Policy:

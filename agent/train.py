@@ -29,6 +29,14 @@ def import_env_module(module: str | None) -> None:
 
 
 def make_env(env_id: str, env_kwargs: dict):
+    """The environment `env_id`, registered by a module imported before (an id naming a module of
+    its own, gymnasium's "module:Name-v0", is refused: it would import whatever it names)."""
+    if ":" in env_id:
+        raise InvalidValue(f"environment id {env_id!r} names a module; give the id alone and the module that "
+                           f"registers it with --env-module")
+    steps = env_kwargs.get("max_episode_steps")
+    if steps is not None and not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
+        raise InvalidValue(f"max_episode_steps must be a whole number >= 1, got {steps!r}")
     try:
         return gym.make(env_id, **env_kwargs)
     except gym.error.Error as error:
@@ -241,8 +249,9 @@ def evaluate_agent(envs, agent: DDPG, episodes: int, rng: np.random.Generator) -
 
 def evaluate(policy: Policy, episodes: int, seed: int = 0, env_kwargs: dict | None = None,
              env_module: str | None = None) -> dict:
-    """Success over `episodes` episodes of the policy's own environment (options may be overridden)."""
-    import_env_module(env_module or policy.meta.get("env_module"))
+    """Success over `episodes` episodes of the policy's own environment (options may be overridden).
+    Only `env_module` is imported, never a module the policy's file names: a file is data."""
+    import_env_module(env_module)
     kwargs = {**policy.meta.get("env_kwargs", {}), **(env_kwargs or {})}
     env = make_env(policy.env_id, kwargs)
     policy.check_env(env)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from hmi.loop import state_name, visited
-from hmi.runlog import read_log
+from hmi.runlog import TOPICS, read_log
 from models import omx, task
 from models.errors import InvalidValue
 
@@ -34,10 +34,15 @@ def _series(messages: list[dict], key: str, width: int | None = None) -> np.ndar
 def load(path: Path) -> dict:
     """The log's topics cut to the ticks every topic has (a killed run may have torn its last one)."""
     log = read_log(path)
-    ticks = min(len(v) for v in log.values())
+    ticks = min(len(log.get(topic, [])) for topic in TOPICS)
     if ticks == 0:
         raise InvalidValue(f"{path} holds no complete tick; is it a run log written by mimir?")
-    return {topic: messages[:ticks] for topic, messages in log.items()}
+    for topic, fields in TOPICS.items():
+        for message in log[topic][:ticks]:
+            if not isinstance(message, dict) or set(fields) - set(message):
+                raise InvalidValue(f"{path} is not a mimir run log: a {topic} message lacks "
+                                   f"{', '.join(sorted(set(fields) - set(message or {})))}")
+    return {topic: log[topic][:ticks] for topic in TOPICS}
 
 
 def summary(log: dict) -> dict:

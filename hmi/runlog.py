@@ -3,7 +3,9 @@ topic per kind of record, which Foxglove opens as it is (File > Open local file)
 
 The writer writes unchunked and uncompressed and flushes after every tick, so a killed process
 loses at most the tick it was writing; `read_log` reads a log with or without its footer and
-drops a torn last record.
+drops a torn last record. A killed run's file lacks MCAP's summary and footer, which the mcap
+library's own readers (and other MCAP tools) want: `recover` (`mimir log recover LOG`) writes the
+same records again as a complete file.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from mcap.writer import CompressionType, Writer
 
 from hmi.loop import Tick
 from models import lever, omx, task
+from models.errors import InvalidValue
 
 _NUMBER = {"type": ["number", "null"]}
 _VECTOR = {"type": ["array", "null"], "items": {"type": "number"}}
@@ -119,6 +122,40 @@ class RunLog:
 
     def __exit__(self, *_) -> None:
         self.close()
+
+
+def _whole_records(path: Path):
+    """The file's records up to a torn last one."""
+    with open(path, "rb") as file:
+        try:
+            yield from StreamReader(file).records
+        except (McapError, EOFError, ValueError, struct.error):
+            return  # a torn last record: everything before it is whole
+
+
+def recover(path: str | Path, out: str | Path | None = None) -> tuple[Path, int]:
+    """A killed run's log written again as a complete MCAP file (summary, footer) at `out` (default
+    NAME.recovered.mcap beside it); (its path, the messages it holds)."""
+    path = Path(path)
+    out = Path(out) if out is not None else path.with_suffix(".recovered.mcap")
+    if out.resolve() == path.resolve():
+        raise InvalidValue(f"write the recovered log somewhere else than {path}")
+    schemas, channels, count = {}, {}, 0
+    with open(out, "wb") as file:
+        writer = Writer(file, compression=CompressionType.NONE)
+        writer.start(profile="", library="mimir")
+        for record in _whole_records(path):
+            if isinstance(record, Schema):
+                schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+            elif isinstance(record, Channel) and record.schema_id in schemas:
+                channels[record.id] = writer.register_channel(record.topic, record.message_encoding,
+                                                              schemas[record.schema_id], dict(record.metadata))
+            elif isinstance(record, Message) and record.channel_id in channels:
+                writer.add_message(channels[record.channel_id], record.log_time, record.data, record.publish_time,
+                                   record.sequence)
+                count += 1
+        writer.finish()
+    return out, count
 
 
 def read_log(path: str | Path) -> dict[str, list[dict]]:

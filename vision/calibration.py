@@ -108,7 +108,13 @@ def load_views(folder: Path, estimator: LeverEstimator) -> tuple[list[View], tup
     if not poses_file.exists():
         raise InvalidValue(f"{poses_file} is missing: give a folder of images with poses.json "
                          f"({{\"image name\": [q1, q2, q3, q4]}})")
-    poses = json.loads(poses_file.read_text())
+    try:
+        poses = json.loads(poses_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise InvalidValue(f"{poses_file} is not JSON ({error})") from None
+    if not isinstance(poses, dict) or not all(_four_angles(q) for q in poses.values()):
+        raise InvalidValue(f"{poses_file} must map each image's name to its four joint angles in radians "
+                           f"({{\"image name\": [q1, q2, q3, q4]}})")
     images, joints = [], []
     for name, q in sorted(poses.items()):
         image = cv2.imread(str(folder / name))
@@ -119,6 +125,11 @@ def load_views(folder: Path, estimator: LeverEstimator) -> tuple[list[View], tup
     if not images:
         raise InvalidValue(f"{poses_file} names no images")
     return views_from_images(images, joints, estimator), (images[0].shape[1], images[0].shape[0])
+
+
+def _four_angles(q) -> bool:
+    return isinstance(q, list) and len(q) == 4 and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in q)
 
 
 def save(path: Path, intrinsics: Intrinsics, mount: np.ndarray) -> None:

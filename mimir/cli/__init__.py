@@ -22,6 +22,7 @@ import sys
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from mimir.cli import bench, hardware, learn, run, vision  # noqa: E402
+from mimir.cli.common import check_outputs  # noqa: E402
 from models.errors import UserError  # noqa: E402
 
 
@@ -37,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering unless the user chose otherwise
     args = parser().parse_args(argv)
     try:
+        check_outputs(args)
         return args.run(args)
     except UserError as error:
         print(f"mimir: {error}", file=sys.stderr)

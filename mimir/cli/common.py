@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import typing
 from pathlib import Path
 
@@ -99,3 +100,23 @@ def write_json(path: Path | None, figures: dict) -> None:
     except OSError as error:
         raise InvalidValue(f"cannot write {path} ({error.strerror}); give another --json path") from None
     print(f"wrote {path}")
+
+
+OUTPUT_FILES = ("json", "png", "screenshot", "write_config")  # flags naming a file a command writes
+OUTPUT_FOLDERS = ("run_dir", "out_folder")  # and folders
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Every file or folder a command will write can be written, refused before the command runs
+    (not after an hour of evaluation)."""
+    for name in OUTPUT_FILES + OUTPUT_FOLDERS:
+        path = getattr(args, name, None)
+        if path is None:
+            continue
+        path = Path(path)
+        folder = path if name in OUTPUT_FOLDERS else path.parent
+        if name in OUTPUT_FILES and path.is_dir():
+            raise InvalidValue(f"--{name.replace('_', '-')} {path} is a folder; give a file's path")
+        existing = next((p for p in (folder, *folder.parents) if p.exists()), Path("."))
+        if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+            raise InvalidValue(f"cannot write {path}: {existing} is not a folder this user may write in")

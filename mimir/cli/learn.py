@@ -110,7 +110,9 @@ def add_commands(commands) -> None:
     eval_cmd.add_argument("--policy", type=Path, required=True)
     eval_cmd.add_argument("--episodes", type=positive_int, default=100)
     eval_cmd.add_argument("--lever-source", choices=LEVER_SOURCES)
-    eval_cmd.add_argument("--env-module", help="module that registers the policy's environment")
+    eval_cmd.add_argument("--env-module", default=ENV_MODULE,
+                          help=f"module that registers the policy's environment (default {ENV_MODULE}; the policy's "
+                               f"own file is never asked which module to import)")
     eval_cmd.add_argument("--env-option", action="append", help="KEY=VALUE overriding the recorded options")
     eval_cmd.add_argument("--seed", type=int, default=0)
     eval_cmd.add_argument("--json", type=Path)

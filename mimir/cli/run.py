@@ -67,8 +67,22 @@ def _report(args: argparse.Namespace) -> int:
 
     if not args.log.is_file():
         raise InvalidValue(f"no run log {args.log}; give the run.mcap a `mimir demo` run wrote")
-    page = report(args.log, args.out or args.log.parent / "report")
+    out = args.out_folder or args.log.parent / "report"
+    try:
+        page = report(args.log, out)
+    except OSError as error:
+        raise InvalidValue(f"cannot write the report into {out} ({error.strerror}); give another --out") from None
     print(f"wrote {page} and its figures")
+    return 0
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from hmi.runlog import recover
+
+    if not args.log.is_file():
+        raise InvalidValue(f"no run log {args.log}; give the run.mcap of a run")
+    out, count = recover(args.log, args.out)
+    print(f"wrote {out}: {count} messages, with the summary MCAP's readers need")
     return 0
 
 
@@ -90,5 +104,13 @@ def add_commands(commands) -> None:
 
     report_cmd = commands.add_parser("report", help="the figures of a run from its log")
     report_cmd.add_argument("log", type=Path, help="a run log (run.mcap)")
-    report_cmd.add_argument("--out", type=Path, help="folder for the PNGs and index.html (default: beside the log)")
+    report_cmd.add_argument("--out", type=Path, dest="out_folder",
+                            help="folder for the PNGs and index.html (default: beside the log)")
     report_cmd.set_defaults(run=_report)
+
+    log_cmd = commands.add_parser("log", help="run logs")
+    log_parts = log_cmd.add_subparsers(dest="part", required=True)
+    recover_cmd = log_parts.add_parser("recover", help="a killed run's log as a complete MCAP file")
+    recover_cmd.add_argument("log", type=Path, help="the run.mcap a killed run left")
+    recover_cmd.add_argument("--out", type=Path, help="where to write it (default LOG.recovered.mcap)")
+    recover_cmd.set_defaults(run=_recover)

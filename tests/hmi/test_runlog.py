@@ -6,8 +6,11 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+from mcap.reader import NonSeekingReader, make_reader
+
 from hmi.report import FIGURES, load, report
-from hmi.runlog import TOPICS, read_log
+from hmi.runlog import TOPICS, read_log, recover
 from mimir.session import SessionOptions, run_demo
 from models import lever
 
@@ -75,3 +78,13 @@ def test_a_killed_writer_loses_at_most_the_tick_it_was_writing(tmp_path):
     assert times == sorted(times) and len(set(times)) == len(times)
     report(path, tmp_path / "report")
     assert (tmp_path / "report" / "index.html").exists()
+    with open(path, "rb") as file, pytest.raises(Exception):
+        list(make_reader(file).iter_messages())  # the mcap library's own reader wants the summary
+    recovered, count = recover(path)
+    with open(recovered, "rb") as file:
+        seeking = [m for _, _, m in make_reader(file).iter_messages()]
+    with open(recovered, "rb") as file:
+        streaming = [m for _, _, m in NonSeekingReader(file).iter_messages()]
+    assert len(seeking) == len(streaming) == count >= len(TOPICS) * written
+    assert [m.data for m in streaming] == [m.data for m in seeking]
+    assert read_log(recovered) == read_log(path)  # nothing lost, nothing added
