@@ -37,8 +37,10 @@ def make_lever_pull(config: LeverPullConfig | None = None, render_mode: str | No
 def options_from_toml(path) -> dict:
     """`make_lever_pull`'s keyword arguments from a TOML file's [lever_pull] table: the env's config,
     and `safety_filter` (how the application composes the env) when the table says."""
-    table = dict(read_toml(path).get("lever_pull", {}))
-    options = {}
+    table = read_toml(path).get("lever_pull", {})
+    if not isinstance(table, dict):
+        raise InvalidValue(f"{path}: [lever_pull] must be a table of LeverPull options, got {table!r}")
+    table, options = dict(table), {}
     if "safety_filter" in table:
         options["safety_filter"] = table.pop("safety_filter")
     return {"config": LeverPullConfig.from_table(table, str(path)), **options}

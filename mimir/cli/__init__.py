@@ -26,8 +26,16 @@ from mimir.cli.common import check_outputs  # noqa: E402
 from models.errors import UserError  # noqa: E402
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Argument errors as one line, like every other error a user can fix (subcommands' parsers are
+    of the same class)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def parser() -> argparse.ArgumentParser:
-    top = argparse.ArgumentParser(prog="mimir", description="Human-machine cooperation on an OpenManipulator-X.")
+    top = OneLineParser(prog="mimir", description="Human-machine cooperation on an OpenManipulator-X.")
     commands = top.add_subparsers(dest="command", required=True)
     for group in (run, bench, learn, hardware, vision):
         group.add_commands(commands)

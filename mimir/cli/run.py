@@ -69,6 +69,7 @@ def _report(args: argparse.Namespace) -> int:
         raise InvalidValue(f"no run log {args.log}; give the run.mcap a `mimir demo` run wrote")
     out = args.out_folder or args.log.parent / "report"
     try:
+        out.mkdir(parents=True, exist_ok=True)
         page = report(args.log, out)
     except OSError as error:
         raise InvalidValue(f"cannot write the report into {out} ({error.strerror}); give another --out") from None
