@@ -62,8 +62,11 @@ def make_key() -> bytes:
 def write_key(path: Path) -> Path:
     """A new shared key in `path` (hex, readable by its owner only)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    except OSError as error:
+        raise InvalidValue(f"cannot write the key file {path} ({error.strerror}); give another path") from None
     with os.fdopen(descriptor, "w") as file:
         file.write(make_key().hex() + "\n")
     return path

@@ -27,10 +27,10 @@ def _address(text: str, default_host: str) -> tuple[str, int]:
 def _keygen(args: argparse.Namespace) -> int:
     from rig.lever_link import write_key
 
-    if args.out.exists() and not args.force:
-        raise InvalidValue(f"{args.out} exists; give another --out, or --force to replace it (the Pi then needs the "
-                           f"new one)")
-    print(f"wrote {write_key(args.out)}: copy it to the Raspberry Pi and give both sides --key {args.out}")
+    if args.key_file.exists() and not args.force:
+        raise InvalidValue(f"{args.key_file} exists; give another --out, or --force to replace it (the Pi then "
+                           f"needs the new one)")
+    print(f"wrote {write_key(args.key_file)}: copy it to the Raspberry Pi and give both sides --key {args.key_file}")
     return 0
 
 
@@ -110,7 +110,7 @@ def add_commands(commands) -> None:
     send.add_argument("--rate", type=positive_float, default=10.0, help="readings a second")
     send.set_defaults(run=_lever_send)
     keygen = sides.add_parser("keygen", help="a new shared key for the link: copy the file to the Pi")
-    keygen.add_argument("--out", type=Path, required=True, help="the key file to write")
+    keygen.add_argument("--out", type=Path, required=True, dest="key_file", help="the key file to write")
     keygen.add_argument("--force", action="store_true", help="replace an existing key file")
     keygen.set_defaults(run=_keygen)
     listen = sides.add_parser("listen", help="on the host: receive, validate and print the lever angle")

@@ -1,0 +1,112 @@
+"""Every subcommand with random and malformed arguments: it exits 0, 1 or 2 with at most one line on
+stderr, never a traceback. A command that takes its arguments and runs longer than RUN_SECONDS is
+interrupted (it accepted them); its clean-up runs as on Ctrl-C."""
+
+import argparse
+import contextlib
+import importlib
+import io
+import signal
+
+import pytest
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+
+from mimir.cli import main, parser
+
+# Everything the commands import, imported now: an interrupt that lands inside an import leaves a
+# half-made module behind for every later example.
+for _module in ("sympy.printing", "torch.utils._sympy.functions", "stable_baselines3", "casadi", "cv2", "mediapipe",
+                "PySide6.QtWidgets", "matplotlib.pyplot", "mimir.bench.agent", "mimir.bench.safety", "mimir.bench.sim",
+                "mimir.bench.vision", "mimir.bench.hmi", "mimir.bench.rig", "mimir.bench.expert", "mimir.gui",
+                "mimir.envs", "agent.train", "hmi.report", "hmi.camera", "hmi.tracking", "safety.reference",
+                "safety.wrapper", "vision.calibration", "rig.dynamixel", "rig.lever_link", "sim.expert"):
+    importlib.import_module(_module)
+
+RUN_SECONDS = 1.0
+MALFORMED = ["nan", "inf", "-inf", "-1", "0", "1e309", "2.5", "", "abc", "99999", "-0.0", '"no"', "true",
+             "/proc/x", "/nonexistent/file", ".", "1,2", "KEY", "KEY=", "=1", "reward=5", "max_episode_steps=2.5",
+             "min_goal_change=10", "lever_source=vision2", "127.0.0.1:99999", "localhost:0", "models/policies/none"]
+SAFE_VALUES = {  # flags whose values reach a device or the network: only harmless ones
+    "--to": ["127.0.0.1", "127.0.0.1:99999", "localhost:0", "nowhere:abc"],
+    "--port": ["/nonexistent/tty", "", "nan"],
+    "--bind": ["127.0.0.1:0", "127.0.0.1:99999", "0.0.0.0:0", "abc"],
+    "--lever-bind": ["127.0.0.1", "0.0.0.0", "abc"],
+    "--camera": ["/nonexistent/folder", "99", "scripted"],
+}
+NEVER = {"--gui", "--help", "-h", "--resume"}  # an interactive window, help text, a run to resume
+
+
+def leaves(top: argparse.ArgumentParser, prefix=()):
+    """(subcommand words, its parser) for every runnable subcommand."""
+    for action in top._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from leaves(sub, (*prefix, name))
+            return
+    yield prefix, top
+
+
+LEAVES = sorted(leaves(parser()), key=lambda leaf: leaf[0])
+
+
+class StillRunning(BaseException):
+    """The command took its arguments and is running: stop it here."""
+
+
+@st.composite
+def command_lines(draw):
+    words, sub = draw(st.sampled_from(LEAVES))
+    argv = list(words)
+    options = [a for a in sub._actions if a.option_strings and not NEVER & set(a.option_strings)]
+    for action in draw(st.lists(st.sampled_from(options), max_size=4, unique_by=id)) if options else []:
+        flag = action.option_strings[-1]
+        argv.append(flag)
+        if action.nargs != 0:
+            argv.append(draw(st.sampled_from(SAFE_VALUES[flag]) if flag in SAFE_VALUES else
+                             st.sampled_from(MALFORMED) | st.text(max_size=6)))
+    for action in sub._actions:
+        if not action.option_strings and not isinstance(action, argparse._SubParsersAction):
+            argv.append(draw(st.sampled_from(["/nonexistent/run.mcap", ".", "nan"])))  # a positional
+    if words == ("panel",):
+        argv += ["--screenshot", "panel.png", "--ticks", "3"]  # never an open window
+    if words in (("train",), ("bench", "agent")):
+        argv += ["--num-envs", "1"]  # no worker processes for the interrupt to leave mid-step
+    if words == ("bench", "safety"):
+        argv += ["--reference-samples", "0"]  # CasADi's callbacks would swallow the interrupt
+    return argv
+
+
+def interrupt(signum, frame):
+    raise StillRunning()
+
+
+@pytest.fixture
+def in_a_scratch_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # what a command writes by default lands here
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    yield
+    signal.setitimer(signal.ITIMER_REAL, 0.0)
+    signal.signal(signal.SIGALRM, previous)
+
+
+@settings(max_examples=80, deadline=None, phases=[Phase.explicit, Phase.generate],  # shrinking reruns slow commands
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(argv=command_lines())
+def test_any_command_line_ends_in_a_code_and_at_most_one_line(in_a_scratch_folder, argv):
+    err, out = io.StringIO(), io.StringIO()
+    code = None
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+        signal.setitimer(signal.ITIMER_REAL, RUN_SECONDS)
+        try:
+            code = main(argv)
+        except SystemExit as exit:
+            code = exit.code
+        except StillRunning:
+            code = "running"  # it took these arguments and was running
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0.0)
+    if code == "running":
+        return
+    assert code in (0, 1, 2), (argv, code)
+    assert err.getvalue().count("\n") <= 1, (argv, err.getvalue())
