@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -42,9 +43,9 @@ def _train(args: argparse.Namespace) -> int:
     def progress(state: dict) -> None:
         success = state.get("test_success")
         print(f"\repoch {state['epoch']:>3}/{config.epochs} cycle {state.get('cycle', config.cycles):>3}/{config.cycles}"
-              f"  test success {'-' if success is None else f'{success:.2f}'}"
-              f"  reward {state.get('mean_reward', float('nan')):7.3f}  Q {state.get('mean_q', float('nan')):7.2f}"
-              f"  {time.perf_counter() - began:6.0f} s", end="", file=sys.stderr, flush=True)
+              f"  test success {_figure(success, '.2f')}  reward {_figure(state.get('mean_reward'), '7.3f')}"
+              f"  Q {_figure(state.get('mean_q'), '7.2f')}  {time.perf_counter() - began:6.0f} s",
+              end="", file=sys.stderr, flush=True)
 
     def checkpoint(policy, history: list[dict]) -> None:
         policy.save(args.out)
@@ -61,6 +62,13 @@ def _train(args: argparse.Namespace) -> int:
     print(f"trained {len(history)} epochs in {time.perf_counter() - began:.0f} s; final test success "
           f"{history[-1]['test_success']:.2f}; wrote {weights}, {meta}, {plot}")
     return 0
+
+
+def _figure(value, spec: str) -> str:
+    """A progress figure, or '-' before there is one (no test epoch yet)."""
+    if value is None or not math.isfinite(value):
+        return "-".rjust(int(spec.split(".")[0] or 1))
+    return format(value, spec)
 
 
 def _average(args: argparse.Namespace) -> int:

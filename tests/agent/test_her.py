@@ -210,7 +210,7 @@ def test_bench_agent_runs_sb3_alone_on_subprocess_envs_of_a_module_registered_en
         benchmark("test/PointReach-v0", {}, "point_env", config, learners=("ppo",))
 
 
-def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path):
+def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path, capsys):
     from mimir.cli import main
 
     out = tmp_path / "point"
@@ -222,6 +222,8 @@ def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path
     policy = Policy.load(out)
     assert policy.meta["expert"] == "point_env:StraightToGoal"
     assert len(policy.meta["history"]) == 1  # any success reaches 0.0: one epoch
+    progress = capsys.readouterr().err
+    assert "nan" not in progress and "reward       -" in progress  # no test yet: a dash, not nan
 
 
 def test_average_takes_the_mean_of_the_actor_weights(tmp_path, untrained_policy):
