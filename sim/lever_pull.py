@@ -86,31 +86,33 @@ class LeverPullConfig:
     @classmethod
     def from_table(cls, table: dict, where: str = "config") -> "LeverPullConfig":
         """The config from a [lever_pull] table already read; `where` names it in errors."""
-        path = where
         if not isinstance(table, dict):
-            raise InvalidValue(f"{path}: [lever_pull] must be a table of LeverPull options, got {table!r}")
-        table = dict(table)
-        estimate = table.pop("estimate", {})
-        if not isinstance(estimate, dict):
-            raise InvalidValue(f"{path}: [lever_pull.estimate] must be a table, got {estimate!r}")
-        known = {f.name for f in fields(EstimateNoise)}
-        if set(estimate) - known:
-            raise InvalidValue(f"{path}: unknown [lever_pull.estimate] key(s) {sorted(set(estimate) - known)}; "
-                             f"known: {sorted(known)}")
-        for key in ("goal_range", "lever_base_x_range"):
-            if key in table:
-                table[key] = tuple(table[key])
+            raise InvalidValue(f"{where}: [lever_pull] must be a table of LeverPull options, got {table!r}")
         try:
-            return cls().with_overrides(estimate=EstimateNoise(**estimate), **table)
-        except (TypeError, ValueError) as error:
-            raise InvalidValue(f"{path}: {error}") from None
+            return cls().with_overrides(**table)
+        except InvalidValue as error:
+            raise InvalidValue(f"{where}: {error}") from None
 
     def with_overrides(self, **overrides) -> "LeverPullConfig":
+        """This config with `overrides`, as a TOML table or JSON gives them too: lists for the ranges,
+        a table for `estimate`."""
         known = {f.name for f in fields(self)}
         unknown = set(overrides) - known
         if unknown:
             raise InvalidValue(f"unknown LeverPull option(s) {sorted(unknown)}; known: {sorted(known)}")
+        for key in ("goal_range", "lever_base_x_range"):
+            if isinstance(overrides.get(key), list):
+                overrides[key] = tuple(overrides[key])
+        if isinstance(overrides.get("estimate"), dict):
+            overrides["estimate"] = _estimate(overrides["estimate"])
         return replace(self, **overrides)
+
+
+def _estimate(table: dict) -> EstimateNoise:
+    known = {f.name for f in fields(EstimateNoise)}
+    if set(table) - known:
+        raise InvalidValue(f"unknown [lever_pull.estimate] key(s) {sorted(set(table) - known)}; known: {sorted(known)}")
+    return EstimateNoise(**table)
 
 
 def read_toml(path: str | Path) -> dict:

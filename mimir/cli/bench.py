@@ -112,10 +112,9 @@ def _safety(args: argparse.Namespace) -> int:
 
 def _agent(args: argparse.Namespace) -> int:
     from mimir.bench.agent import LEARNERS, benchmark, format_table
-    from mimir.cli.common import env_options
-
     budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
-    figures = benchmark(args.env, env_options(args.env_option), args.env_module, her_config(args), args.target,
+    config = her_config(args)  # resolves the recipe and the flags into args
+    figures = benchmark(args.env, args.env_kwargs, args.env_module, config, args.target,
                         args.expert, progress=lambda line: print(line, file=sys.stderr, flush=True),
                         budget_s=budget_s, learners=LEARNERS if args.learner == "both" else (args.learner,))
     print(format_table(figures))

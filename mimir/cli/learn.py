@@ -6,9 +6,11 @@ import argparse
 import math
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
-from mimir.cli.common import add_fields, dataclass_from, env_options, positive_int, write_json
+from mimir.cli.common import add_fields, dataclass_from, env_options, positive_float, positive_int, write_json
+from models.errors import InvalidValue
 
 ENV_MODULE = "mimir.envs"  # registers mimir/LeverPull-v0
 HER_HELP = {"epochs": "training epochs", "cycles": "cycles an epoch", "seed": "the run's seed",
@@ -16,28 +18,70 @@ HER_HELP = {"epochs": "training epochs", "cycles": "cycles an epoch", "seed": "t
                              "HER + demonstrations, Nair et al. 2018; 0: the thesis's method)"}
 
 
+TRAINING_DEFAULTS = {"env": "mimir/LeverPull-v0", "env_module": ENV_MODULE, "expert": "sim.expert:ScriptedExpert"}
+
+
 def add_training_options(parser: argparse.ArgumentParser) -> None:
     from agent.config import HerConfig
 
-    parser.add_argument("--env", default="mimir/LeverPull-v0", help="gymnasium id of a goal environment")
-    parser.add_argument("--env-module", default=ENV_MODULE, help=f"module that registers it (default: {ENV_MODULE})")
+    parser.add_argument("--config", type=Path, dest="recipe",
+                        help="a training recipe (TOML: [lever_pull] env options, [her] settings, [training] env, "
+                             "env_module, expert); flags override it")
+    parser.add_argument("--env", help=f"gymnasium id of a goal environment (default {TRAINING_DEFAULTS['env']})")
+    parser.add_argument("--env-module", help=f"module that registers it (default {ENV_MODULE})")
     parser.add_argument("--env-option", action="append", help="KEY=VALUE passed to gymnasium.make (repeat)")
     add_fields(parser, HerConfig, HER_HELP)
     parser.add_argument("--demos", type=int, metavar="N", dest="demo_episodes", help="the same as --demo-episodes")
-    parser.add_argument("--expert", default="sim.expert:ScriptedExpert",
-                        help="MODULE:NAME of the expert for --demos (default: LeverPull's scripted expert)")
+    parser.add_argument("--expert", help="MODULE:NAME of the expert for --demos (default: LeverPull's scripted expert)")
+
+
+def read_recipe(path: Path | None) -> dict:
+    """A recipe's tables ({} without one): lever_pull (env options), her (HerConfig fields), training."""
+    if path is None:
+        return {}
+    from sim.lever_pull import read_toml
+
+    recipe = read_toml(path)
+    for name, table in recipe.items():
+        if name not in ("lever_pull", "her", "training") or not isinstance(table, dict):
+            raise InvalidValue(f"{path}: [{name}] is not a recipe table; a recipe has [lever_pull], [her] and "
+                               f"[training] tables")
+    unknown = set(recipe.get("training", {})) - set(TRAINING_DEFAULTS)
+    if unknown:
+        raise InvalidValue(f"{path}: unknown [training] key(s) {sorted(unknown)}; known: {sorted(TRAINING_DEFAULTS)}")
+    return recipe
+
+
+def resolve(args: argparse.Namespace) -> argparse.Namespace:
+    """The training settings in force: dataclass defaults, then the recipe, then the flags given."""
+    from agent.config import HerConfig
+
+    recipe = read_recipe(args.recipe)
+    training = {**TRAINING_DEFAULTS, **recipe.get("training", {})}
+    for name in TRAINING_DEFAULTS:
+        if getattr(args, name) is None:
+            setattr(args, name, training[name])
+    try:
+        args.her = dataclass_from(args, HerConfig, **{k: v for k, v in recipe.get("her", {}).items()
+                                                      if getattr(args, k, None) is None})
+    except TypeError as error:  # a key that is no HerConfig field
+        raise InvalidValue(f"{args.recipe}: [her] {error}") from None
+    args.env_kwargs = {**recipe.get("lever_pull", {}), **env_options(args.env_option)}
+    args.recipe_settings = {"file": None if args.recipe is None else str(args.recipe), "env": args.env,
+                            "env_module": args.env_module, "env_kwargs": args.env_kwargs, "her": asdict(args.her),
+                            "expert": args.expert}
+    return args
 
 
 def her_config(args: argparse.Namespace):
-    from agent.config import HerConfig
-
-    return dataclass_from(args, HerConfig)
+    return resolve(args).her
 
 
 def _train(args: argparse.Namespace) -> int:
     from agent.train import plot_history, train
 
-    config = her_config(args)
+    config = resolve(args).her
+    budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
     began = time.perf_counter()
 
     def progress(state: dict) -> None:
@@ -48,14 +92,17 @@ def _train(args: argparse.Namespace) -> int:
               end="", file=sys.stderr, flush=True)
 
     def checkpoint(policy, history: list[dict]) -> None:
+        policy.meta["recipe"] = args.recipe_settings  # what it came from, flags and file together
         policy.save(args.out)
         if args.keep_epochs:
             policy.save(f"{args.out}.e{history[-1]['epoch']}")
 
     state_dir = Path(str(args.out) + ".state")
-    policy, history = train(args.env, config, env_options(args.env_option), args.env_module, progress, checkpoint,
-                            state_dir=state_dir, resume=args.resume, expert=args.expert, until=args.until)
+    policy, history = train(args.env, config, args.env_kwargs, args.env_module, progress, checkpoint,
+                            state_dir=state_dir, resume=args.resume, expert=args.expert, until=args.until,
+                            budget_s=budget_s)
     print(file=sys.stderr)
+    policy.meta["recipe"] = args.recipe_settings
     weights, meta = policy.save(args.out)
     plot = weights.with_suffix(".png")
     plot_history(history, plot)
@@ -105,6 +152,8 @@ def add_commands(commands) -> None:
                            help="keep every epoch's policy as OUT.eN too (for mimir average)")
     train_cmd.add_argument("--until", type=float, metavar="RATE",
                            help="stop after the first epoch whose test success reaches RATE (e.g. 0.97)")
+    train_cmd.add_argument("--minutes", type=positive_float,
+                           help="wall-clock budget: stop after the first epoch that ends past it")
     train_cmd.add_argument("--resume", action="store_true",
                            help="continue the run saved in OUT.state (to --epochs in all)")
     train_cmd.set_defaults(run=_train)

@@ -239,3 +239,33 @@ def test_average_takes_the_mean_of_the_actor_weights(tmp_path, untrained_policy)
     second.meta["hidden"] = 16
     with pytest.raises(ValueError, match="differ in \\['hidden'\\]"):
         average([first, second])
+
+
+def test_a_training_recipe_sets_everything_and_flags_override_it(tmp_path):
+    from mimir.cli import main
+
+    recipe = tmp_path / "recipe.toml"
+    recipe.write_text('[training]\nenv = "test/PointReach-v0"\nenv_module = "point_env"\n'
+                      "[her]\nepochs = 1\ncycles = 3\nbatches = 2\nbatch_size = 16\nnum_envs = 1\ntest_episodes = 2\n"
+                      "buffer_episodes = 20\nseed = 5\n")
+    out = tmp_path / "point"
+    assert main(["train", "--config", str(recipe), "--cycles", "1", "--out", str(out)]) == 0
+    used = Policy.load(out).meta["recipe"]
+    assert used["file"] == str(recipe) and used["env"] == "test/PointReach-v0"
+    assert used["her"]["cycles"] == 1 and used["her"]["batch_size"] == 16 and used["her"]["seed"] == 5
+    recipe.write_text("[her]\nepochs = 2.5\n")
+    assert main(["train", "--config", str(recipe), "--out", str(out)]) == 2
+    recipe.write_text("[her]\nlearning_speed = 3\n")
+    assert main(["train", "--config", str(recipe), "--out", str(out)]) == 2
+
+
+def test_the_shipped_recipe_reads():
+    import argparse
+
+    from mimir.cli.learn import add_training_options, resolve
+
+    parser = argparse.ArgumentParser()
+    add_training_options(parser)
+    shipped = Path(__file__).resolve().parents[2] / "models" / "policies" / "lever_pull_filtered.toml"
+    args = resolve(parser.parse_args(["--config", str(shipped)]))
+    assert args.env_kwargs == {"safety_filter": True} and args.her.seed == 1 and args.her.epochs == 200
