@@ -121,6 +121,9 @@ def read_toml(path: str | Path) -> dict:
         return tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise InvalidValue(f"config file {path} does not exist; give the path of a TOML file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise InvalidValue(f"cannot read the config file {path} ({getattr(error, 'strerror', None) or error}); "
+                           f"give the path of a TOML file") from None
     except tomllib.TOMLDecodeError as error:
         raise InvalidValue(f"config file {path} is not valid TOML: {error}") from None
 

@@ -6,10 +6,11 @@ import argparse
 import contextlib
 import importlib
 import io
+import os
 import signal
 
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
 from mimir.cli import main, parser
@@ -90,8 +91,10 @@ def in_a_scratch_folder(tmp_path, monkeypatch):
     signal.signal(signal.SIGALRM, previous)
 
 
+# random command lines when run by hand; in CI the same ones every run, so a red CI names a change
 @settings(max_examples=80, deadline=None, phases=[Phase.explicit, Phase.generate],  # shrinking reruns slow commands
-          suppress_health_check=[HealthCheck.function_scoped_fixture])
+          derandomize=bool(os.environ.get("CI")), suppress_health_check=[HealthCheck.function_scoped_fixture])
+@example(argv=["bench", "agent", "--config", "", "--num-envs", "1"])  # a folder as the recipe: once a traceback
 @given(argv=command_lines())
 def test_any_command_line_ends_in_a_code_and_at_most_one_line(in_a_scratch_folder, argv):
     err, out = io.StringIO(), io.StringIO()
