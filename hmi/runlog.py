@@ -141,7 +141,11 @@ def recover(path: str | Path, out: str | Path | None = None) -> tuple[Path, int]
     if out.resolve() == path.resolve():
         raise InvalidValue(f"write the recovered log somewhere else than {path}")
     schemas, channels, count = {}, {}, 0
-    with open(out, "wb") as file:
+    try:
+        file = open(out, "wb")
+    except OSError as error:
+        raise InvalidValue(f"cannot write {out} ({error.strerror}); give another --out") from None
+    with file:
         writer = Writer(file, compression=CompressionType.NONE)
         writer.start(profile="", library="mimir")
         for record in _whole_records(path):

@@ -26,12 +26,17 @@ from mimir.cli.common import check_outputs  # noqa: E402
 from models.errors import UserError  # noqa: E402
 
 
+def _one_line(message: str) -> str:
+    """A message with whatever line breaks a user's text brought into it shown, not broken on."""
+    return message.replace("\r", "\\r").replace("\n", "\\n")
+
+
 class OneLineParser(argparse.ArgumentParser):
     """Argument errors as one line, like every other error a user can fix (subcommands' parsers are
     of the same class)."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+        self.exit(2, f"{self.prog}: {_one_line(message)} (see {self.prog} --help)\n")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -49,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         check_outputs(args)
         return args.run(args)
     except UserError as error:
-        print(f"mimir: {error}", file=sys.stderr)
+        print(f"mimir: {_one_line(str(error))}", file=sys.stderr)
         return 2
 
 

@@ -102,7 +102,7 @@ def write_json(path: Path | None, figures: dict) -> None:
     print(f"wrote {path}")
 
 
-OUTPUT_FILES = ("json", "png", "screenshot", "write_config", "key_file")  # flags naming a file a command writes
+OUTPUT_FILES = ("json", "png", "screenshot", "write_config", "key_file", "recovered_log")  # flags naming a file a command writes
 OUTPUT_FOLDERS = ("run_dir", "out_folder")  # and folders
 
 

@@ -82,7 +82,7 @@ def _recover(args: argparse.Namespace) -> int:
 
     if not args.log.is_file():
         raise InvalidValue(f"no run log {args.log}; give the run.mcap of a run")
-    out, count = recover(args.log, args.out)
+    out, count = recover(args.log, args.recovered_log)
     print(f"wrote {out}: {count} messages, with the summary MCAP's readers need")
     return 0
 
@@ -113,5 +113,6 @@ def add_commands(commands) -> None:
     log_parts = log_cmd.add_subparsers(dest="part", required=True)
     recover_cmd = log_parts.add_parser("recover", help="a killed run's log as a complete MCAP file")
     recover_cmd.add_argument("log", type=Path, help="the run.mcap a killed run left")
-    recover_cmd.add_argument("--out", type=Path, help="where to write it (default LOG.recovered.mcap)")
+    recover_cmd.add_argument("--out", type=Path, dest="recovered_log",
+                             help="where to write it (default LOG.recovered.mcap)")
     recover_cmd.set_defaults(run=_recover)

@@ -17,12 +17,26 @@ from mimir.cli import main, parser
 
 # Everything the commands import, imported now: an interrupt that lands inside an import leaves a
 # half-made module behind for every later example.
-for _module in ("sympy.printing", "torch.utils._sympy.functions", "stable_baselines3", "casadi", "cv2", "mediapipe",
+for _module in ("sympy.printing", "torch.utils._sympy.functions", "torch._dynamo", "torch.optim", "torch.distributions",
+                "stable_baselines3", "casadi", "cv2", "mediapipe",
                 "PySide6.QtWidgets", "matplotlib.pyplot", "mimir.bench.agent", "mimir.bench.safety", "mimir.bench.sim",
                 "mimir.bench.vision", "mimir.bench.hmi", "mimir.bench.rig", "mimir.bench.expert", "mimir.gui",
                 "mimir.envs", "agent.train", "hmi.report", "hmi.camera", "hmi.tracking", "safety.reference",
                 "safety.wrapper", "vision.calibration", "rig.dynamixel", "rig.lever_link", "sim.expert"):
     importlib.import_module(_module)
+
+
+def _warm_up_torch() -> None:
+    """One optimiser step: torch imports more on its first (dynamo, sympy) than `import torch` does."""
+    import torch
+
+    net = torch.nn.Linear(2, 2)
+    optimiser = torch.optim.Adam(net.parameters())
+    net(torch.zeros(2)).sum().backward()
+    optimiser.step()
+
+
+_warm_up_torch()
 
 RUN_SECONDS = 1.0
 MALFORMED = ["nan", "inf", "-inf", "-1", "0", "1e309", "2.5", "", "abc", "99999", "-0.0", '"no"', "true",
