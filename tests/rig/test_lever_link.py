@@ -198,7 +198,9 @@ def test_the_decoder_names_what_is_wrong():
             decode_datagram(data)
 
 
-def test_listen_command_reports_a_sender(capsys):
+def listen_while_sending(datagrams, *options) -> int:
+    """`mimir lever-sensor listen` on a free loopback port for 1.2 s while a thread sends it
+    `datagrams(sequence)` every 50 ms; its exit code."""
     from mimir.cli import main
 
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -212,17 +214,23 @@ def test_listen_command_reports_a_sender(capsys):
         sequence = 0
         while not stop.is_set():
             sequence += 1
-            target.sendto(encode_datagram(Datagram(3, sequence, 0.0, math.radians(12.5), 500)), ("127.0.0.1", port))
+            for datagram in datagrams(sequence):
+                target.sendto(datagram, ("127.0.0.1", port))
             time.sleep(0.05)
         target.close()
 
     thread = threading.Thread(target=send)
     thread.start()
     try:
-        assert main(["lever-sensor", "listen", "--bind", f"127.0.0.1:{port}", "--seconds", "1.2"]) == 0
+        return main(["lever-sensor", "listen", "--bind", f"127.0.0.1:{port}", *options, "--seconds", "1.2"])
     finally:
         stop.set()
         thread.join()
+
+
+def test_listen_command_reports_a_sender(capsys):
+
+    assert listen_while_sending(lambda n: [encode_datagram(Datagram(3, n, 0.0, math.radians(12.5), 500))]) == 0
     out = capsys.readouterr().out
     assert "+12.50 deg" in out and "'accepted'" in out
 
@@ -309,30 +317,9 @@ def test_the_link_commands_authenticate_and_refuse_what_they_cannot_use(tmp_path
     assert main(["lever-sensor", "keygen", "--out", str(key_file)]) == 2  # no silent replacement
     key = load_key(key_file)
     capsys.readouterr()
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind(("127.0.0.1", 0))
-    port = probe.getsockname()[1]
-    probe.close()
-    stop = threading.Event()
-
-    def send():
-        target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sequence = 0
-        while not stop.is_set():
-            sequence += 1
-            target.sendto(encode_datagram(Datagram(9, sequence, 0.0, math.radians(-20.0), 400), key), ("127.0.0.1", port))
-            target.sendto(encode_datagram(Datagram(9, sequence, 0.0, math.radians(80.0), 900)), ("127.0.0.1", port))
-            time.sleep(0.05)
-        target.close()
-
-    thread = threading.Thread(target=send)
-    thread.start()
-    try:
-        assert main(["lever-sensor", "listen", "--bind", f"127.0.0.1:{port}", "--key", str(key_file),
-                     "--seconds", "1.2"]) == 0
-    finally:
-        stop.set()
-        thread.join()
+    signed = lambda n: [encode_datagram(Datagram(9, n, 0.0, math.radians(-20.0), 400), key),  # noqa: E731
+                        encode_datagram(Datagram(9, n, 0.0, math.radians(80.0), 900))]  # unsigned: refused
+    assert listen_while_sending(signed, "--key", str(key_file)) == 0
     out = capsys.readouterr().out
     assert "-20.00 deg" in out and "+80.00" not in out and "rejected_size" in out
     for argv, message in ((["listen", "--bind", "0.0.0.0:0", "--seconds", "1"], "--insecure"),
