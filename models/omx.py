@@ -167,23 +167,25 @@ def inverse_kinematics(position: np.ndarray, pitch: float, seed: np.ndarray | No
 
 
 def _fabrik_elbow(shoulder: np.ndarray, wrist: np.ndarray, iterations: int = 100) -> np.ndarray:
-    """FABRIK (thesis Algorithm 1) on the chain shoulder -> elbow -> wrist; returns the elbow."""
-    lengths = (A2, A3)
+    """FABRIK (thesis Algorithm 1) on the chain shoulder -> elbow -> wrist; returns the elbow.
+    In plain floats: on 2-vectors numpy's per-call overhead made this the scripted expert's cost."""
+    (sx, sz), (wx, wz) = (float(v) for v in shoulder), (float(v) for v in wrist)
     # start elbow-up: the upper arm raised, as the OMX stands
-    points = [shoulder.copy(), shoulder + np.array([0.0, A2]), None]
-    points[2] = points[1] + A3 * _unit(wrist - points[1])
+    ex, ez = sx, sz + A2
+    length = math.hypot(wx - ex, wz - ez)
+    tx, tz = ex + A3 * (wx - ex) / length, ez + A3 * (wz - ez) / length
     for _ in range(iterations):
-        if np.linalg.norm(points[2] - wrist) <= _REACH_TOL:
+        if math.hypot(tx - wx, tz - wz) <= _REACH_TOL:
             break
-        points[2] = wrist.copy()  # forward reaching: end effector to the target
-        for i in (1, 0):
-            lam = lengths[i] / np.linalg.norm(points[i + 1] - points[i])
-            points[i] = (1 - lam) * points[i + 1] + lam * points[i]
-        points[0] = shoulder.copy()  # backward reaching: root back in place
-        for i in (0, 1):
-            lam = lengths[i] / np.linalg.norm(points[i + 1] - points[i])
-            points[i + 1] = (1 - lam) * points[i] + lam * points[i + 1]
-    return points[1]
+        tx, tz = wx, wz  # forward reaching: end effector to the target
+        lam = A3 / math.hypot(tx - ex, tz - ez)
+        ex, ez = (1 - lam) * tx + lam * ex, (1 - lam) * tz + lam * ez
+        # (the root would move next; backward reaching puts it straight back in place)
+        lam = A2 / math.hypot(ex - sx, ez - sz)
+        ex, ez = (1 - lam) * sx + lam * ex, (1 - lam) * sz + lam * ez
+        lam = A3 / math.hypot(tx - ex, tz - ez)
+        tx, tz = (1 - lam) * ex + lam * tx, (1 - lam) * ez + lam * tz
+    return np.array([ex, ez])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
