@@ -5,7 +5,9 @@ from __future__ import annotations
 import importlib
 import json
 import math
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
@@ -62,9 +64,9 @@ def explore(agent: DDPG, rng: np.random.Generator, noise: float = 0.0, random_ep
 
 
 def rollout(envs, act: Callable[[dict], np.ndarray], seed: int | None = None,
-            start: Callable[[dict], None] | None = None) -> dict:
+            start: Callable[[dict], None] | None = None, on_step: Callable[[dict], None] | None = None) -> dict:
     """One episode in every env of the vector env, actions from `act(observations)` (`start` sees
-    the first observations); arrays shaped (envs, steps, ...)."""
+    the first observations, `on_step` each step's infos); arrays shaped (envs, steps, ...)."""
     obs, _ = envs.reset(seed=seed)
     if start:
         start(obs)
@@ -73,6 +75,8 @@ def rollout(envs, act: Callable[[dict], np.ndarray], seed: int | None = None,
         action = np.asarray(act(obs), dtype=np.float64)
         goals.append(obs["desired_goal"])
         obs, _, terminated, truncated, info = envs.step(action.astype(np.float32))
+        if on_step:
+            on_step(info)
         observations.append(obs["observation"])
         achieved.append(obs["achieved_goal"])
         actions.append(action)
@@ -100,25 +104,53 @@ def load_expert(spec: str) -> Callable:
                          f"e.g. sim.expert:ScriptedExpert") from None
 
 
-def demonstrations(env_id: str, env_kwargs: dict, make_expert: Callable, episodes: int, seed: int) -> list[dict]:
-    """`episodes` successful episodes of the expert, recorded as `rollout` records them; failed
-    attempts are dropped (at most as many again are tried)."""
+def demonstrations(env_id: str, env_kwargs: dict, expert: str, episodes: int, seed: int,
+                   env_module: str | None = None, workers: int = 1) -> list[dict]:
+    """`episodes` successful episodes of the expert (MODULE:NAME, see load_expert), recorded as
+    `rollout` records them, in `workers` processes at once; failed attempts are dropped (at most as
+    many again are tried). Worker w tries the seeds seed + w, seed + w + workers, ...: the same
+    demonstrations however the processes are scheduled."""
+    load_expert(expert)  # a bad name is one error here, not one per worker
+    quotas = [len(range(w, episodes, workers)) for w in range(workers)]
+    jobs = [(env_id, env_kwargs, env_module, expert, quota, seed + w, workers) for w, quota in enumerate(quotas) if quota]
+    if len(jobs) == 1:
+        found = [_record_demonstrations(*jobs[0])]
+    else:
+        # fork: the workers inherit the imported env module, as the vector env's workers do
+        with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("fork")) as pool:
+            found = list(pool.map(_record_demonstrations, *zip(*jobs)))
+    kept = [episode for worker in found for episode in worker[0]]
+    if len(kept) < episodes:
+        tried = sum(worker[1] for worker in found)
+        raise InvalidValue(f"the expert succeeded in {len(kept)} of {tried} episodes, fewer than the "
+                           f"{episodes} demonstrations asked for; ask for fewer or use a better expert")
+    return kept
+
+
+def _record_demonstrations(env_id: str, env_kwargs: dict, env_module: str | None, expert: str, quota: int,
+                           first_seed: int, seed_step: int) -> tuple[list[dict], int]:
+    """(up to `quota` successful episodes, attempts made) of one worker. An expert is told the action
+    a safety filter let through (info["safety_applied"]), so its idea of the joint targets stays true."""
+    import_env_module(env_module)
     envs = gym.vector.SyncVectorEnv([lambda: make_env(env_id, env_kwargs)])
-    expert = make_expert(envs.envs[0])
+    demonstrator = load_expert(expert)(envs.envs[0])
     single = lambda obs: {k: v[0] for k, v in obs.items()}  # noqa: E731
-    kept = []
+
+    def applied(info: dict) -> None:
+        if "safety_applied" in info and hasattr(demonstrator, "applied"):
+            demonstrator.applied(info["safety_applied"][0])
+    kept, attempt = [], 0
     try:
-        for attempt in range(2 * episodes):
-            episode = rollout(envs, lambda obs: np.asarray(expert.act(single(obs)))[None], seed=seed + attempt,
-                              start=lambda obs: expert.reset(single(obs)))
+        while len(kept) < quota and attempt < 2 * quota:
+            episode = rollout(envs, lambda obs: np.asarray(demonstrator.act(single(obs)))[None],
+                              seed=first_seed + seed_step * attempt, start=lambda obs: demonstrator.reset(single(obs)),
+                              on_step=applied)
+            attempt += 1
             if episode["success"][0]:
                 kept.append(episode)
-            if len(kept) == episodes:
-                return kept
     finally:
         envs.close()
-    raise InvalidValue(f"the expert succeeded in {len(kept)} of {2 * episodes} episodes, fewer than the "
-                     f"{episodes} demonstrations asked for; ask for fewer or use a better expert")
+    return kept, attempt
 
 
 def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_module: str | None = None,
@@ -148,8 +180,8 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     if config.demo_episodes:
         if not expert:
             raise InvalidValue("demo_episodes needs an expert (MODULE:NAME, e.g. sim.expert:ScriptedExpert)")
-        demos = demonstrations(env_id, env_kwargs, load_expert(expert), config.demo_episodes,
-                               seed=10_000_000 + 1000 * config.seed)
+        demos = demonstrations(env_id, env_kwargs, expert, config.demo_episodes,
+                               seed=10_000_000 + 1000 * config.seed, env_module=env_module, workers=config.num_envs)
         demo_buffer = EpisodeBuffer(len(demos), demos[0]["action"].shape[1], dims, list(demos[0]["info"]))
         for episode in demos:
             demo_buffer.store(episode)

@@ -38,6 +38,7 @@ point it last let through and falls back to the measured joints when the two dis
 from __future__ import annotations
 
 import copy
+import functools
 import gc
 import math
 import time
@@ -461,28 +462,27 @@ class _Layout:
 
 
 class _Problem:
-    """This step's rows l <= A e <= u, over the active joints (every vector here is of those)."""
+    """This step's rows l <= A e <= u, over the active joints (every vector here is of those). A is
+    assembled only for a solver: a plan is checked against the rows' structure (positions,
+    increments, their changes, and per step the pair and tool rows on q_k alone), which costs a
+    tenth as much."""
 
     def __init__(self, layout: _Layout, active, q0, measured, max_lag, step_bound, accel_bound, last_step, distance,
                  floor, gradient, tool, closest):
         cfg, steps, m = layout.cfg, layout.cfg.horizon, layout.joints
+        self._layout = layout
         self.closest = closest
         lower_limit, upper_limit = (limit[active] for limit in setpoint_limits(q0, measured, cfg.limit_margin))
         q0, measured = q0[active], measured[active]
-        A = layout.template.copy()
-        pairs = np.zeros((cfg.max_pairs, m))
+        self._pairs = np.zeros((cfg.max_pairs, m))
         pair_low = np.full(cfg.max_pairs, -np.inf)
-        pairs[:len(distance)] = gradient
+        self._pairs[:len(distance)] = gradient
         lag = q0 - measured
         pair_low[:len(distance)] = required_clearance(distance, floor, cfg.recovery) - distance  # grad . e_k >= this
         self.demands_recovery = bool(np.any(distance < floor)) and cfg.recovery > 0
         self._pair_rows = layout.pair_rows
-        tool_margin, tool_gradient = tool
+        tool_margin, self._tool_gradient = tool
         tool_low = np.minimum(0.0, tool_margin) - tool_margin
-        every = np.arange(steps)  # step k's pair and tool rows act on q_k alone: block diagonal
-        A[layout.pair_rows].reshape(steps, cfg.max_pairs, steps, m)[every, :, every, :] = pairs
-        A[layout.tool_rows].reshape(steps, TOOL_ROWS, steps, m)[every, :, every, :] = tool_gradient
-        self.A = A
 
         self.lower, self.upper = np.empty(layout.shape[0]), np.full(layout.shape[0], np.inf)
         low, high = (bound[:layout.n].reshape(steps, m) for bound in (self.lower, self.upper))
@@ -501,6 +501,16 @@ class _Problem:
         self.lower[layout.pair_rows].reshape(steps, cfg.max_pairs)[:] = pair_low
         self.lower[layout.tool_rows].reshape(steps, TOOL_ROWS)[:] = tool_low
 
+    @functools.cached_property
+    def A(self) -> np.ndarray:
+        layout = self._layout
+        steps, m, pairs = layout.cfg.horizon, layout.joints, layout.cfg.max_pairs
+        A = layout.template.copy()
+        every = np.arange(steps)  # step k's pair and tool rows act on q_k alone: block diagonal
+        A[layout.pair_rows].reshape(steps, pairs, steps, m)[every, :, every, :] = self._pairs
+        A[layout.tool_rows].reshape(steps, TOOL_ROWS, steps, m)[every, :, every, :] = self._tool_gradient
+        return A
+
     def relaxed(self) -> "_Problem":
         """This problem with pairs closer than d_safe asked only to get no closer."""
         relaxed = copy.copy(self)
@@ -509,6 +519,16 @@ class _Problem:
         relaxed.demands_recovery = False
         return relaxed
 
+    def values(self, offsets: np.ndarray) -> np.ndarray:
+        """A @ offsets, row by row as A has them, from the rows' structure."""
+        positions = offsets.reshape(self._layout.cfg.horizon, self._layout.joints)
+        increments = positions.copy()
+        increments[1:] -= positions[:-1]
+        changes = increments.copy()
+        changes[1:] -= increments[:-1]
+        return np.concatenate([offsets, increments.ravel(), changes.ravel(), (positions @ self._pairs.T).ravel(),
+                               (positions @ self._tool_gradient.T).ravel()])
+
     def satisfied(self, offsets: np.ndarray, tolerance: float) -> bool:
-        values = self.A @ offsets
+        values = self.values(offsets)
         return bool((values >= self.lower - tolerance).all() and (values <= self.upper + tolerance).all())

@@ -4,7 +4,8 @@ the cooperation loop: a policy trained so learns motions the filter lets through
 The wrapper needs of the env it wraps (duck-typed, so safety imports no simulator): `arm` with
 `state()` and `lever_base`, `config` with `action_scale` and `control_period`, `lever_reading` (the
 lever as the agent saw it last, with its uncertainty) and `joint_targets` (where the arm is being
-sent). One filter serves every episode; a reset moves its lever to the episode's.
+sent). One filter serves every episode; a reset moves its lever to the episode's. Each step's
+info["safety_applied"] is the action as filtered (a scripted expert steers by it).
 """
 
 from __future__ import annotations
@@ -37,4 +38,5 @@ class SafetyFilterWrapper(gym.Wrapper):
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(4), -1.0, 1.0)
         self.applied, self.report = filter_agent_action(self.guard, rig.arm.state(), action, rig.lever_reading,
                                                         rig.config.action_scale, rig.config.control_period)
-        return self.env.step(self.applied)
+        obs, reward, terminated, truncated, info = self.env.step(self.applied)
+        return obs, reward, terminated, truncated, {**info, "safety_applied": self.applied.copy()}

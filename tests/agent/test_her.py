@@ -146,15 +146,26 @@ def test_the_actor_imitates_demonstrations_only_where_the_critic_rates_them_high
 
 
 def test_demonstrations_keep_only_the_experts_successes():
-    from point_env import StandStill, StraightToGoal
-
     from agent.train import demonstrations
 
-    demos = demonstrations("test/PointReach-v0", {}, StraightToGoal, episodes=5, seed=3)
+    demos = demonstrations("test/PointReach-v0", {}, "point_env:StraightToGoal", episodes=5, seed=3)
     assert len(demos) == 5 and all(d["success"][0] == 1.0 for d in demos)
     assert demos[0]["action"].shape == (1, 15, 2)
     with pytest.raises(ValueError, match="the expert succeeded in 0 of 4 episodes"):
-        demonstrations("test/PointReach-v0", {}, StandStill, episodes=2, seed=3)
+        demonstrations("test/PointReach-v0", {}, "point_env:StandStill", episodes=2, seed=3)
+
+
+def test_demonstrations_in_two_processes_are_the_same_however_they_run():
+    from agent.train import demonstrations
+
+    runs = [demonstrations("test/PointReach-v0", {}, "point_env:StraightToGoal", episodes=5, seed=3,
+                           env_module="point_env", workers=2) for _ in range(2)]
+    assert len(runs[0]) == 5
+    goals = [[float(d["goal"][0, 0, 0]) for d in run] for run in runs]
+    assert goals[0] == goals[1] and len(set(goals[0])) == 5  # five different episodes, in one order
+    with pytest.raises(ValueError, match="succeeded in 0 of 4 episodes"):  # 2 tries for each of 2, in 2 workers
+        demonstrations("test/PointReach-v0", {}, "point_env:StandStill", episodes=2, seed=3, env_module="point_env",
+                       workers=2)
 
 
 def test_training_with_demonstrations_records_the_expert(tmp_path):

@@ -52,3 +52,18 @@ def test_a_config_file_may_ask_for_the_safety_filter(tmp_path):
     path.write_text("[lever_pull]\nsafety_filter = true\nhome_noise = 0.1\n")
     options = options_from_toml(path)
     assert options["safety_filter"] is True and options["config"].home_noise == 0.1
+
+
+def test_the_scripted_expert_records_demonstrations_through_the_filter_by_the_applied_action():
+    from agent.train import demonstrations
+
+    env = make_lever_pull(safety_filter=True, max_episode_steps=5)
+    env.reset(seed=1)
+    _, _, _, _, info = env.step(np.ones(4, dtype=np.float32))
+    assert np.array_equal(info["safety_applied"], env.applied) and not np.allclose(env.applied, 1.0)
+    env.close()
+    # told what the filter let through, the expert reaches the lever from home and pulls it; steering by
+    # its own actions it lost track of its joint targets (these seeds: 0 of 4 pulls)
+    demos = demonstrations(ENV_ID, {"safety_filter": True, "max_episode_steps": 200, "grip_chance": 0.0},
+                           "sim.expert:ScriptedExpert", episodes=2, seed=7, env_module="mimir.envs", workers=2)
+    assert len(demos) == 2 and all(d["success"][0] == 1.0 for d in demos)
