@@ -43,6 +43,12 @@ UPPER = np.array([scene.joint_spec(n).upper for n in scene.ARM_JOINTS])
 GRIPPER_RANGE = (scene.joint_spec("gripper_left").lower, scene.joint_spec("gripper_left").upper)
 HOME = np.array([0.0, -1.05, 0.35, 0.70])  # ROBOTIS teleop "home"; the thesis's second initial pose
 
+# the original's workspace for the tool point (FACTS §7): below a ceiling, between two cylinders about
+# joint 1's axis; the safety filter keeps every command inside it
+WORKSPACE_CEILING = 0.456  # m
+WORKSPACE_INNER_RADIUS = 0.06  # m
+WORKSPACE_OUTER_RADIUS = 0.386  # m
+
 _REACH_TOL = 1e-6  # m, FABRIK's stopping tolerance
 _VERIFY_TOL = 1e-5  # m, how far the solved pose may miss the target before it is refused
 
@@ -50,6 +56,17 @@ _VERIFY_TOL = 1e-5  # m, how far the solved pose may miss the target before it i
 def within_limits(q: np.ndarray, margin: float = 0.0) -> bool:
     q = np.asarray(q, dtype=float)
     return bool(np.all(q >= LOWER + margin) and np.all(q <= UPPER - margin))
+
+
+def tool_in_workspace(q: np.ndarray, margin: float = 0.0) -> bool:
+    """The tool point at q inside the workspace by `margin` (m), and in front of joint 1's axis (an arm
+    leaning back over its base has its tool behind the axis: the way back out crosses the inner cylinder)."""
+    x, y, z = tool_point_jacobian(q)[0]
+    c1, s1 = math.cos(float(q[0])), math.sin(float(q[0]))
+    ahead = (x - BASE_X) * c1 + y * s1  # along the direction joint 1 faces
+    r = math.hypot(x - BASE_X, y)
+    return (z <= WORKSPACE_CEILING - margin and WORKSPACE_INNER_RADIUS + margin <= r <= WORKSPACE_OUTER_RADIUS - margin
+            and ahead > 0)
 
 
 def _dh(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
@@ -122,11 +139,10 @@ def tool_point_jacobian(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (P, 3) arrays (numpy's np.cross is slow on small inputs)."""
-    return a[:, _NEXT] * b[:, _AFTER_NEXT] - a[:, _AFTER_NEXT] * b[:, _NEXT]
-
-
-_NEXT, _AFTER_NEXT = [1, 2, 0], [2, 0, 1]  # component i of a x b is a[i+1] b[i+2] - a[i+2] b[i+1]
+    """Row-wise cross products of (P, 3) arrays (numpy's np.cross is slow on small inputs): with the
+    columns repeated, component i of a x b is a[i+1] b[i+2] - a[i+2] b[i+1] in four slices."""
+    a, b = np.concatenate([a, a], axis=1), np.concatenate([b, b], axis=1)
+    return a[:, 1:4] * b[:, 2:5] - a[:, 2:5] * b[:, 1:4]
 
 
 def inverse_kinematics(position: np.ndarray, pitch: float, seed: np.ndarray | None = None) -> np.ndarray:

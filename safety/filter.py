@@ -82,9 +82,9 @@ class SafetyConfig:
     first_step_weight: float = 10.0  # higher makes OSQP's ADMM converge markedly slower
     max_pairs: int = 16  # distance rows reserved per horizon step (the closest pairs win)
     recovery: float = 0.2  # of its shortfall below d_safe a pair must regain each step
-    ceiling: float = 0.456  # m, tool point below this (FACTS §7)
-    inner_radius: float = 0.06  # m, tool point outside this cylinder about joint 1's axis
-    outer_radius: float = 0.386  # m, and inside this one
+    ceiling: float = omx.WORKSPACE_CEILING  # m, tool point below this
+    inner_radius: float = omx.WORKSPACE_INNER_RADIUS  # m, tool point outside this cylinder about joint 1's axis
+    outer_radius: float = omx.WORKSPACE_OUTER_RADIUS  # m, and inside this one
     max_lag: float = 0.1  # rad the next set point may lead the measured joints by (a following error)
     resync_tolerance: float = 0.4  # rad
     tolerance: float = 1e-5  # constraint slack accepted when checking a plan

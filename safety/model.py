@@ -65,11 +65,6 @@ def _rig_diagram():
     return builder.Build(), plant, scene_graph
 
 
-def _rotate(rotations: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """Each rotation (k, 3, 3) applied to its vector (k, 3)."""
-    return np.einsum("pij,pj->pi", rotations, vectors)
-
-
 def _short(name: str) -> str:
     return name.split("::")[-1]
 
@@ -105,8 +100,7 @@ class SafetyModel:
         bodies = [self.plant.GetBodyFromFrameId(inspector.GetFrameId(geometry)) for geometry in ids]
         self._slot = np.array([slot_of_body.get(body.index(), -1) for body in bodies])
         poses = [inspector.GetPoseInFrame(geometry) for geometry in ids]
-        self._rotation = np.array([pose.rotation().matrix() for pose in poses])
-        self._translation = np.array([pose.translation() for pose in poses])
+        self._in_body = np.array([pose.GetAsMatrix4() for pose in poses])  # (geometries, 4, 4)
         by_name = dict(zip(self._names, ids))
         gripper = [by_name[n] for n in scene.GRIPPER_GEOMS]
         # link2 only turns about the vertical, so its distance to the ground never changes; the two
@@ -132,9 +126,9 @@ class SafetyModel:
         joints = [self.plant.GetJointByName(n) for n in scene.ARM_JOINTS]
         self._joint_child = np.array([slot_of_body[joint.child_body().index()] for joint in joints])
         on_child = [joint.frame_on_child().GetFixedPoseInBodyFrame() for joint in joints]
-        self._joint_origin = np.array([pose.translation() for pose in on_child])
-        self._joint_axis = np.array([pose.rotation().matrix() @ joint.revolute_axis()
-                                     for pose, joint in zip(on_child, joints)])
+        # per joint, homogeneous columns in its child's frame: its origin (w = 1) and its axis (w = 0)
+        self._joint_origin_axis = np.array([[[*pose.translation(), 1.0], [*pose.rotation().matrix() @ joint.revolute_axis(), 0.0]]
+                                            for pose, joint in zip(on_child, joints)]).transpose(0, 2, 1)
         world = self.plant.world_frame()
         moved = [np.abs(self.plant.CalcJacobianSpatialVelocity(
             self.plant_context, JacobianWrtVariable.kQDot, body.body_frame(), np.zeros(3), world, world
@@ -199,20 +193,20 @@ class SafetyModel:
         geometry = np.concatenate([a, b])
         slot = self._slot[geometry]
         signed = np.concatenate([normal, -normal])  # B's points move the distance the other way
-        rotation, translation = self._body_poses()
-        in_body = _rotate(self._rotation[geometry], np.concatenate([p_a, p_b])) + self._translation[geometry]
-        world = _rotate(rotation[slot], in_body) + translation[slot]
-        origins = _rotate(rotation[self._joint_child], self._joint_origin) + translation[self._joint_child]
-        axes = _rotate(rotation[self._joint_child], self._joint_axis)
+        poses = self._body_poses()
+        to_world = poses[slot] @ self._in_body[geometry]  # each geometry's pose in the world
+        world = (to_world[:, :3, :3] @ np.concatenate([p_a, p_b])[:, :, None])[:, :, 0] + to_world[:, :3, 3]
+        joints = poses[self._joint_child] @ self._joint_origin_axis  # (4, 4, 2): origins and axes in the world
+        origins, axes = joints[:, :3, 0], joints[:, :3, 1]
         along = omx.cross_rows(world, signed) @ axes.T - signed @ omx.cross_rows(axes, origins).T
         along *= self._moved_by_or_not[slot]
         return along[:count] + along[count:]
 
-    def _body_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """World rotations (bodies, 3, 3) and translations (bodies, 3) of the arm bodies."""
+    def _body_poses(self) -> np.ndarray:
+        """World poses (bodies, 4, 4) of the arm bodies (a scene geometry's slot -1 picks the last:
+        its points are moved by no joint, so whichever pose it gets is multiplied by zero)."""
         every = self.plant.get_body_poses_output_port().Eval(self.plant_context)  # one call for all bodies
-        matrices = np.array([every[index].GetAsMatrix4() for index in self._arm_body_indices])
-        return matrices[:, :3, :3], matrices[:, :3, 3]
+        return np.array([every[index].GetAsMatrix4() for index in self._arm_body_indices])
 
     def _numeric_gradient(self, a, b, step: float = 1e-5) -> np.ndarray:
         """Central differences of one pair's signed distance over the arm joints."""

@@ -30,6 +30,8 @@ from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, Measur
 
 LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value)
 SETTLE_TIME = 0.3  # s the rig rests after a reset, so episodes start still
+START_MARGIN = 0.02  # m the tool of a start from home is inside the operator workspace by
+START_DRAWS = 100  # draws of a start from home before it falls back to home itself
 
 
 @dataclass(frozen=True)
@@ -198,10 +200,7 @@ class LeverPullEnv(gym.Env):
         if start_on_lever:
             fingers = CLAMPED_FINGERS
         else:
-            q = omx.HOME.copy()
-            q[1:] += rng.normal(0.0, cfg.home_noise, size=3)
-            q = np.clip(q, omx.LOWER, omx.UPPER)
-            fingers = omx.GRIPPER_RANGE[1]
+            q, fingers = self._home_start(), omx.GRIPPER_RANGE[1]
         self.arm.reset(q, fingers, start_angle)
         self._gripper_target = omx.GRIPPER_RANGE[0] if start_on_lever else omx.GRIPPER_RANGE[1]
         self.arm.grip(self._gripper_target)
@@ -273,6 +272,18 @@ class LeverPullEnv(gym.Env):
             goal = float(self.np_random.uniform(low, high))
             if abs(goal - start_angle) >= self.config.min_goal_change:
                 return goal
+
+    def _home_start(self) -> np.ndarray:
+        """Home with noise on joints 2-4, drawn again until the tool is inside the operator workspace with
+        room to move (START_MARGIN) and in front of joint 1's axis: from behind it, or from inside the
+        inner cylinder, no motion of joints 2-4 leads out that the safety filter lets through."""
+        for _ in range(START_DRAWS):
+            q = omx.HOME.copy()
+            q[1:] += self.np_random.normal(0.0, self.config.home_noise, size=3)
+            q = np.clip(q, omx.LOWER, omx.UPPER)
+            if omx.tool_in_workspace(q, START_MARGIN):
+                return q
+        return omx.HOME.copy()
 
     def _grip_start(self, angle: float) -> np.ndarray | None:
         found = self.grasps.configuration(angle, perpendicular_pitch(angle), fingers=CLAMPED_FINGERS)

@@ -3,6 +3,7 @@ the kinematics (DH, FABRIK, Drake's reading of the model file) agree with MuJoCo
 
 from __future__ import annotations
 
+import math
 import time
 
 import mujoco
@@ -91,6 +92,23 @@ def kinematics_agreement(configurations: int = 1000, seed: int = 0) -> dict:
             "ik_round_trip_max_m": ik}
 
 
+def home_starts(episodes: int = 1000, seed: int = 0) -> dict:
+    """Where LeverPull's starts from home put the tool (after the rig has settled): inside the operator
+    workspace's inner cylinder, behind joint 1's axis, or outside the workspace at all."""
+    env = LeverPullEnv(grip_chance=0.0)
+    inner = behind = outside = 0
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        q = env.arm.state().q
+        x, y, _ = omx.tool_point_jacobian(q)[0]
+        inner += math.hypot(x - omx.BASE_X, y) < omx.WORKSPACE_INNER_RADIUS
+        behind += x < omx.BASE_X
+        outside += not omx.tool_in_workspace(q)
+    env.close()
+    return {"episodes": episodes, "inside_inner_cylinder": inner / episodes, "behind_joint1_axis": behind / episodes,
+            "outside_workspace": outside / episodes}
+
+
 def format_table(figures: dict) -> str:
     rows = [
         ("env steps/s", f"{figures['env_steps_per_s']:.0f}"),
@@ -106,6 +124,13 @@ def format_table(figures: dict) -> str:
             (f"DH FK vs MuJoCo, max over {k['configurations']}", f"{k['dh_vs_mujoco_max_m']:.2e} m"),
             ("Drake vs MuJoCo tool point, max", f"{k['drake_vs_mujoco_max_m']:.2e} m"),
             ("FABRIK IK round trip, max", f"{k['ik_round_trip_max_m']:.2e} m"),
+        ]
+    if "home_starts" in figures:
+        h = figures["home_starts"]
+        rows += [
+            (f"starts from home ({h['episodes']}): tool in the inner cylinder", f"{100 * h['inside_inner_cylinder']:.1f} %"),
+            ("  behind joint 1's axis", f"{100 * h['behind_joint1_axis']:.1f} %"),
+            ("  outside the workspace at all", f"{100 * h['outside_workspace']:.1f} %"),
         ]
     width = max(len(name) for name, _ in rows)
     return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)

@@ -13,10 +13,11 @@ from mimir.session import AGENTS
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from mimir.bench.sim import benchmark, format_table, kinematics_agreement
+    from mimir.bench.sim import benchmark, format_table, home_starts, kinematics_agreement
 
     figures = benchmark(steps=args.steps, seed=args.seed)
     figures["kinematics"] = kinematics_agreement(args.configurations, seed=args.seed)
+    figures["home_starts"] = home_starts(args.starts, seed=args.seed)
     print(format_table(figures))
     write_json(args.json, figures)
     return 0
@@ -132,6 +133,7 @@ def add_commands(commands) -> None:
     sim.add_argument("--steps", type=positive_int, default=4000)
     sim.add_argument("--configurations", type=positive_int, default=1000,
                      help="random joint configurations for the kinematics agreement")
+    sim.add_argument("--starts", type=positive_int, default=1000, help="LeverPull starts from home to place")
     sim.set_defaults(run=_sim)
 
     hmi = benches.add_parser("hmi", help="per-frame latency from image to filtered command")

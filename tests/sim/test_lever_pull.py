@@ -95,6 +95,25 @@ def test_grip_chance_zero_never_starts_on_the_lever():
     assert not any(env.reset(seed=s)[1]["start_on_lever"] for s in range(6))
 
 
+def test_the_workspace_check_knows_a_tool_behind_joint_1_or_in_the_inner_cylinder():
+    assert omx.tool_in_workspace(omx.HOME, margin=0.02)
+    leaning_back = np.array([0.0, -1.5, -0.5, 1.5])  # joints 2 and 3 back: the tool over and behind the base
+    assert omx.tool_point_jacobian(leaning_back)[0][0] < omx.BASE_X and not omx.tool_in_workspace(leaning_back)
+    inside = np.array([0.0, -1.5, 0.2, 0.7])  # 11 mm ahead of the axis: in the inner cylinder
+    assert 0 < omx.tool_point_jacobian(inside)[0][0] - omx.BASE_X < omx.WORKSPACE_INNER_RADIUS
+    assert not omx.tool_in_workspace(inside)
+    assert not omx.tool_in_workspace(omx.HOME, margin=0.2)  # home is not 0.2 m inside the outer cylinder
+
+
+def test_starts_from_home_keep_the_tool_in_the_workspace_and_ahead_of_joint_1():
+    # twice the usual noise: a third of these draws would put the tool in the inner cylinder or behind
+    env = LeverPullEnv(grip_chance=0.0, home_noise=0.4)
+    starts = [env.reset(seed=s) and env.arm.state().q for s in range(40)]
+    assert all(omx.tool_in_workspace(q) for q in starts)
+    assert np.std([q[1] for q in starts]) > 0.2  # still spread about home, not home itself
+    env.close()
+
+
 def test_seeded_resets_are_reproducible(env):
     first, _ = env.reset(seed=7)
     second, _ = env.reset(seed=7)
