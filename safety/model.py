@@ -80,6 +80,7 @@ class SafetyModel:
         self._lever_index = self.plant.GetJointByName(scene.LEVER_JOINT).position_start()
         self._base_index = self.plant.GetJointByName(LEVER_BASE_JOINT).position_start()
         self._positions = np.zeros(self.plant.num_positions())
+        self._stale = True
         self._classify_geometry()
         self.set_lever_base_x(scene.lever_base_position()[0] if lever_base_x is None else lever_base_x)
         self.set_configuration(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
@@ -138,31 +139,39 @@ class SafetyModel:
     def set_lever_base_x(self, x: float) -> None:
         """Stand the lever base at `x` (m, world) on the rig's rail."""
         self.lever_base_x = scene.check_lever_base_x(float(x))
-        self._positions[self._base_index] = self.lever_base_x
-        self.plant.SetPositions(self.plant_context, self._positions)
+        self._set(self._base_index, self.lever_base_x)
 
     def set_configuration(self, q: np.ndarray, gripper: float, lever_angle: float) -> None:
-        self._positions[self._arm_index] = q
-        self._positions[self._finger_index] = gripper
-        self._positions[self._lever_index] = lever_angle
-        self.plant.SetPositions(self.plant_context, self._positions)
+        self._set(self._arm_index, q)
+        self._set(self._finger_index, gripper)
+        self._set(self._lever_index, lever_angle)
 
     def set_lever_angle(self, angle: float) -> None:
-        self._positions[self._lever_index] = angle
-        self.plant.SetPositions(self.plant_context, self._positions)
+        self._set(self._lever_index, angle)
 
     def set_arm(self, q: np.ndarray, gripper: float | None = None) -> None:
-        self._positions[self._arm_index] = q
+        self._set(self._arm_index, q)
         if gripper is not None:
-            self._positions[self._finger_index] = gripper
-        self.plant.SetPositions(self.plant_context, self._positions)
+            self._set(self._finger_index, gripper)
+
+    def _set(self, index, value) -> None:
+        """Positions go to Drake's context once, when a query needs them (a SetPositions costs about as
+        much as the distance query itself)."""
+        self._positions[index] = value
+        self._stale = True
+
+    def _context(self):
+        if self._stale:
+            self.plant.SetPositions(self.plant_context, self._positions)
+            self._stale = False
+        return self.plant_context
 
     def clearances(self, q: np.ndarray | None = None, nearest: int | None = None) -> Clearances:
         """Every arm pair within the influence distance at q (default: the configuration set last), or
         only the `nearest` closest of them, closest first."""
         if q is not None:
             self.set_arm(q)
-        query = self.plant.get_geometry_query_input_port().Eval(self.plant_context)
+        query = self.plant.get_geometry_query_input_port().Eval(self._context())
         found = query.ComputeSignedDistancePairwiseClosestPoints(self.influence)
         if not found:
             return Clearances([], np.zeros(0), np.zeros((0, 4)))
@@ -205,7 +214,7 @@ class SafetyModel:
     def _body_poses(self) -> np.ndarray:
         """World poses (bodies, 4, 4) of the arm bodies (a scene geometry's slot -1 picks the last:
         its points are moved by no joint, so whichever pose it gets is multiplied by zero)."""
-        every = self.plant.get_body_poses_output_port().Eval(self.plant_context)  # one call for all bodies
+        every = self.plant.get_body_poses_output_port().Eval(self._context())  # one call for all bodies
         return np.array([every[index].GetAsMatrix4() for index in self._arm_body_indices])
 
     def _numeric_gradient(self, a, b, step: float = 1e-5) -> np.ndarray:

@@ -7,6 +7,7 @@ smallest signed distance Drake's model gives for the measured joints each step.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -141,10 +142,13 @@ def run_episode(stream: Stream, filtered: bool, seed: int, solver: str = SafetyC
     arm = env.unwrapped.arm
     measure = SafetyModel(float(arm.lever_base[0]), influence=0.3)
     record = {"collision_steps": 0, "limit_violations": 0, "min_clearance": math.inf, "deltas": [],
-              "backup_used": 0, "infeasible": 0, "latency": []}
+              "backup_used": 0, "infeasible": 0, "latency": [], "step_time": []}
     truncated = False
     while not truncated:
-        obs, _, _, truncated, info = env.step(np.asarray(act(obs), dtype=np.float32))
+        action = np.asarray(act(obs), dtype=np.float32)
+        began = time.perf_counter()
+        obs, _, _, truncated, info = env.step(action)
+        record["step_time"].append(time.perf_counter() - began)
         if filtered:
             report = env.report
             if hasattr(act, "applied"):
@@ -192,7 +196,7 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
         if progress:
             progress(f"CasADi reference on {reference_samples} sampled states")
         gap = linearisation_gap(reference_samples, seed)
-    results, latency, distributions, slowest = {}, [], {}, []
+    results, latency, distributions, slowest, env_steps = {}, [], {}, [], []
     for stream in streams(policy):
         results[stream.name] = {}
         for mode in ("raw", "filtered"):
@@ -200,6 +204,8 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
             for episode in range(episodes):
                 records.append(run_episode(stream, mode == "filtered", seed + episode, solver))
                 latency += records[-1]["latency"]
+                if mode == "raw":  # the bare env's step, the filter's yardstick
+                    env_steps += records[-1]["step_time"]
                 slowest = _slowest_calls(slowest, records[-1]["latency"], stream.name, seed + episode)
                 if progress:
                     progress(f"{stream.name} {mode} {episode + 1}/{episodes}")
@@ -211,8 +217,10 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
                 "min_clearance_m": [r["min_clearance"] for r in records],
                 "collision_steps": [r["collision_steps"] for r in records]}
     lat = np.array(latency) * 1e3
+    env_step_ms = float(np.mean(env_steps) * 1e3)
     return {"scenarios": results, "solver": solver, "linearisation_gap": gap, "distributions": distributions,
             "latency_samples_ms": lat.tolist(), "latency_ms": _percentiles(lat), "slowest_calls": slowest,
+            "env_step_ms": env_step_ms, "latency_over_env_step": {k: v / env_step_ms for k, v in _percentiles(lat).items()},
             "not_run": {} if policy else {"policy_measured": "no policy given, and none shipped",
                                           "policy_estimated": "no policy given, and none shipped"}}
 
@@ -242,6 +250,9 @@ def format_table(figures: dict) -> str:
     lat = figures["latency_ms"]
     lines.append(f"filter latency ms ({figures['solver']}): p50 {lat['p50']:.3f}  p99 {lat['p99']:.3f}  "
                  f"max {lat['max']:.3f}")
+    ratio = figures["latency_over_env_step"]
+    lines.append(f"one LeverPull env step (raw runs, mean): {figures['env_step_ms']:.3f} ms; filter call over it: "
+                 f"p50 {ratio['p50']:.2f}x  p99 {ratio['p99']:.2f}x")
     gap = figures.get("linearisation_gap")
     if gap:
         lines.append(

@@ -46,7 +46,10 @@ def test_bench_safety_writes_the_documented_json(tmp_path, capsys, monkeypatch):
     assert slowest[0]["ms"] == pytest.approx(figures["latency_ms"]["max"])
     assert {c["scenario"] for c in slowest} <= set(figures["scenarios"]) and all(0 <= c["step"] < 8 for c in slowest)
     assert png.stat().st_size > 10_000
-    assert "filter latency" in capsys.readouterr().out
+    assert figures["env_step_ms"] > 0  # the bare env's step, timed in the same run
+    assert figures["latency_over_env_step"]["p99"] == pytest.approx(figures["latency_ms"]["p99"] / figures["env_step_ms"])
+    out = capsys.readouterr().out
+    assert "filter latency" in out and "one LeverPull env step" in out
 
 
 def test_bench_safety_refuses_an_unknown_solver_before_running(capsys):
