@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.errors import InvalidValue
+from models.errors import InvalidValue, check_fields
 
 WRIST = 0
 FINGERS = {"thumb": (1, 2, 3, 4), "index": (5, 6, 7, 8), "middle": (9, 10, 11, 12), "ring": (13, 14, 15, 16),
@@ -34,14 +34,35 @@ class Gesture(enum.Enum):
     FLIP_HAND = "flip_hand"
 
 
+FINGER_RULES = ("world", "image")
+
+
 @dataclass(frozen=True)
 class Thresholds:
-    """The original's tuned thresholds (FACTS §5), in radians; the panel shows them in degrees."""
+    """When a finger counts as extended, and the wrist's tilts, in radians (the panel shows degrees).
 
-    thumb: float = math.radians(-15.0)  # thumb extended when delta of both outer joints exceeds this
-    finger: float = math.radians(25.0)  # a finger is closed when any |delta| or |gamma| of its outer joints exceeds this
+    The `world` rule reads MediaPipe's metric world landmarks: a finger is extended while its three
+    joints bend less than `finger_bend` in all (the angles between its bones, from the palm's
+    wrist-to-knuckle line on), the thumb while its tip lies past the index knuckle, away from the
+    palm: the angle at the index knuckle between the pinky knuckle and the thumb tip exceeds
+    `thumb_out`. Both hold whatever the hand's size, distance or turn. The `image` rule is the
+    original's chained frames in image coordinates with its tuned `thumb` and `finger` (FACTS §5);
+    it is also what a hand without world landmarks is read by."""
+
+    thumb: float = math.radians(-15.0)  # image rule: thumb extended when delta of both outer joints exceeds this
+    finger: float = math.radians(25.0)  # image rule: closed when any |delta| or |gamma| of its outer joints exceeds this
     wrist_up: float = math.radians(-10.0)  # wrist angle below this: TILT_UP
     wrist_down: float = math.radians(15.0)  # wrist angle above this: TILT_DOWN
+    # world rule, set on the real-hands landmarks (shared/testdata/real_hands): extended fingers bent
+    # 25-86 deg in all, folded ones 136 deg and more; thumbs out 98-168 deg, folded 43-78 deg
+    finger_bend: float = math.radians(110.0)
+    thumb_out: float = math.radians(90.0)
+    rule: str = "world"
+
+    def __post_init__(self) -> None:
+        check_fields(self, "gesture threshold")
+        if self.rule not in FINGER_RULES:
+            raise InvalidValue(f"finger rule {self.rule!r} is not one of {', '.join(FINGER_RULES)}")
 
 
 DEFAULT_THRESHOLDS = Thresholds()
@@ -116,12 +137,44 @@ def finger_angles(points: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def finger_states(hand: Hand, thresholds: Thresholds = DEFAULT_THRESHOLDS) -> tuple[bool, ...]:
-    """Five booleans, thumb to pinky: True where the finger is extended (FACTS §5)."""
+    """Five booleans, thumb to pinky: True where the finger is extended (see Thresholds)."""
+    if thresholds.rule == "world" and hand.world is not None:
+        return _world_finger_states(hand.world, thresholds)
     angles = finger_angles(hand.as_right_hand())
     thumb = bool(np.all(angles["thumb"][2:, 0] > thresholds.thumb))
     others = tuple(bool(np.all(np.abs(angles[name][2:]) <= thresholds.finger))
                    for name in ("index", "middle", "ring", "pinky"))
     return (thumb, *others)
+
+
+def finger_bends(world: np.ndarray) -> dict[str, float]:
+    """Each finger's bend (rad): the sum of the angles between its successive bones, the first bone
+    being the palm's line from the wrist to its knuckle; 0 for a finger straight out of the palm."""
+    bends = {}
+    for name, joints in FINGERS.items():
+        if name == "thumb":
+            continue
+        bones = np.diff(world[[WRIST, *joints]], axis=0)
+        bends[name] = float(sum(_angle(a, b) for a, b in zip(bones[:-1], bones[1:])))
+    return bends
+
+
+def thumb_spread(world: np.ndarray) -> float:
+    """The angle (rad) at the index knuckle between the pinky knuckle and the thumb tip: small when the
+    thumb lies across the palm, past 90 deg when its tip is out beyond the index finger's side."""
+    index, pinky, tip = world[FINGERS["index"][0]], world[FINGERS["pinky"][0]], world[FINGERS["thumb"][-1]]
+    return _angle(pinky - index, tip - index)
+
+
+def _world_finger_states(world: np.ndarray, thresholds: Thresholds) -> tuple[bool, ...]:
+    bends = finger_bends(world)
+    return (thumb_spread(world) > thresholds.thumb_out,
+            *(bends[name] < thresholds.finger_bend for name in ("index", "middle", "ring", "pinky")))
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    cosine = float(a @ b) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12)
+    return math.acos(min(1.0, max(-1.0, cosine)))
 
 
 def wrist_angle(hand: Hand) -> float:

@@ -7,6 +7,7 @@ view and a stop key (Space, or the STOP button: the arm holds until the operator
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
@@ -82,8 +83,8 @@ class Panel(QtWidgets.QWidget):
         set_goal = QtWidgets.QPushButton("Set goal")
         set_goal.clicked.connect(lambda: self.goal_changed.emit(math.radians(self.goal.value())))
         self.spins = {}
-        for name in ("wrist_up", "wrist_down", "thumb", "finger"):
-            spin = QtWidgets.QDoubleSpinBox(minimum=-90.0, maximum=90.0, suffix=" deg")
+        for name in ("wrist_up", "wrist_down", "finger_bend", "thumb_out"):
+            spin = QtWidgets.QDoubleSpinBox(minimum=-90.0, maximum=270.0, suffix=" deg")
             spin.setValue(math.degrees(getattr(self.thresholds, name)))
             spin.valueChanged.connect(self._thresholds_changed)
             self.spins[name] = spin
@@ -110,7 +111,7 @@ class Panel(QtWidgets.QWidget):
         self._show_bulb(False)
 
     def _thresholds_changed(self) -> None:
-        self.thresholds = Thresholds(**{name: math.radians(spin.value()) for name, spin in self.spins.items()})
+        self.thresholds = replace(self.thresholds, **{name: math.radians(spin.value()) for name, spin in self.spins.items()})
 
     def _stop_toggled(self, on: bool) -> None:
         self.stopped = on

@@ -13,19 +13,35 @@ CONFIDENCE = 0.5  # detection and tracking confidence (FACTS §5)
 
 class HandTracker:
     def __init__(self, video: bool = True, confidence: float = CONFIDENCE):
-        """`video`: frames of one stream (track between frames); False treats each as a still photo."""
+        """`video`: frames of one stream (track between frames); False treats each as a still photo.
+        In video mode a frame on which tracking drops the hand it had is looked at again as a still:
+        MediaPipe's video mode only detects afresh on the next frame, so a hand that moved fast was
+        missed for a frame (on a stream of unrelated photos, every other one). Frames after a frame
+        without a hand need no second look: there the video mode runs its detector itself."""
+        self.video, self.confidence = video, confidence
+        self._hands = self._open(still=not video)
+        self._stills = None  # the still-photo detector, made the first time tracking drops
+        self._tracking = False  # the video mode had a hand on the last frame
+
+    def _open(self, still: bool):
         import mediapipe as mp
 
-        self._hands = mp.solutions.hands.Hands(static_image_mode=not video, max_num_hands=1,
-                                               min_detection_confidence=confidence,
-                                               min_tracking_confidence=confidence)
+        return mp.solutions.hands.Hands(static_image_mode=still, max_num_hands=1,
+                                        min_detection_confidence=self.confidence,
+                                        min_tracking_confidence=self.confidence)
 
     def track(self, rgb: np.ndarray) -> Hand | None:
         """The most confident hand in an RGB image (uint8, height x width x 3), or None."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise InvalidValue(f"track() needs an RGB uint8 image of shape (height, width, 3), got "
                              f"{rgb.dtype} {rgb.shape}")
-        result = self._hands.process(np.ascontiguousarray(rgb))
+        image = np.ascontiguousarray(rgb)
+        result = self._hands.process(image)
+        dropped = self._tracking and not result.multi_hand_landmarks
+        self._tracking = bool(result.multi_hand_landmarks)
+        if dropped:
+            self._stills = self._stills or self._open(still=True)
+            result = self._stills.process(image)
         if not result.multi_hand_landmarks:
             return None
         points = np.array([[p.x, p.y, p.z] for p in result.multi_hand_landmarks[0].landmark])
@@ -37,6 +53,8 @@ class HandTracker:
 
     def close(self) -> None:
         self._hands.close()
+        if self._stills is not None:
+            self._stills.close()
 
 
 def hand_frame(frame, tracker: HandTracker):

@@ -11,16 +11,92 @@ runs the landmark model instead of the detector, which MediaPipe documents as th
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from hmi.hand import classify
+from hmi.hand import DEFAULT_THRESHOLDS, Gesture, Hand, classify, finger_states
 from hmi.scripted_operator import CAMERA_SIZE
 from hmi.tracking import HandTracker
 from hmi.zones import zone_of
 from mimir.session import Session, SessionOptions, default_run_dir
+from models.errors import InvalidValue
+
+# the signs of the real-hands landmark files (shared/testdata/real_hands/README.md): each finger's state,
+# thumb to pinky, True extended; None where the sign leaves it open; `none` hands show no sign
+SIGN_FINGERS = {"call": (True, False, False, False, True), "four": (False, True, True, True, True),
+                "rock": (None, True, False, False, True)}
+NO_SIGN = "none"
+FINGER_NAMES = ("thumb", "index", "middle", "ring", "pinky")
+
+
+def read_landmark_records(path: Path) -> list[dict]:
+    """The records of a landmark file: a JSON list of {label, found, landmarks, world_landmarks,
+    handedness, score}, as shared/testdata/real_hands/landmarks.json."""
+    try:
+        records = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InvalidValue(f"landmark file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise InvalidValue(f"cannot read the landmark file {path} ({error}); give a JSON list of records") from None
+    if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
+        raise InvalidValue(f"landmark file {path} must be a JSON list of records (label, found, landmarks, ...)")
+    for i, record in enumerate(records):
+        label = record.get("label")
+        if label not in SIGN_FINGERS and label != NO_SIGN:
+            raise InvalidValue(f"landmark file {path}, record {i}: label {label!r} is not one of "
+                               f"{', '.join([*SIGN_FINGERS, NO_SIGN])}")
+        if not isinstance(record.get("found"), bool):
+            raise InvalidValue(f"landmark file {path}, record {i}: 'found' must be true or false")
+    return records
+
+
+def landmark_accuracy(records: list[dict], thresholds=None) -> dict:
+    """On landmark records: how many hands were found, per finger how often its state is right (over the
+    signs that fix it), per sign how often all five are right, and how often a `none` hand reads
+    FLIP_HAND (which hands the arm to the agent)."""
+    thresholds = thresholds or DEFAULT_THRESHOLDS
+    right = {name: [0, 0] for name in FINGER_NAMES}  # right, judged
+    signs = {label: [0, 0] for label in SIGN_FINGERS}
+    flips, nones = 0, 0
+    found = [r for r in records if r["found"]]
+    for record in found:
+        hand = Hand.from_arrays(record["landmarks"], record.get("world_landmarks"), record["handedness"],
+                                record.get("score", 1.0))
+        states = finger_states(hand, thresholds)
+        if record["label"] == NO_SIGN:
+            nones += 1
+            flips += classify(hand, thresholds) is Gesture.FLIP_HAND
+            continue
+        expected = SIGN_FINGERS[record["label"]]
+        for name, want, got in zip(FINGER_NAMES, expected, states):
+            if want is not None:
+                right[name][0] += want == got
+                right[name][1] += 1
+        signs[record["label"]][0] += all(want is None or want == got for want, got in zip(expected, states))
+        signs[record["label"]][1] += 1
+    all_right = sum(r for r, _ in signs.values())
+    judged = sum(n for _, n in signs.values())
+    return {"records": len(records), "found": len(found), "found_rate": len(found) / max(len(records), 1),
+            "rule": thresholds.rule,
+            "finger_accuracy": {name: r / n if n else None for name, (r, n) in right.items()},
+            "sign_accuracy": {label: r / n if n else None for label, (r, n) in signs.items()},
+            "all_five_right": all_right / judged if judged else None, "signs_judged": judged,
+            "none_hands": nones, "false_flip_hand": flips / nones if nones else None}
+
+
+def format_landmark_table(figures: dict) -> str:
+    lines = [f"{figures['found']}/{figures['records']} hands found ({100 * figures['found_rate']:.0f} %)"]
+    for result in figures["rules"]:
+        share = lambda v: "-" if v is None else f"{100 * v:.0f} %"  # noqa: E731
+        lines.append(f"rule {result['rule']}: all five fingers right on {share(result['all_five_right'])} of "
+                     f"{result['signs_judged']} signed hands; false FLIP_HAND on {share(result['false_flip_hand'])} "
+                     f"of {result['none_hands']} 'none' hands")
+        lines.append("  per finger: " + ", ".join(f"{k} {share(v)}" for k, v in result["finger_accuracy"].items()))
+        lines.append("  per sign:   " + ", ".join(f"{k} {share(v)}" for k, v in result["sign_accuracy"].items()))
+    return "\n".join(lines)
 
 
 def benchmark(frames: int = 300, seed: int = 0, agent: str = "auto", run_dir: Path | None = None) -> dict:
@@ -97,7 +173,6 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
     down (|pitch| <= 90 deg: the operator's tilt gestures, not a gripper folded back over the
     shoulder) and not inside the filter's inner cylinder; random goals; FLIP_HAND until done."""
     from hmi.fsm import State
-    from hmi.hand import Gesture
     from hmi.loop import HandFrame
     from hmi.synthetic import POSES, landmarks
     from hmi.zones import Zone, zone_centre

@@ -26,8 +26,25 @@ def _sim(args: argparse.Namespace) -> int:
 def _hmi(args: argparse.Namespace) -> int:
     from mimir.bench.hmi import benchmark, format_table
 
+    if args.landmarks is not None:
+        return _hand_model(args)
+
     figures = benchmark(frames=args.frames, seed=args.seed, agent=args.agent, run_dir=args.run_dir)
     print(format_table(figures))
+    write_json(args.json, figures)
+    return 0
+
+
+def _hand_model(args: argparse.Namespace) -> int:
+    """The finger states and gestures on a landmark file, by each finger rule (no camera, no timing)."""
+    from hmi.hand import Thresholds
+    from mimir.bench.hmi import format_landmark_table, landmark_accuracy, read_landmark_records
+
+    records = read_landmark_records(args.landmarks)
+    rules = [landmark_accuracy(records, Thresholds(rule=rule)) for rule in ("world", "image")]
+    figures = {"landmarks": str(args.landmarks), "records": len(records), "found": rules[0]["found"],
+               "found_rate": rules[0]["found_rate"], "rules": rules}
+    print(format_landmark_table(figures))
     write_json(args.json, figures)
     return 0
 
@@ -138,6 +155,9 @@ def add_commands(commands) -> None:
 
     hmi = benches.add_parser("hmi", help="per-frame latency from image to filtered command")
     hmi.add_argument("--frames", type=positive_int, default=300)
+    hmi.add_argument("--landmarks", type=Path, metavar="FILE",
+                     help="instead: finger states and gestures on a landmark file (a JSON list as "
+                          "shared/testdata/real_hands/landmarks.json), by the world and the image rule")
     hmi.set_defaults(run=_hmi)
 
     handover = benches.add_parser("handover", help="AI control from random poses an operator leaves")

@@ -55,3 +55,35 @@ def test_mediapipe_sees_no_hand_in_an_empty_frame_and_refuses_a_bad_image():
     with pytest.raises(ValueError, match="RGB uint8"):
         tracker.track(np.zeros((480, 640), np.float32))
     tracker.close()
+
+
+def _result(found: bool):
+    """A MediaPipe Hands result: one right hand at the image centre, or none."""
+    from types import SimpleNamespace as Result
+
+    if not found:
+        return Result(multi_hand_landmarks=None, multi_hand_world_landmarks=None, multi_handedness=None)
+    points = Result(landmark=[Result(x=0.5, y=0.5, z=0.0)] * 21)
+    side = Result(classification=[Result(label="Right", score=0.9)])
+    return Result(multi_hand_landmarks=[points], multi_hand_world_landmarks=[points], multi_handedness=[side])
+
+
+def test_video_tracking_that_drops_a_hand_looks_again_at_the_same_frame_as_a_still(monkeypatch):
+    # what MediaPipe's two modes find on five frames of a stream of unrelated photos: video mode loses
+    # the hand on the frame after each find (its track starts from the last frame's hand)
+    video_finds = iter([True, False, False, True, False])
+    still_finds = iter([True, False])  # asked only where tracking dropped: frames 2 and 5
+    made = []
+
+    def open_hands(self, still):
+        made.append(still)
+        finds = still_finds if still else video_finds
+        return type("Hands", (), {"process": lambda _, image: _result(next(finds)), "close": lambda _: None})()
+
+    monkeypatch.setattr(HandTracker, "_open", open_hands)
+    tracker = HandTracker(video=True)
+    frame = np.zeros((48, 64, 3), np.uint8)
+    found = [tracker.track(frame) is not None for _ in range(5)]
+    assert found == [True, True, False, True, False]  # frame 3 follows a frame without a hand: no second look
+    assert made == [False, True] and next(still_finds, None) is None  # one still detector, asked twice
+    tracker.close()

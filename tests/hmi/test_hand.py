@@ -1,9 +1,10 @@
+import json
 import math
 
 import numpy as np
 import pytest
 
-from hmi.hand import Gesture, Hand, Thresholds, classify, finger_angles, finger_states
+from hmi.hand import FINGERS, Gesture, Hand, Thresholds, classify, finger_angles, finger_bends, finger_states, thumb_spread
 from hmi.synthetic import NO_GESTURE, POSES, landmarks
 from hmi.zones import Zone, zone_centre, zone_of
 
@@ -22,11 +23,12 @@ def test_finger_states_of_real_photos(photo_hand):
     assert finger_states(photo_hand("victory")) == (False, True, True, False, False)
 
 
-def test_thumb_up_sits_near_its_threshold_and_moving_it_changes_the_gesture(photo_hand):
+def test_thumb_up_sits_near_the_image_rules_threshold_and_moving_it_changes_the_gesture(photo_hand):
     hand = photo_hand("thumb_up")
     delta = finger_angles(hand.as_right_hand())["thumb"][2, 0]
     assert abs(math.degrees(delta) + 15.0) < 2.0
-    assert classify(hand, Thresholds(thumb=delta + math.radians(1.0))) is Gesture.GRIP
+    assert classify(hand, Thresholds(rule="image")) is Gesture.STOP
+    assert classify(hand, Thresholds(thumb=delta + math.radians(1.0), rule="image")) is Gesture.GRIP
 
 
 def test_a_left_hand_is_the_mirror_of_a_right_hand(photo_hand):
@@ -72,3 +74,57 @@ def test_the_originals_zone_pixels():
     assert at(960, 1180 - 900) is Zone.MOVE_FORWARD
     assert at(960 - 600, 1180 - 100) is Zone.TURN_LEFT
     assert at(960 + 600, 1180 - 100) is Zone.TURN_RIGHT
+
+
+def _real_hands():
+    from conftest import REAL_HANDS
+
+    records = json.loads(REAL_HANDS.read_text())
+    return [(r["label"], Hand.from_arrays(r["landmarks"], r["world_landmarks"], r["handedness"]))
+            for r in records if r["found"]]
+
+
+def test_the_world_rule_reads_real_hands_that_the_image_rule_misreads():
+    four = [hand for label, hand in _real_hands() if label == "four"]
+    assert all(finger_states(hand) == (False, True, True, True, True) for hand in four)
+    # the original's rule reads the folded thumb as extended, and the arm goes to the agent
+    assert all(classify(hand, Thresholds(rule="image")) is Gesture.FLIP_HAND for hand in four)
+    assert not any(classify(hand) is Gesture.FLIP_HAND for hand in four)
+
+
+def test_the_world_rule_holds_whatever_the_hands_turn_size_and_side():
+    rng = np.random.default_rng(3)
+    for _, hand in _real_hands():
+        turn, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        turn *= np.sign(np.linalg.det(turn))  # a rotation
+        scale = rng.uniform(0.6, 1.6)
+        turned = Hand.from_arrays(hand.landmarks, hand.world @ turn.T * scale, hand.handedness)
+        mirrored = Hand.from_arrays(hand.landmarks, hand.world * [-1.0, 1.0, 1.0], hand.handedness)
+        assert finger_states(turned) == finger_states(mirrored) == finger_states(hand)
+
+
+FINGERS_ORDER = list(FINGERS)
+
+
+def test_finger_bend_and_thumb_spread_measure_the_pose():
+    straight = np.zeros((21, 3))  # every finger straight out of the wrist, fanned out in the palm's plane
+    for name, joints in FINGERS.items():
+        fan = math.radians(15) * (FINGERS_ORDER.index(name) - 2)
+        for k, joint in enumerate(joints):
+            straight[joint] = np.array([math.sin(fan), math.cos(fan), 0.0]) * (0.05 + 0.03 * (k + 1))
+    assert all(bend == pytest.approx(0.0, abs=1e-6) for bend in finger_bends(straight).values())
+    curled = straight.copy()
+    along = straight[6] - straight[5]
+    down = np.array([0.0, 0.0, -0.02])
+    curled[7] = straight[6] + down  # index: 90 deg at the PIP joint, 90 more at the DIP joint
+    curled[8] = curled[7] - along
+    assert finger_bends(curled)["index"] == pytest.approx(math.pi, abs=1e-6)
+    out = straight.copy()
+    out[4] = straight[5] + (straight[5] - straight[17])  # the thumb tip out beyond the index knuckle
+    across = straight.copy()
+    across[4] = straight[13]  # on the ring knuckle
+    assert thumb_spread(out) > math.radians(90) > thumb_spread(across)
+    with pytest.raises(ValueError, match="finger rule"):
+        Thresholds(rule="palm")
+    with pytest.raises(ValueError, match="finger_bend"):
+        Thresholds(finger_bend=float("nan"))

@@ -1,0 +1,40 @@
+"""`mimir bench hmi --landmarks`: the hand model on real hands' landmarks."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mimir.cli import main
+
+# MediaPipe's landmarks of 20 real photos of hand signs (see tests/hmi/conftest.py for their source)
+REAL_HANDS = Path(__file__).parents[1] / "hmi" / "real_hands_landmarks.json"
+
+
+def test_the_landmark_bench_scores_each_rule_on_real_hands(tmp_path, capsys):
+    out = tmp_path / "hands.json"
+    assert main(["bench", "hmi", "--landmarks", str(REAL_HANDS), "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    world, image = figures["rules"]
+    assert (world["rule"], image["rule"]) == ("world", "image")
+    assert figures["found"] == sum(r["found"] for r in json.loads(REAL_HANDS.read_text()))
+    assert world["all_five_right"] >= 0.9 and world["false_flip_hand"] == 0.0
+    assert image["sign_accuracy"]["four"] == 0.0  # the original's rule misreads every folded thumb
+    assert world["finger_accuracy"]["thumb"] > image["finger_accuracy"]["thumb"]
+    assert "rule world: all five fingers right on" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{}", "must be a JSON list of records"),
+    ('[{"label": "wave", "found": false}]', "label 'wave' is not one of call, four, rock, none"),
+    ('[{"label": "four"}]', "'found' must be true or false"),
+    ("[", "cannot read the landmark file"),
+])
+def test_a_bad_landmark_file_is_one_line(tmp_path, capsys, text, message):
+    path = tmp_path / "bad.json"
+    path.write_text(text)
+    assert main(["bench", "hmi", "--landmarks", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert main(["bench", "hmi", "--landmarks", str(tmp_path / "absent.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
