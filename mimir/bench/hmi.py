@@ -99,6 +99,28 @@ def format_landmark_table(figures: dict) -> str:
     return "\n".join(lines)
 
 
+def photo_tracking(folder: Path) -> dict:
+    """Hands found in a folder of photos (JPEG or PNG, in name order): each as a still, and the folder
+    as one video stream (every photo a new scene: the worst case for tracking between frames)."""
+    import cv2
+
+    paths = sorted(p for p in Path(folder).glob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    if not paths:
+        raise InvalidValue(f"no JPEG or PNG photos in {folder}")
+    images = []
+    for path in paths:
+        image = cv2.imread(str(path))
+        if image is None:
+            raise InvalidValue(f"cannot read the photo {path}")
+        images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+    found = {}
+    for mode, video in (("still", False), ("video", True)):
+        tracker = HandTracker(video=video)
+        found[mode] = sum(tracker.track(image) is not None for image in images)
+        tracker.close()
+    return {"photos": len(images), "found_still": found["still"], "found_video": found["video"]}
+
+
 def benchmark(frames: int = 300, seed: int = 0, agent: str = "auto", run_dir: Path | None = None) -> dict:
     rng = np.random.default_rng(seed)
     tracker = HandTracker(video=True)

@@ -28,6 +28,14 @@ def _hmi(args: argparse.Namespace) -> int:
 
     if args.landmarks is not None:
         return _hand_model(args)
+    if args.photos is not None:
+        from mimir.bench.hmi import photo_tracking
+
+        figures = photo_tracking(args.photos)
+        print(f"hands found in {figures['photos']} photos: {figures['found_still']} as stills, "
+              f"{figures['found_video']} as one video stream")
+        write_json(args.json, figures)
+        return 0
 
     figures = benchmark(frames=args.frames, seed=args.seed, agent=args.agent, run_dir=args.run_dir)
     print(format_table(figures))
@@ -158,6 +166,8 @@ def add_commands(commands) -> None:
     hmi.add_argument("--landmarks", type=Path, metavar="FILE",
                      help="instead: finger states and gestures on a landmark file (a JSON list as "
                           "shared/testdata/real_hands/landmarks.json), by the world and the image rule")
+    hmi.add_argument("--photos", type=Path, metavar="FOLDER",
+                     help="instead: hands found in a folder of photos, as stills and as one video stream")
     hmi.set_defaults(run=_hmi)
 
     handover = benches.add_parser("handover", help="AI control from random poses an operator leaves")

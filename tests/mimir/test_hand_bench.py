@@ -38,3 +38,11 @@ def test_a_bad_landmark_file_is_one_line(tmp_path, capsys, text, message):
     assert message in err and len(err.strip().splitlines()) == 1
     assert main(["bench", "hmi", "--landmarks", str(tmp_path / "absent.json")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_the_photo_bench_needs_photos(tmp_path, capsys):
+    assert main(["bench", "hmi", "--photos", str(tmp_path)]) == 2
+    assert "no JPEG or PNG photos in" in capsys.readouterr().err
+    (tmp_path / "broken.jpg").write_bytes(b"not a jpeg")
+    assert main(["bench", "hmi", "--photos", str(tmp_path)]) == 2
+    assert "cannot read the photo" in capsys.readouterr().err
