@@ -98,6 +98,8 @@ def _train(args: argparse.Namespace) -> int:
             policy.save(f"{args.out}.e{history[-1]['epoch']}")
 
     state_dir = Path(str(args.out) + ".state")
+    if config.demo_episodes:  # minutes of expert episodes before the first cycle: say so
+        print(f"recording {config.demo_episodes} demonstrations of {args.expert} ...", file=sys.stderr, flush=True)
     policy, history = train(args.env, config, args.env_kwargs, args.env_module, progress, checkpoint,
                             state_dir=state_dir, resume=args.resume, expert=args.expert, until=args.until,
                             budget_s=budget_s)

@@ -235,6 +235,7 @@ def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path
     assert len(policy.meta["history"]) == 1  # any success reaches 0.0: one epoch
     progress = capsys.readouterr().err
     assert "nan" not in progress and "reward       -" in progress  # no test yet: a dash, not nan
+    assert progress.startswith("recording 3 demonstrations of point_env:StraightToGoal")
 
 
 def test_average_takes_the_mean_of_the_actor_weights(tmp_path, untrained_policy):
