@@ -27,6 +27,7 @@ STALE_READING = 0.5  # s: an older lever reading pauses the agent
 BULB_TIME = 3.0  # s the success bulb stays lit
 START_SPREAD = 1.0  # the trained starts: home plus this many sigmas of the training noise
 START_SPEED = 1.0  # rad/s of each joint on the way to a trained start
+START_SHARES = (1.0, 0.75, 0.5, 0.25)  # of the way from home to the nearest start, tried in turn
 RETRACT_DISTANCE = 0.05  # m the tool backs away from the handle before going home
 OPEN_TIME = 0.4  # s to open the gripper (Table 4.2's gripper path time)
 
@@ -162,12 +163,17 @@ class AiControl:
     def trained_start(self, q: np.ndarray, lever_position: np.ndarray) -> np.ndarray:
         """The nearest pose the policy was trained to start from: joint 1 facing the lever exactly
         (the policy knows the lever only in the arm's plane), joints 2-4 within the training noise
-        of home."""
+        of home, pulled toward home until the tool is inside the workspace as the env's starts are."""
         spread = START_SPREAD * self.config.home_noise
         start = np.asarray(q, dtype=float).copy()
         start[0] = _bearing(lever_position)
         start[1:] = np.clip(start[1:], omx.HOME[1:] - spread, omx.HOME[1:] + spread)
-        return start
+        home = np.array([start[0], *omx.HOME[1:]])
+        for share in START_SHARES:  # as the env draws its starts: the tool inside the workspace, ahead of joint 1
+            pulled = home + share * (start - home)
+            if omx.tool_in_workspace(pulled, task.START_MARGIN):
+                return pulled
+        return home
 
     def _move_toward(self, target: np.ndarray) -> Command:
         dq = np.clip(target - self._reference, -START_SPEED * self.period, START_SPEED * self.period)

@@ -31,6 +31,10 @@ SUCCESS_THRESHOLD = 0.025  # rad: the lever is at its goal within this (thesis e
 # rad, sigma of the noise on joints 2-4 about home where episodes not begun on the lever start: AI
 # control brings the arm within it before the policy takes over
 HOME_NOISE = 0.2
+# m the tool of such a start is inside the operator workspace by (models.omx.tool_in_workspace), ahead of
+# joint 1's axis: from inside the inner cylinder or behind the axis no move of joints 2-4 the safety
+# filter lets through leads out
+START_MARGIN = 0.02
 
 OBSERVATION_NAMES = ("gripper", "joint2", "joint3", "joint4", "lever_angle", "lever_dx", "lever_dz",
                      "joint2_lead", "joint3_lead", "joint4_lead")

@@ -30,7 +30,6 @@ from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, Measur
 
 LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value)
 SETTLE_TIME = 0.3  # s the rig rests after a reset, so episodes start still
-START_MARGIN = 0.02  # m the tool of a start from home is inside the operator workspace by
 START_DRAWS = 100  # draws of a start from home before it falls back to home itself
 
 
@@ -275,13 +274,12 @@ class LeverPullEnv(gym.Env):
 
     def _home_start(self) -> np.ndarray:
         """Home with noise on joints 2-4, drawn again until the tool is inside the operator workspace with
-        room to move (START_MARGIN) and in front of joint 1's axis: from behind it, or from inside the
-        inner cylinder, no motion of joints 2-4 leads out that the safety filter lets through."""
+        room to move and in front of joint 1's axis (models.task.START_MARGIN)."""
         for _ in range(START_DRAWS):
             q = omx.HOME.copy()
             q[1:] += self.np_random.normal(0.0, self.config.home_noise, size=3)
             q = np.clip(q, omx.LOWER, omx.UPPER)
-            if omx.tool_in_workspace(q, START_MARGIN):
+            if omx.tool_in_workspace(q, task.START_MARGIN):
                 return q
         return omx.HOME.copy()
 

@@ -10,7 +10,7 @@ from hmi.loop import CooperationLoop, HandFrame
 from hmi.synthetic import POSES, landmarks
 from hmi.zones import Zone, zone_centre
 from mimir.session import SessionOptions, run_demo
-from models import ArmState, LeverReading, LeverSource, omx
+from models import ArmState, LeverReading, LeverSource, omx, task
 from safety.filter import SafetyFilter
 from sim.arm import SimArm
 
@@ -112,6 +112,18 @@ def test_a_hand_over_from_an_untrained_pose_first_moves_to_a_trained_start():
     command = control.command(state, reading, -0.5, 0.0)
     assert control.phase is Phase.TO_START
     assert np.all(np.sign(command.dq[1:]) == np.sign(start[1:] - far[1:]))
+
+
+def test_a_trained_start_keeps_the_tool_in_the_workspace_as_the_envs_starts_do():
+    control = AiControl(Recorder())
+    lever = np.array([0.245, 0.0, 0.04])
+    leaning_back = np.array([0.0, -1.5, 0.2, 0.7])  # clipped to one sigma: joint 2 at -1.25, the tool near the axis
+    clipped = leaning_back.copy()
+    clipped[1:] = np.clip(clipped[1:], omx.HOME[1:] - 0.2, omx.HOME[1:] + 0.2)
+    assert not omx.tool_in_workspace(clipped, task.START_MARGIN)
+    start = control.trained_start(leaning_back, lever)
+    assert omx.tool_in_workspace(start, task.START_MARGIN)
+    assert np.all(np.abs(start[1:] - omx.HOME[1:]) <= control.config.home_noise + 1e-12)
 
 
 def test_a_goal_outside_the_levers_range_is_refused():
