@@ -78,7 +78,7 @@ class Hand:
     @classmethod
     def from_arrays(cls, landmarks, world=None, handedness: str = "Right", score: float = 1.0) -> "Hand":
         landmarks = np.asarray(landmarks, dtype=float)
-        if landmarks.shape[-1] == 2:
+        if landmarks.ndim == 2 and landmarks.shape[-1] == 2:
             landmarks = np.column_stack([landmarks, np.zeros(len(landmarks))])
         if landmarks.shape != (21, 3):
             raise InvalidValue(f"a hand has 21 landmarks of (x, y[, z]); got an array of shape {landmarks.shape}")

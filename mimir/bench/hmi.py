@@ -32,9 +32,9 @@ NO_SIGN = "none"
 FINGER_NAMES = ("thumb", "index", "middle", "ring", "pinky")
 
 
-def read_landmark_records(path: Path) -> list[dict]:
-    """The records of a landmark file: a JSON list of {label, found, landmarks, world_landmarks,
-    handedness, score}, as shared/testdata/real_hands/landmarks.json."""
+def read_landmark_records(path: Path) -> list[tuple[str, Hand | None]]:
+    """(label, hand or None when none was found) of each record of a landmark file: a JSON list of
+    {label, found, landmarks, world_landmarks, handedness, score}, as shared/testdata/real_hands/landmarks.json."""
     try:
         records = json.loads(Path(path).read_text())
     except FileNotFoundError:
@@ -43,17 +43,34 @@ def read_landmark_records(path: Path) -> list[dict]:
         raise InvalidValue(f"cannot read the landmark file {path} ({error}); give a JSON list of records") from None
     if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
         raise InvalidValue(f"landmark file {path} must be a JSON list of records (label, found, landmarks, ...)")
-    for i, record in enumerate(records):
-        label = record.get("label")
-        if label not in SIGN_FINGERS and label != NO_SIGN:
-            raise InvalidValue(f"landmark file {path}, record {i}: label {label!r} is not one of "
-                               f"{', '.join([*SIGN_FINGERS, NO_SIGN])}")
-        if not isinstance(record.get("found"), bool):
-            raise InvalidValue(f"landmark file {path}, record {i}: 'found' must be true or false")
-    return records
+    return [_landmark_record(record, f"landmark file {path}, record {i}") for i, record in enumerate(records)]
 
 
-def landmark_accuracy(records: list[dict], thresholds=None) -> dict:
+def _landmark_record(record: dict, where: str) -> tuple[str, Hand | None]:
+    label = record.get("label")
+    if label not in SIGN_FINGERS and label != NO_SIGN:
+        raise InvalidValue(f"{where}: label {label!r} is not one of {', '.join([*SIGN_FINGERS, NO_SIGN])}")
+    if not isinstance(record.get("found"), bool):
+        raise InvalidValue(f"{where}: 'found' must be true or false")
+    if not record["found"]:
+        return label, None
+    if record.get("landmarks") is None:
+        raise InvalidValue(f"{where}: a found hand needs its landmarks (21 points of x, y, z)")
+    try:
+        points = np.asarray(record.get("landmarks"), dtype=float)
+        world = None if record.get("world_landmarks") is None else np.asarray(record["world_landmarks"], dtype=float)
+        score = float(record.get("score", 1.0))
+    except (TypeError, ValueError):
+        raise InvalidValue(f"{where}: landmarks and world_landmarks must be 21 points of 3 numbers, score a number") from None
+    if not (np.isfinite(points).all() and (world is None or np.isfinite(world).all())):
+        raise InvalidValue(f"{where}: landmarks must be finite numbers")
+    try:
+        return label, Hand.from_arrays(points, world, record.get("handedness"), score)
+    except InvalidValue as error:
+        raise InvalidValue(f"{where}: {error}") from None
+
+
+def landmark_accuracy(records: list[tuple[str, Hand | None]], thresholds=None) -> dict:
     """On landmark records: how many hands were found, per finger how often its state is right (over the
     signs that fix it), per sign how often all five are right, and how often a `none` hand reads
     FLIP_HAND (which hands the arm to the agent)."""
@@ -61,22 +78,20 @@ def landmark_accuracy(records: list[dict], thresholds=None) -> dict:
     right = {name: [0, 0] for name in FINGER_NAMES}  # right, judged
     signs = {label: [0, 0] for label in SIGN_FINGERS}
     flips, nones = 0, 0
-    found = [r for r in records if r["found"]]
-    for record in found:
-        hand = Hand.from_arrays(record["landmarks"], record.get("world_landmarks"), record["handedness"],
-                                record.get("score", 1.0))
+    found = [(label, hand) for label, hand in records if hand is not None]
+    for label, hand in found:
         states = finger_states(hand, thresholds)
-        if record["label"] == NO_SIGN:
+        if label == NO_SIGN:
             nones += 1
             flips += classify(hand, thresholds) is Gesture.FLIP_HAND
             continue
-        expected = SIGN_FINGERS[record["label"]]
+        expected = SIGN_FINGERS[label]
         for name, want, got in zip(FINGER_NAMES, expected, states):
             if want is not None:
                 right[name][0] += want == got
                 right[name][1] += 1
-        signs[record["label"]][0] += all(want is None or want == got for want, got in zip(expected, states))
-        signs[record["label"]][1] += 1
+        signs[label][0] += all(want is None or want == got for want, got in zip(expected, states))
+        signs[label][1] += 1
     all_right = sum(r for r, _ in signs.values())
     judged = sum(n for _, n in signs.values())
     return {"records": len(records), "found": len(found), "found_rate": len(found) / max(len(records), 1),

@@ -29,6 +29,14 @@ def test_the_landmark_bench_scores_each_rule_on_real_hands(tmp_path, capsys):
     ('[{"label": "wave", "found": false}]', "label 'wave' is not one of call, four, rock, none"),
     ('[{"label": "four"}]', "'found' must be true or false"),
     ("[", "cannot read the landmark file"),
+    ('[{"label": "four", "found": true}]', "record 0: a found hand needs its landmarks"),
+    ('[{"label": "four", "found": true, "landmarks": "x"}]', "must be 21 points of 3 numbers"),
+    ('[{"label": "four", "found": true, "landmarks": [[0, 0, 0]], "handedness": "Right"}]',
+     "record 0: a hand has 21 landmarks"),
+    ('[{"label": "four", "found": true, "landmarks": ' + str([[0.5, 0.5, 0.0]] * 21) + ', "handedness": "Up"}]',
+     "handedness must be 'Right' or 'Left'"),
+    ('[{"label": "none", "found": true, "landmarks": ' + str([[0.5, 0.5, 0.0]] * 20 + [[0.5, 0.5, "NaN"]]).replace("'", "")
+     + ', "handedness": "Right"}]', "landmarks must be finite numbers"),
 ])
 def test_a_bad_landmark_file_is_one_line(tmp_path, capsys, text, message):
     path = tmp_path / "bad.json"
