@@ -45,6 +45,8 @@ class HerConfig:
                      "hidden", "layers", "test_episodes", "num_envs", "demo_batch_size"):
             if getattr(self, name) < 1:
                 raise InvalidValue(f"HER setting {name} must be at least 1, got {getattr(self, name)}")
+        if self.seed < 0:
+            raise InvalidValue(f"HER setting seed must be a whole number >= 0, got {self.seed}")
         if self.demo_episodes < 0 or self.bc_weight < 0:
             raise InvalidValue("demo_episodes and bc_weight must not be negative")
         if not 0 < self.gamma < 1 or not 0 <= self.polyak < 1:

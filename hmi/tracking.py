@@ -56,6 +56,12 @@ class HandTracker:
         if self._stills is not None:
             self._stills.close()
 
+    def __enter__(self) -> "HandTracker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
 
 def hand_frame(frame, tracker: HandTracker):
     """Track the hand in a camera frame; with depth, the hand's distance is the median depth under

@@ -51,6 +51,8 @@ class SessionOptions:
             raise InvalidValue("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
         if self.agent not in AGENTS:
             raise InvalidValue(f"agent {self.agent!r} is not one of {', '.join(AGENTS)}")
+        if self.seed < 0:
+            raise InvalidValue(f"seed must be a whole number >= 0, got {self.seed}")
         if not math.isfinite(self.goal_deg):
             raise InvalidValue(f"goal {self.goal_deg} deg is not a number; give degrees within the lever's range")
 

@@ -130,19 +130,16 @@ def photo_tracking(folder: Path) -> dict:
         images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
     found = {}
     for mode, video in (("still", False), ("video", True)):
-        tracker = HandTracker(video=video)
-        found[mode] = sum(tracker.track(image) is not None for image in images)
-        tracker.close()
+        with HandTracker(video=video) as tracker:
+            found[mode] = sum(tracker.track(image) is not None for image in images)
     return {"photos": len(images), "found_still": found["still"], "found_video": found["video"]}
 
 
 def benchmark(frames: int = 300, seed: int = 0, agent: str = "auto", run_dir: Path | None = None) -> dict:
     rng = np.random.default_rng(seed)
-    tracker = HandTracker(video=True)
-    with Session(SessionOptions(agent=agent, seed=seed, run_dir=run_dir), "bench-hmi") as session:
-        figures = _time_frames(session, tracker, frames, rng)
-    tracker.close()
-    return figures
+    with HandTracker(video=True) as tracker, \
+            Session(SessionOptions(agent=agent, seed=seed, run_dir=run_dir), "bench-hmi") as session:
+        return _time_frames(session, tracker, frames, rng)
 
 
 def _time_frames(session: Session, tracker: HandTracker, frames: int, rng: np.random.Generator) -> dict:

@@ -15,9 +15,10 @@ from rig.emulator import BusEmulator, Servo
 
 def benchmark(cycles: int = 500) -> dict:
     bus = BusEmulator([Servo(i) for i in ALL_IDS])
-    arm = DynamixelArm(bus.port)
+    arm = None
     times = []
     try:
+        arm = DynamixelArm(bus.port)
         q = arm.state().q
         for k in range(cycles):
             began = time.perf_counter()
@@ -25,7 +26,8 @@ def benchmark(cycles: int = 500) -> dict:
             arm.move(q + 0.05 * np.sin(0.1 * k), 0.05)
             times.append(time.perf_counter() - began)
     finally:
-        arm.close()
+        if arm is not None:
+            arm.close()
         bus.close()
     ms = np.array(times) * 1e3
     return {"cycles": cycles, "cycle_ms": {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)),

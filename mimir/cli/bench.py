@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from mimir.cli.common import LEVER_SOURCES, positive_int, write_json
+from mimir.cli.common import LEVER_SOURCES, positive_int, seed, write_json
 from mimir.cli.learn import add_training_options, her_config
 from mimir.session import AGENTS
 
@@ -218,6 +218,6 @@ def add_commands(commands) -> None:
     agent.set_defaults(run=_agent)
 
     for each in (sim, hmi, handover, vision, expert, safety):
-        each.add_argument("--seed", type=int, default=0)
+        each.add_argument("--seed", type=seed, default=0)
     for each in (sim, hmi, handover, vision, rig, expert, safety, agent):
         each.add_argument("--json", type=Path, help="write the figures to this JSON file")

@@ -9,7 +9,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from mimir.cli.common import add_fields, dataclass_from, env_options, positive_float, positive_int, write_json
+from mimir.cli.common import add_fields, dataclass_from, env_options, positive_float, positive_int, seed, write_json
 from models.errors import InvalidValue
 
 ENV_MODULE = "mimir.envs"  # registers mimir/LeverPull-v0
@@ -173,6 +173,6 @@ def add_commands(commands) -> None:
                           help=f"module that registers the policy's environment (default {ENV_MODULE}; the policy's "
                                f"own file is never asked which module to import)")
     eval_cmd.add_argument("--env-option", action="append", help="KEY=VALUE overriding the recorded options")
-    eval_cmd.add_argument("--seed", type=int, default=0)
+    eval_cmd.add_argument("--seed", type=seed, default=0)
     eval_cmd.add_argument("--json", type=Path)
     eval_cmd.set_defaults(run=_eval)

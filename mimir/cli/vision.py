@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mimir.cli.common import positive_int
+from mimir.cli.common import positive_int, seed
 from models.errors import InvalidValue
 
 
@@ -37,6 +37,6 @@ def add_commands(commands) -> None:
     calibrate = vision_commands.add_parser("calibrate", help="camera intrinsics and the camera mount (hand-eye)")
     calibrate.add_argument("--views", type=Path, help="folder of images with poses.json (joint angles per image)")
     calibrate.add_argument("--sim-views", type=positive_int, help="render this many views in the simulator instead")
-    calibrate.add_argument("--seed", type=int, default=0)
+    calibrate.add_argument("--seed", type=seed, default=0)
     calibrate.add_argument("--out", type=Path, default=Path("runs/camera_calibration.json"))
     calibrate.set_defaults(run=_calibrate)

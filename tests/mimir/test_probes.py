@@ -105,3 +105,16 @@ def test_a_dead_camera_stops_the_arm_with_one_message(tmp_path, capsys):
     from hmi.runlog import read_log
 
     assert len(read_log(tmp_path / "run" / "run.mcap")["/tick"]) == 3  # the frames it had, then STOP
+
+
+@pytest.mark.parametrize("argv", [["demo", "--seed", "-1"], ["eval", "--seed", "-2"], ["bench", "expert", "--seed", "-1"],
+                                  ["train", "--seed", "-1"], ["vision", "calibrate", "--seed", "-1"]])
+def test_a_negative_seed_is_one_line(capsys, tmp_path, argv):
+    # the CLI fuzz found `demo --seed -1` ending in numpy's traceback
+    try:
+        code = main([*argv, *(["--run-dir", str(tmp_path)] if argv[0] == "demo" else [])])
+    except SystemExit as exit:  # the argument parser's own refusal
+        code = exit.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "whole number >= 0" in err and len(err.strip().splitlines()) == 1
