@@ -3,6 +3,7 @@ frames from the scripted operator or a camera through MediaPipe."""
 
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
 import os
 import sys
@@ -32,7 +33,7 @@ def prepare_display(screenshot: Path | None) -> None:
         raise UserError("the panel needs libxcb-cursor0 on X11 (Qt's xcb plugin): apt-get install libxcb-cursor0")
 
 
-def frame_source(session: Session, camera: str):
+def frame_source(session: Session, camera: str, closing: contextlib.ExitStack):
     """() -> (HandFrame, RGB image of the operator camera); StopIteration at the end of the run."""
     if camera == "scripted":
         from hmi.scripted_operator import CAMERA_SIZE
@@ -43,7 +44,9 @@ def frame_source(session: Session, camera: str):
     from hmi.camera import open_camera
     from hmi.tracking import HandTracker, hand_frame
 
-    device, tracker = open_camera(camera, clock=session.rig.clock), HandTracker()
+    device = open_camera(camera, clock=session.rig.clock)
+    closing.callback(device.close)
+    tracker = closing.enter_context(HandTracker())  # closed however the panel ends, as the camera is
 
     def read():
         frame = device.read()
@@ -60,11 +63,11 @@ def run_panel(options: SessionOptions, camera: str = "scripted", screenshot: Pat
     from hmi.panel import Panel
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
-    with Session(options, kind) as session:
+    with Session(options, kind) as session, contextlib.ExitStack() as closing:
         loop = session.loop
         panel = Panel(loop.settings.thresholds)
         panel.goal_changed.connect(loop.set_goal)
-        source = frame_source(session, camera)
+        source = frame_source(session, camera, closing)
         fault: list[str] = []
 
         def tick() -> bool:
