@@ -1,4 +1,5 @@
-"""The hand model: finger joint angles by chained frames (thesis eqs. 4.2-4.6) and the gestures.
+"""The hand model: which fingers are extended (by the bends of the bones in the metric landmarks, or
+the thesis's chained frames, eqs. 4.2-4.6, in the image) and the gestures.
 
 Landmarks are MediaPipe's 21 points (0 wrist; 1-4 thumb; 5-8 index; 9-12 middle; 13-16 ring;
 17-20 pinky): `landmarks` in normalized image coordinates (x right, y down, z depth relative to
