@@ -58,13 +58,18 @@ def within_limits(q: np.ndarray, margin: float = 0.0) -> bool:
     return bool(np.all(q >= LOWER + margin) and np.all(q <= UPPER - margin))
 
 
+def tool_radius_and_ahead(q: np.ndarray) -> tuple[float, float, float]:
+    """(distance of the tool point from joint 1's axis, how far it lies ahead of the axis in the direction
+    joint 1 faces (negative behind it), its height), m."""
+    x, y, z = tool_point_jacobian(q)[0]
+    ahead = (x - BASE_X) * math.cos(float(q[0])) + y * math.sin(float(q[0]))
+    return math.hypot(x - BASE_X, y), ahead, z
+
+
 def tool_in_workspace(q: np.ndarray, margin: float = 0.0) -> bool:
     """The tool point at q inside the workspace by `margin` (m), and in front of joint 1's axis (an arm
     leaning back over its base has its tool behind the axis: the way back out crosses the inner cylinder)."""
-    x, y, z = tool_point_jacobian(q)[0]
-    c1, s1 = math.cos(float(q[0])), math.sin(float(q[0]))
-    ahead = (x - BASE_X) * c1 + y * s1  # along the direction joint 1 faces
-    r = math.hypot(x - BASE_X, y)
+    r, ahead, z = tool_radius_and_ahead(q)
     return (z <= WORKSPACE_CEILING - margin and WORKSPACE_INNER_RADIUS + margin <= r <= WORKSPACE_OUTER_RADIUS - margin
             and ahead > 0)
 

@@ -3,7 +3,6 @@ the kinematics (DH, FABRIK, Drake's reading of the model file) agree with MuJoCo
 
 from __future__ import annotations
 
-import math
 import time
 
 import mujoco
@@ -100,9 +99,9 @@ def home_starts(episodes: int = 1000, seed: int = 0) -> dict:
     for episode in range(episodes):
         env.reset(seed=seed + episode)
         q = env.arm.state().q
-        x, y, _ = omx.tool_point_jacobian(q)[0]
-        inner += math.hypot(x - omx.BASE_X, y) < omx.WORKSPACE_INNER_RADIUS
-        behind += x < omx.BASE_X
+        radius, ahead, _ = omx.tool_radius_and_ahead(q)
+        inner += radius < omx.WORKSPACE_INNER_RADIUS
+        behind += ahead < 0
         outside += not omx.tool_in_workspace(q)
     env.close()
     return {"episodes": episodes, "inside_inner_cylinder": inner / episodes, "behind_joint1_axis": behind / episodes,
