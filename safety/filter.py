@@ -480,7 +480,6 @@ class _Problem:
         lag = q0 - measured
         pair_low[:len(distance)] = required_clearance(distance, floor, cfg.recovery) - distance  # grad . e_k >= this
         self.demands_recovery = bool(np.any(distance < floor)) and cfg.recovery > 0
-        self._pair_rows = layout.pair_rows
         tool_margin, self._tool_gradient = tool
         tool_low = np.minimum(0.0, tool_margin) - tool_margin
 
@@ -515,7 +514,8 @@ class _Problem:
         """This problem with pairs closer than d_safe asked only to get no closer."""
         relaxed = copy.copy(self)
         relaxed.lower = self.lower.copy()
-        relaxed.lower[self._pair_rows] = np.minimum(relaxed.lower[self._pair_rows], 0.0)
+        rows = self._layout.pair_rows
+        relaxed.lower[rows] = np.minimum(relaxed.lower[rows], 0.0)
         relaxed.demands_recovery = False
         return relaxed
 

@@ -104,8 +104,8 @@ def landmark_accuracy(records: list[tuple[str, Hand | None]], thresholds=None) -
 
 def format_landmark_table(figures: dict) -> str:
     lines = [f"{figures['found']}/{figures['records']} hands found ({100 * figures['found_rate']:.0f} %)"]
+    share = lambda v: "-" if v is None else f"{100 * v:.0f} %"  # noqa: E731
     for result in figures["rules"]:
-        share = lambda v: "-" if v is None else f"{100 * v:.0f} %"  # noqa: E731
         lines.append(f"rule {result['rule']}: all five fingers right on {share(result['all_five_right'])} of "
                      f"{result['signs_judged']} signed hands; false FLIP_HAND on {share(result['false_flip_hand'])} "
                      f"of {result['none_hands']} 'none' hands")

@@ -217,10 +217,11 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
                 "min_clearance_m": [r["min_clearance"] for r in records],
                 "collision_steps": [r["collision_steps"] for r in records]}
     lat = np.array(latency) * 1e3
+    percentiles = _percentiles(lat)
     env_step_ms = float(np.mean(env_steps) * 1e3)
     return {"scenarios": results, "solver": solver, "linearisation_gap": gap, "distributions": distributions,
-            "latency_samples_ms": lat.tolist(), "latency_ms": _percentiles(lat), "slowest_calls": slowest,
-            "env_step_ms": env_step_ms, "latency_over_env_step": {k: v / env_step_ms for k, v in _percentiles(lat).items()},
+            "latency_samples_ms": lat.tolist(), "latency_ms": percentiles, "slowest_calls": slowest,
+            "env_step_ms": env_step_ms, "latency_over_env_step": {k: v / env_step_ms for k, v in percentiles.items()},
             "not_run": {} if policy else {"policy_measured": "no policy given, and none shipped",
                                           "policy_estimated": "no policy given, and none shipped"}}
 
