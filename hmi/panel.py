@@ -32,22 +32,24 @@ def draw_workspace(rgb: np.ndarray, hand: Hand | None) -> QtGui.QImage:
     image = _image(rgb)
     width, height = image.width(), image.height()
     painter = QtGui.QPainter(image)
-    painter.setRenderHint(QtGui.QPainter.RenderHint.Antialiasing)
-    for zone in (Zone.MOVE_FORWARD, Zone.TURN_LEFT, Zone.TURN_RIGHT, Zone.MISC, Zone.MOVE_BACKWARD):
-        outline = QtGui.QPolygonF([QtCore.QPointF(x, y) for x, y in zone_outline(zone, width, height)])
-        painter.setPen(QtGui.QPen(QtGui.QColor(*ZONE_COLOURS[zone]), 3))
-        painter.drawPolyline(outline)
-    if hand is not None:
-        points = [QtCore.QPointF(x * width, y * height) for x, y in hand.landmarks[:, :2]]
-        painter.setPen(QtGui.QPen(QtGui.QColor(255, 255, 255), 2))
-        for joints in FINGERS.values():
-            chain = (0, *joints)
-            for a, b in zip(chain, chain[1:]):
-                painter.drawLine(points[a], points[b])
-        painter.setBrush(QtGui.QColor(220, 40, 40))
-        for point in points:
-            painter.drawEllipse(point, 3, 3)
-    painter.end()
+    try:  # a painter left open on an image that is freed crashes Qt (an interrupt mid-drawing)
+        painter.setRenderHint(QtGui.QPainter.RenderHint.Antialiasing)
+        for zone in (Zone.MOVE_FORWARD, Zone.TURN_LEFT, Zone.TURN_RIGHT, Zone.MISC, Zone.MOVE_BACKWARD):
+            outline = QtGui.QPolygonF([QtCore.QPointF(x, y) for x, y in zone_outline(zone, width, height)])
+            painter.setPen(QtGui.QPen(QtGui.QColor(*ZONE_COLOURS[zone]), 3))
+            painter.drawPolyline(outline)
+        if hand is not None:
+            points = [QtCore.QPointF(x * width, y * height) for x, y in hand.landmarks[:, :2]]
+            painter.setPen(QtGui.QPen(QtGui.QColor(255, 255, 255), 2))
+            for joints in FINGERS.values():
+                chain = (0, *joints)
+                for a, b in zip(chain, chain[1:]):
+                    painter.drawLine(points[a], points[b])
+            painter.setBrush(QtGui.QColor(220, 40, 40))
+            for point in points:
+                painter.drawEllipse(point, 3, 3)
+    finally:
+        painter.end()
     return image
 
 

@@ -42,6 +42,32 @@ def test_the_skeleton_is_drawn_over_the_camera_image():
     assert image.pixelColor(5, 5).red() == 0  # far from the zones and the hand: the camera image
 
 
+class _Interrupted(Exception):
+    pass
+
+
+class _HandInterruptedMidDrawing:
+    """A hand whose landmarks are asked for while the zones are painted: an interrupt (Ctrl-C) there."""
+
+    @property
+    def landmarks(self):
+        raise _Interrupted
+
+
+def test_drawing_cut_short_leaves_no_painter_open_on_a_freed_image():
+    import gc
+
+    import pytest
+    from PySide6 import QtWidgets
+
+    QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
+    for _ in range(3):  # with the painter left open, freeing its image crashes the process
+        with pytest.raises(_Interrupted):
+            draw_workspace(np.zeros((48, 64, 3), np.uint8), _HandInterruptedMidDrawing())
+        gc.collect()
+    assert draw_workspace(np.zeros((48, 64, 3), np.uint8), None).width() == 64
+
+
 def test_panel_screenshot_writes_a_png(tmp_path):
     path = tmp_path / "panel.png"
     assert main(["panel", "--screenshot", str(path), "--ticks", "5", "--agent", "expert",
