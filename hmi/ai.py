@@ -7,6 +7,9 @@ within 5 cm). Run: the policy on the live lever reading, every action
 through the safety filter; a reading older than 0.5 s pauses it. Success (the lever within the
 threshold, held for `settle_time`): the bulb lights for 3 s while the arm lets go and retracts.
 Leaving FLIP_HAND suspends all of this at once; flipping again resumes where it stopped.
+An arm handed over with its tool behind joint 1's axis is refused: no motion through the safety
+filter's inner cylinder leads from there to the front (turning joint 1 keeps the tool behind the
+axis; bringing it ahead moves it through the axis), so AI control holds and says so.
 """
 
 from __future__ import annotations
@@ -50,6 +53,11 @@ class Phase(enum.Enum):
     HOME = "home"
     DONE = "done"
     TIMED_OUT = "timed_out"
+    REFUSED = "refused"
+
+
+BEHIND_AXIS = ("AI control refused: the tool is behind joint 1's axis, where no safe motion leads to the lever; "
+               "bring the tool in front of the base (MOVE_FORWARD) and flip the hand again")
 
 
 @dataclass(frozen=True)
@@ -87,6 +95,7 @@ class AiControl:
         self._last_action: np.ndarray | None = None
         self._reference = omx.HOME.copy()
         self._resume = Phase.TO_START  # the phase a stale lever reading interrupted
+        self.refusal: str | None = None  # why AI control would not take the arm
 
     @property
     def policy_acting(self) -> bool:
@@ -103,7 +112,9 @@ class AiControl:
         filter is sending the arm), or from the measured joints when there is none."""
         self._last_action = None
         self._reference = np.asarray(state.q if setpoint is None else setpoint, dtype=float)
-        if self.phase in (Phase.DONE, Phase.TIMED_OUT):
+        if self.phase in (Phase.TO_START, Phase.REFUSED):
+            self._check_reachable(state, now)
+        if self.phase in (Phase.DONE, Phase.TIMED_OUT, Phase.REFUSED):
             return self._hold(state)
         if self.phase in (Phase.RELEASE, Phase.RETRACT, Phase.HOME):
             return self._retract(state, now)
@@ -125,6 +136,16 @@ class AiControl:
             self.agent.applied(task.command_to_action(command, float(self._last_action[0]), self.config.action_scale))
 
     # --- phases --------------------------------------------------------------------------------
+    def _check_reachable(self, state: ArmState, now: float) -> None:
+        """Refuse an arm whose tool is behind joint 1's axis; take it once the operator has brought it ahead."""
+        behind = omx.tool_radius_and_ahead(state.q)[1] <= 0
+        if behind:
+            self.refusal = BEHIND_AXIS
+            self._enter(Phase.REFUSED, now)
+        elif self.phase is Phase.REFUSED:
+            self.refusal = None
+            self._enter(Phase.TO_START, now)
+
     def _enter(self, phase: Phase, now: float) -> None:
         self.phase, self._phase_since = phase, now
 

@@ -205,12 +205,14 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
     """AI control from poses an operator may leave the arm in: random joints within the limits
     with the tool clear of the floor and the lever, pointing no further back than straight up or
     down (|pitch| <= 90 deg: the operator's tilt gestures, not a gripper folded back over the
-    shoulder) and not inside the filter's inner cylinder; random goals; FLIP_HAND until done."""
+    shoulder), and inside the filter's workspace ahead of joint 1's axis (from home, the operator
+    cannot take the tool behind the axis through the filter: that crosses its inner cylinder);
+    random goals; FLIP_HAND until done."""
     from hmi.fsm import State
     from hmi.loop import HandFrame
     from hmi.synthetic import POSES, landmarks
     from hmi.zones import Zone, zone_centre
-    from models import omx
+    from models import omx, task
     from safety.model import SafetyModel
 
     rng = np.random.default_rng(seed)
@@ -223,7 +225,7 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
         q = rng.uniform(omx.LOWER + 0.1, omx.UPPER - 0.1)
         clearance.set_configuration(q, omx.GRIPPER_RANGE[1], 0.0)
         tool = omx.forward_kinematics(q)[:3, 3]
-        if (tool[2] < 0.05 or abs(omx.tool_pitch(q)) > OPERATOR_PITCH or np.hypot(tool[0] - omx.BASE_X, tool[1]) < 0.08
+        if (tool[2] < 0.05 or abs(omx.tool_pitch(q)) > OPERATOR_PITCH or not omx.tool_in_workspace(q, task.START_MARGIN)
                 or clearance.clearances().closest()[0] < 0.03):
             continue
         goal = float(rng.uniform(*goal_range))

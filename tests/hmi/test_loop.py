@@ -126,6 +126,23 @@ def test_a_trained_start_keeps_the_tool_in_the_workspace_as_the_envs_starts_do()
     assert np.all(np.abs(start[1:] - omx.HOME[1:]) <= control.config.home_noise + 1e-12)
 
 
+def test_a_tool_behind_joint_1s_axis_is_refused_until_the_operator_brings_it_ahead():
+    from hmi.ai import BEHIND_AXIS
+
+    control = AiControl(Recorder())
+    lever = LeverReading(0.0, np.array([0.245, 0.0, 0.04]), LeverSource.MEASURED, timestamp=0.0)
+    behind = np.array([0.5, -1.5, -0.8, 1.0])  # leaning back over the base
+    assert omx.tool_radius_and_ahead(behind)[1] < 0
+    state = ArmState(q=behind, dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=0.0)
+    for now in (0.0, 0.05):
+        command = control.command(state, lever, -0.5, now)
+        assert control.phase is Phase.REFUSED and control.refusal == BEHIND_AXIS
+        assert np.all(command.dq == 0.0)
+    ahead = ArmState(q=omx.HOME.copy(), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=0.1)
+    control.command(ahead, lever, -0.5, 0.1)
+    assert control.phase is not Phase.REFUSED and control.refusal is None
+
+
 def test_a_goal_outside_the_levers_range_is_refused():
     arm, loop = make_loop(Recorder())
     with pytest.raises(ValueError, match="outside the lever's range"):
