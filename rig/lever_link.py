@@ -79,10 +79,12 @@ def load_key(key: bytes | str | Path | None) -> bytes | None:
             raise InvalidValue(f"a lever link key needs at least 16 bytes, got {len(key)}")
         return key
     try:
-        text = Path(key).read_text().strip()
+        text = Path(key).read_bytes().decode("ascii").strip()
     except OSError as error:
         raise InvalidValue(f"cannot read the lever link key {key} ({error.strerror}); make one with "
                            f"`mimir lever-sensor keygen --out {key}`") from None
+    except UnicodeDecodeError:
+        text = ""  # not text at all: reported below as not a key
     try:
         return load_key(bytes.fromhex(text))
     except ValueError:

@@ -9,6 +9,7 @@ import zlib
 import pytest
 
 from models import lever
+from models.errors import InvalidValue
 from rig.lever_link import (
     DATAGRAM_SIZE,
     Datagram,
@@ -19,6 +20,7 @@ from rig.lever_link import (
     decode_mcp3001,
     encode_datagram,
     encode_mcp3001,
+    load_key,
 )
 
 
@@ -337,3 +339,10 @@ def test_the_real_rig_without_a_key_is_refused_before_the_arm_is_touched(capsys)
 
     assert main(["demo", "--rig", "omx", "--port", "/dev/does-not-exist"]) == 2
     assert "--insecure" in capsys.readouterr().err  # not the port's error: the link was checked first
+
+
+def test_a_key_file_that_is_not_text_is_one_clear_error(tmp_path):
+    binary = tmp_path / "run.mcap"
+    binary.write_bytes(b"\x89MCAP0\r\n\x01\x00")
+    with pytest.raises(InvalidValue, match="is not a lever link key"):
+        load_key(binary)
