@@ -80,11 +80,12 @@ def load_key(key: bytes | str | Path | None) -> bytes | None:
         return key
     try:
         text = Path(key).read_bytes().decode("ascii").strip()
-    except OSError as error:
-        raise InvalidValue(f"cannot read the lever link key {key} ({error.strerror}); make one with "
-                           f"`mimir lever-sensor keygen --out {key}`") from None
     except UnicodeDecodeError:
         text = ""  # not text at all: reported below as not a key
+    except (OSError, ValueError) as error:  # ValueError: a path no file can have (a null byte)
+        why = error.strerror if isinstance(error, OSError) else "not a file name"
+        raise InvalidValue(f"cannot read the lever link key {key!r} ({why}); make one with "
+                           f"`mimir lever-sensor keygen --out FILE`") from None
     try:
         return load_key(bytes.fromhex(text))
     except ValueError:

@@ -346,3 +346,8 @@ def test_a_key_file_that_is_not_text_is_one_clear_error(tmp_path):
     binary.write_bytes(b"\x89MCAP0\r\n\x01\x00")
     with pytest.raises(InvalidValue, match="is not a lever link key"):
         load_key(binary)
+
+
+def test_a_key_path_no_file_can_have_is_one_clear_error():
+    with pytest.raises(InvalidValue, match="cannot read the lever link key .*not a file name"):
+        load_key("key\x00")
