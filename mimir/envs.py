@@ -23,7 +23,11 @@ def make_lever_pull(config: LeverPullConfig | None = None, render_mode: str | No
     config = (config or LeverPullConfig()).with_overrides(**options)
     sensor = None
     if config.lever_source == LeverSource.VISION.value:
-        from mimir.sim_vision import VisionLever  # OpenCV's ArUco and rendering: only this source needs them
+        from mimir.sim_vision import LeverCameraLever  # OpenCV's ArUco and rendering: only the cameras need them
+
+        sensor = LeverCameraLever()
+    elif config.lever_source == LeverSource.EE_VISION.value:
+        from mimir.sim_vision import VisionLever
 
         sensor = VisionLever()
     env = LeverPullEnv(config, render_mode=render_mode, sensor=sensor)

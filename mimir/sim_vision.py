@@ -1,17 +1,19 @@
-"""The end-effector camera on the simulated rig: which views show the lever's markers, poses that
-see them, calibration views rendered by MuJoCo, and LeverPull's `vision` lever source (each step's
-lever from a rendered frame through vision.LeverTracker). It combines sim and vision, so it lives
-above both.
+"""The cameras on the simulated rig. The end-effector camera: which views show the lever's markers,
+poses that see them, calibration views rendered by MuJoCo, and LeverPull's `ee_vision` lever source
+(each step's lever from a rendered frame through vision.LeverTracker). The fixed lever camera:
+LeverPull's `vision` source (each step's lever from the window of its frame the marker can be in)
+and its calibration views at potentiometer angles. It combines sim and vision, so it lives above both.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from models import LeverReading, LeverSource, omx, scene
+from models import LeverReading, LeverSource, lever, omx, scene
 from sim.arm import SimArm
 from sim.lever_sources import EstimateNoise
 from vision.estimator import Intrinsics, LeverEstimator, marker_layout
+from vision.lever_camera import CalibrationView, LeverCameraEstimator
 from vision.tracker import LeverTracker
 
 LOOK_TRIES = 2000  # random poses tried for a view of the markers before a vision episode
@@ -20,6 +22,9 @@ MARGIN_PX = 15  # every marker corner this far inside the image
 MIN_FACING = 0.3  # cosine between a marker's normal and the direction to the camera
 POSE_LOW = np.array([-0.2, -1.3, -0.6, -0.9])  # where arm poses are drawn from (rad)
 POSE_HIGH = np.array([0.9, 0.3, 1.0, 1.2])
+# px: the centred window of the lever camera's frame that marker 5 can be in (the hinge moves +-25 mm
+# on its rail, 35 px at 0.45 m; the plate's corners turn 37 mm about it, 51 px)
+LEVER_WINDOW = (192, 128)
 
 
 def camera_pose(arm: SimArm) -> tuple[np.ndarray, np.ndarray]:
@@ -99,15 +104,15 @@ def rendered_views(count: int, seed: int, lever_angle: float = -0.4, lever_x: fl
 
 
 class VisionLever:
-    """LeverPull's `vision` source. Before an episode the arm looks at the lever from a pose that shows
-    all its markers (as the thesis's operator did before handing over); a lever leaning toward the
-    arm by more than about 30 deg shows them from nowhere, and the episode starts unseen. Each step
-    the tracker reads the camera when a marker may show (else spares the render), follows a held
-    handle by the kinematics, or keeps its last reading; before it has any, the model's nominal
-    lever (upright, at the model's hinge). Its uncertainty is the estimated model's bound, until
-    the camera's own errors are fitted."""
+    """LeverPull's `ee_vision` source, the end-effector camera alone (the thesis's). Before an
+    episode the arm looks at the lever from a pose that shows all its markers (as the thesis's
+    operator did before handing over); a lever leaning toward the arm by more than about 30 deg
+    shows them from nowhere, and the episode starts unseen. Each step the tracker reads the camera
+    when a marker may show (else spares the render), follows a held handle by the kinematics, or
+    keeps its last reading; before it has any, the model's nominal lever (upright, at the model's
+    hinge). Its uncertainty is the estimated model's bound, until the camera's own errors are fitted."""
 
-    name = LeverSource.VISION.value
+    name = LeverSource.EE_VISION.value
 
     def __init__(self, tracker: LeverTracker | None = None, noise: EstimateNoise | None = None):
         self.tracker = tracker or LeverTracker()
@@ -131,5 +136,51 @@ class VisionLever:
         else:
             seen = tracker.update(None, state)
         if seen is None:
-            return LeverReading(0.0, scene.lever_base_position(), LeverSource.VISION, state.timestamp, self.uncertainty)
+            return LeverReading(0.0, scene.lever_base_position(), LeverSource.EE_VISION, state.timestamp, self.uncertainty)
+        return LeverReading(seen.angle, seen.position, LeverSource.EE_VISION, seen.timestamp, self.uncertainty)
+
+
+def window_offset(window: tuple[int, int], intrinsics: Intrinsics) -> tuple[int, int]:
+    """The top-left pixel of a centred window in the full frame."""
+    return (intrinsics.width - window[0]) // 2, (intrinsics.height - window[1]) // 2
+
+
+class LeverCameraLever:
+    """LeverPull's `vision` source: the fixed lever camera every step. Only the window of its frame
+    that the marker can be in is rendered (LEVER_WINDOW, without shadows). A frame that shows no
+    usable marker keeps the last reading, its timestamp saying how old; before any, the model's
+    nominal lever. Its uncertainty is the estimated model's bound until the camera's errors are fitted."""
+
+    name = LeverSource.VISION.value
+
+    def __init__(self, estimator: LeverCameraEstimator | None = None, noise: EstimateNoise | None = None):
+        self.estimator = estimator or LeverCameraEstimator()
+        self.uncertainty = (noise or EstimateNoise()).angle_bound()
+        self.seen_frames = 0  # readings from this step's frame
+
+    def start(self, arm: SimArm, rng: np.random.Generator) -> None:
+        self.estimator.last = None
+        self.seen_frames = 0
+
+    def read(self, arm: SimArm, rng: np.random.Generator) -> LeverReading:
+        timestamp, intrinsics = arm.state().timestamp, self.estimator.intrinsics
+        image = arm.render_window(scene.LEVER_CAMERA, LEVER_WINDOW, intrinsics.height)
+        seen = self.estimator.estimate(image, timestamp, window_offset(LEVER_WINDOW, intrinsics))
+        if seen is None:
+            return LeverReading(0.0, scene.lever_base_position(), LeverSource.VISION, timestamp, self.uncertainty)
+        self.seen_frames += seen.timestamp == timestamp
         return LeverReading(seen.angle, seen.position, LeverSource.VISION, seen.timestamp, self.uncertainty)
+
+
+def lever_camera_views(angles: list[float], lever_x: float) -> list[CalibrationView]:
+    """Full frames of the lever camera with the lever turned to each angle (as the potentiometer
+    reads it: the ADC's count) and the arm at home; the views in which marker 5 is found."""
+    arm, estimator, views = SimArm(), LeverCameraEstimator(), []
+    for angle in angles:
+        arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], angle, lever_base_x=lever_x)
+        pixels = estimator.find_marker(arm.render(scene.LEVER_CAMERA, estimator.intrinsics.width,
+                                                  estimator.intrinsics.height))
+        if pixels is not None:
+            views.append(CalibrationView(lever.quantize(arm.lever_angle()), pixels))
+    arm.close()
+    return views

@@ -1,6 +1,6 @@
 <!--
   The Mimir rig, described once: a ROBOTIS OpenManipulator-X on its platform, the floor,
-  the lever with its ArUco markers, and two cameras. Read by MuJoCo (sim/) and by Drake (safety/).
+  the lever with its ArUco markers, and three cameras. Read by MuJoCo (sim/) and by Drake (safety/).
 
   World frame = the arm's base frame (ROBOTIS): joint 1's axis at x = 0.012, z = 0.017; X toward
   the lever, Z up. Joint origins, ranges, masses and the servo fit: shared/FACTS.md §1.
@@ -49,6 +49,8 @@
     <material name="aruco_0" texture="aruco_0"/>
     <material name="aruco_1" texture="aruco_1"/>
     <material name="aruco_3" texture="aruco_3"/>
+    <texture name="aruco_5" type="cube" file="aruco_5.png" gridsize="3 4" gridlayout=".U..LFRB.D.."/>
+    <material name="aruco_5" texture="aruco_5"/>
   </asset>
 
   <worldbody>
@@ -60,6 +62,16 @@
     <geom name="platform" type="box" pos="0.005 0 -0.01" size="0.07 0.07 0.01" material="bracket"/>
 
     <camera name="operator" pos="0.2 -0.75 0.45" xyaxes="1 0 0 0 0.5 0.866" fovy="42"/>
+
+    <!-- The lever camera (eye-to-hand): a RealSense D435 (90 x 25 x 25 mm) on a post beside the lever,
+         its lens 0.45 m out on +Y at the hinge's height, looking along the hinge axis at marker 5, so
+         the marker turns in the image plane with the handle. 0.45 m from the lever and 0.5 m from
+         joint 1's axis: out of the arm's reach (0.39 m). Visual only (contype 0): not an obstacle. -->
+    <camera name="lever_camera" pos="0.255 0.45 0.04" xyaxes="-1 0 0 0 0 1" fovy="42"/>
+    <geom name="lever_camera_body" type="box" pos="0.255 0.4625 0.04" size="0.045 0.0125 0.0125" material="servo"
+          contype="0" conaffinity="0"/>
+    <geom name="lever_camera_post" type="cylinder" fromto="0.255 0.4625 -0.02 0.255 0.4625 0.0275" size="0.006"
+          material="bracket" contype="0" conaffinity="0"/>
 
     <body name="link1">
       <inertial pos="0.003 0 0.0085" mass="0.0791" diaginertia="3e-5 4e-5 6e-5"/>
@@ -131,6 +143,13 @@
         <geom name="aruco_3" class="marker" pos="-0.0063 0 0.02255" material="aruco_3"/>
         <geom name="aruco_1" class="marker" pos="-0.0063 0 0.04855" material="aruco_1"/>
         <geom name="aruco_0" class="marker" pos="-0.0063 0 0.07455" material="aruco_0"/>
+        <!-- marker 5 for the lever camera: 40 mm, on a white 52 mm plate on the handle's +Y side, centred
+             on the hinge axis (the fingers hold the handle 78 mm up), facing +Y; the geom's -X face is
+             the marker -->
+        <geom name="hinge_marker_plate" type="box" pos="0 0.0171 0" size="0.026 0.0001 0.026" material="lever"
+              contype="0" conaffinity="0" group="1"/>
+        <geom name="aruco_5" class="marker" pos="0 0.0173 0" xyaxes="0 -1 0 1 0 0" size="0.0003 0.020 0.020"
+              material="aruco_5"/>
       </body>
     </body>
   </worldbody>

@@ -27,6 +27,8 @@ LEVER_BASE_BODY = "lever_base"
 TOOL_SITE = "tool"
 EE_CAMERA = "ee_camera"
 OPERATOR_CAMERA = "operator"
+LEVER_CAMERA = "lever_camera"  # fixed beside the lever, looking along the hinge axis
+HINGE_MARKER_GEOM = "aruco_5"  # the marker it reads, on the handle
 
 LEVER_BASE_X_RANGE = (0.23, 0.28)  # m, where the lever base may stand (thesis §3.5)
 
@@ -122,8 +124,9 @@ def site_offset(name: str) -> tuple[str, np.ndarray]:
 
 def frame_of(kind: str, name: str) -> tuple[str, np.ndarray, np.ndarray]:
     """(body name, position, rotation matrix) of a site, camera or geom in its body's frame; the
-    rotation's columns are the element's axes (MJCF `xyaxes`; identity when it has none)."""
-    for body, _ in _bodies_with_parents():
+    rotation's columns are the element's axes (MJCF `xyaxes`; identity when it has none); "world"
+    for an element placed in the world body itself."""
+    for body, _ in [(_tree().find("worldbody"), None), *_bodies_with_parents()]:
         element = body.find(f"{kind}[@name='{name}']")
         if element is None:
             continue
@@ -132,7 +135,7 @@ def frame_of(kind: str, name: str) -> tuple[str, np.ndarray, np.ndarray]:
             axes = _floats(element.get("xyaxes"))
             x, y = axes[:3] / np.linalg.norm(axes[:3]), axes[3:] / np.linalg.norm(axes[3:])
             rotation = np.column_stack([x, y, np.cross(x, y)])
-        return body.get("name"), _floats(element.get("pos", "0 0 0")), rotation
+        return body.get("name", "world"), _floats(element.get("pos", "0 0 0")), rotation
     raise KeyError(f"no {kind} named {name!r} in {RIG_XML}")
 
 

@@ -43,7 +43,8 @@ class Arm(Protocol):
 class LeverSource(str, enum.Enum):
     MEASURED = "measured"
     ESTIMATED = "estimated"
-    VISION = "vision"
+    VISION = "vision"  # the fixed lever camera
+    EE_VISION = "ee_vision"  # the end-effector camera alone (the thesis's)
     GROUND_TRUTH = "ground_truth"
 
 

@@ -202,5 +202,28 @@ class SimArm:
         renderer.update_scene(self.data, camera=camera, scene_option=self._camera_view)
         return renderer.render()
 
+    def render_window(self, camera: str, window: tuple[int, int], frame_height: int = 480,
+                      shadows: bool = False) -> np.ndarray:
+        """The centred window (width, height) of the camera's frame of `frame_height` rows, rendered
+        alone: the same focal length in pixels with a narrower field of view. Without shadows by
+        default: a software renderer spends most of a small frame on the shadow map."""
+        width, height = window
+        if (frame_height - height) % 2:
+            raise InvalidValue(f"a centred window of {height} rows in a frame of {frame_height} needs an even difference")
+        cam = self.model.cam(camera).id
+        fovy = float(self.model.cam_fovy[cam])
+        self.model.cam_fovy[cam] = math.degrees(2.0 * math.atan(math.tan(math.radians(fovy) / 2.0) * height / frame_height))
+        try:
+            key = (width, height)
+            if key not in self._renderers:
+                self._renderers[key] = mujoco.Renderer(self.model, height, width)
+            renderer = self._renderers[key]
+            renderer.update_scene(self.data, camera=camera, scene_option=self._camera_view)
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = shadows
+            return renderer.render()
+        finally:
+            self.model.cam_fovy[cam] = fovy
+
     def camera_vertical_fov(self, camera: str = scene.EE_CAMERA) -> float:
         return math.radians(float(self.model.cam(camera).fovy[0]))

@@ -28,7 +28,8 @@ from sim.arm import SimArm
 from sim.grasp import GraspPlanner, perpendicular_pitch
 from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, MeasuredLever
 
-LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value)
+LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value,
+                 LeverSource.EE_VISION.value)
 SETTLE_TIME = 0.3  # s the rig rests after a reset, so episodes start still
 START_DRAWS = 100  # draws of a start from home before it falls back to home itself
 

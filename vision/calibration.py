@@ -102,16 +102,21 @@ def _from_vector(x: np.ndarray) -> np.ndarray:
     return transform(cv2.Rodrigues(np.asarray(x[:3], dtype=float))[0], x[3:])
 
 
+def read_folder_table(folder: Path, name: str, shape: str):
+    """The JSON table `name` in a folder of views; `shape` says what it must look like, for the error."""
+    table_file = Path(folder) / name
+    if not table_file.exists():
+        raise InvalidValue(f"{table_file} is missing: give a folder of images with {name} ({shape})")
+    try:
+        return json.loads(table_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise InvalidValue(f"{table_file} is not JSON ({error})") from None
+
+
 def load_views(folder: Path, estimator: LeverEstimator) -> tuple[list[View], tuple[int, int]]:
     folder = Path(folder)
     poses_file = folder / "poses.json"
-    if not poses_file.exists():
-        raise InvalidValue(f"{poses_file} is missing: give a folder of images with poses.json "
-                         f"({{\"image name\": [q1, q2, q3, q4]}})")
-    try:
-        poses = json.loads(poses_file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise InvalidValue(f"{poses_file} is not JSON ({error})") from None
+    poses = read_folder_table(folder, "poses.json", '{"image name": [q1, q2, q3, q4]}')
     if not isinstance(poses, dict) or not all(_four_angles(q) for q in poses.values()):
         raise InvalidValue(f"{poses_file} must map each image's name to its four joint angles in radians "
                            f"({{\"image name\": [q1, q2, q3, q4]}})")

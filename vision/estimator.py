@@ -50,9 +50,9 @@ class Intrinsics:
         return cls(954.318 * sx, 954.318 * sy, 961.893 * sx, 534.266 * sy, width, height)
 
     @classmethod
-    def simulated(cls, width: int = 640, height: int = 480) -> "Intrinsics":
-        """The simulated end-effector camera's, from its fovy in models/rig.xml."""
-        fovy = float(scene._tree().find(f".//camera[@name='{scene.EE_CAMERA}']").get("fovy"))
+    def simulated(cls, width: int = 640, height: int = 480, camera: str = scene.EE_CAMERA) -> "Intrinsics":
+        """A simulated camera's (the end effector's unless named), from its fovy in models/rig.xml."""
+        fovy = float(scene._tree().find(f".//camera[@name='{camera}']").get("fovy"))
         return cls.pinhole(math.radians(fovy), width, height)
 
 

@@ -1,11 +1,13 @@
-"""`mimir bench vision`: the estimator against the simulator's ground truth.
+"""`mimir bench vision`: each camera's estimator against the simulator's ground truth.
 
-Random arm poses, lever angles and lever positions from which all three markers are in the
-end-effector camera's view and face it, rendered by MuJoCo at 640x480 with variations (light
-strength, sensor noise, blur; the distance and viewing angle vary with the pose), each frame
-through `LeverEstimator`. Reports detection rate, angle and position errors, time per frame, a
-PNG of the errors against lever angle and camera distance, and the `estimated` noise model of
-LeverPull fitted to these errors.
+The lever camera: random lever angles over the hinge's whole range and random lever positions,
+with the arm at home and (as many frames again) with the gripper holding the handle, full frames
+rendered by MuJoCo at 640x480 with shadows and variations (light strength, sensor noise, blur),
+each through `LeverCameraEstimator`. The end-effector camera: random arm poses, lever angles and
+positions from which all three of its markers are in view and face it, the same variations,
+through `LeverEstimator`. Both report detection rate, angle and position errors and time per
+frame; the `estimated` noise model of LeverPull is fitted to the lever camera's errors. In the
+loop: the scripted expert on each camera's lever source.
 """
 
 from __future__ import annotations
@@ -15,10 +17,13 @@ import time
 import cv2
 import numpy as np
 
-from mimir.sim_vision import HEIGHT, WIDTH, VisionLever, place_in_view
-from models import scene
+from mimir.sim_vision import HEIGHT, WIDTH, LeverCameraLever, VisionLever, place_in_view
+from models import lever, omx, scene
 from sim.arm import SimArm
 from vision.estimator import LeverEstimator
+from vision.lever_camera import LeverCameraEstimator
+
+CAMERAS = ("lever", "ee")
 
 
 def vary(image: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
@@ -63,31 +68,85 @@ def benchmark(frames: int = 300, seed: int = 0) -> dict:
     return summarise(records)
 
 
-def in_loop(episodes: int, seed: int = 0) -> dict:
-    """The scripted expert on LeverPull with `lever_source="vision"`: what the agent's lever angle
-    is worth step by step, by where it came from (the camera this step, the held handle's
-    kinematics, or an older reading), and how often the expert still succeeds."""
+def lever_camera_benchmark(frames: int = 300, seed: int = 0) -> dict:
+    """The lever camera on `frames` frames with the arm at home and as many with the gripper holding
+    the handle (LeverPull's grip starts at random angles within its goal range)."""
+    from sim.lever_pull import LeverPullEnv
+
+    rng = np.random.default_rng(seed)
+    env = LeverPullEnv()
+    arm, estimator = env.unwrapped.arm, LeverCameraEstimator()
+    base_light = arm.model.light_diffuse.copy()
+    records = []
+    while len(records) < 2 * frames:
+        gripping = len(records) >= frames
+        if gripping:
+            _, info = env.reset(seed=int(rng.integers(2**31)), options={"start_on_lever": True})
+            if not info["start_on_lever"]:
+                continue
+        else:
+            arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], float(rng.uniform(-lever.LEVER_RANGE, lever.LEVER_RANGE)),
+                      lever_base_x=float(rng.uniform(*scene.LEVER_BASE_X_RANGE)))
+        light = float(rng.uniform(0.4, 1.2))
+        arm.model.light_diffuse[:] = base_light * light
+        image, variation = vary(arm.render(scene.LEVER_CAMERA, WIDTH, HEIGHT), rng)
+        estimator.last = None
+        began = time.perf_counter()
+        reading = estimator.estimate(image, 0.0)
+        elapsed = time.perf_counter() - began
+        record = {"lever_angle": arm.lever_angle(), "gripping": gripping, "light": light, **variation,
+                  "ms": elapsed * 1e3, "detected": reading is not None,
+                  "distance": float(np.linalg.norm(estimator.camera_pose[:3, 3] - arm.lever_base))}
+        if reading is not None:
+            record["angle_err"] = reading.angle - arm.lever_angle()
+            record["position_err"] = (reading.position - arm.lever_base).tolist()
+        records.append(record)
+    arm.model.light_diffuse[:] = base_light
+    env.close()
+    figures = summarise(records)
+    figures["during_grip"] = {"frames": frames, "detection_rate": float(np.mean([r["detected"] for r in records
+                                                                                 if r["gripping"]]))}
+    return figures
+
+
+def _sensor(source: str):
+    return LeverCameraLever() if source == "vision" else VisionLever()
+
+
+def _camera_and_grip_counts(sensor) -> tuple[int, int]:
+    """(readings from a camera frame, readings from the held handle's kinematics) so far this episode."""
+    if isinstance(sensor, LeverCameraLever):
+        return sensor.seen_frames, 0
+    return sensor.tracker.seen_frames, sensor.tracker.held_frames
+
+
+def in_loop(episodes: int, seed: int = 0, source: str = "vision") -> dict:
+    """The scripted expert on LeverPull with a camera's lever source (`vision`: the lever camera,
+    `ee_vision`: the end-effector camera alone): what the agent's lever angle is worth step by
+    step, by where it came from (the camera this step, the held handle's kinematics, or an older
+    reading), how often the expert still succeeds, and what an env step costs."""
     from sim.expert import ScriptedExpert
     from sim.lever_pull import LeverPullEnv
 
-    sensor = VisionLever()
-    env = LeverPullEnv(lever_source="vision", sensor=sensor)
+    sensor = _sensor(source)
+    env = LeverPullEnv(lever_source=source, sensor=sensor)
     errors: dict[str, list[float]] = {"camera": [], "grip": [], "stale": []}
     successes = unseen = 0
+    step_seconds = 0.0
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
-        tracker = sensor.tracker
-        unseen += tracker.last is None
+        unseen += _camera_and_grip_counts(sensor)[0] == 0
         expert = ScriptedExpert(env)
         expert.reset(obs)
         done = False
         while not done:
-            seen, held = tracker.seen_frames, tracker.held_frames
+            seen, held = _camera_and_grip_counts(sensor)
+            began = time.perf_counter()
             obs, _, _, done, info = env.step(expert.act(obs))
-            if tracker.last is None:
-                continue
-            source = "camera" if tracker.seen_frames > seen else "grip" if tracker.held_frames > held else "stale"
-            errors[source].append(float(obs["achieved_goal"][0] - info["lever_angle"]))
+            step_seconds += time.perf_counter() - began
+            now_seen, now_held = _camera_and_grip_counts(sensor)
+            source_of = "camera" if now_seen > seen else "grip" if now_held > held else "stale"
+            errors[source_of].append(float(obs["achieved_goal"][0] - info["lever_angle"]))
         successes += info["is_success"]
     env.close()
     steps = sum(len(e) for e in errors.values())
@@ -96,14 +155,33 @@ def in_loop(episodes: int, seed: int = 0) -> dict:
                         "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(e), 95))) if e else None}
                  for name, e in errors.items()}
     every = np.concatenate([np.asarray(e) for e in errors.values()]) if steps else np.zeros(1)
-    return {"episodes": episodes, "expert_success_rate": successes / episodes, "started_unseen": unseen / episodes,
-            "by_source": by_source, "angle_err_deg_median": float(np.degrees(np.median(np.abs(every)))),
-            "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(every), 95)))}
+    return {"source": source, "episodes": episodes, "expert_success_rate": successes / episodes,
+            "started_unseen": unseen / episodes, "by_source": by_source,
+            "angle_err_deg_median": float(np.degrees(np.median(np.abs(every)))),
+            "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(every), 95))),
+            "ms_per_env_step": 1e3 * step_seconds / max(steps, 1), "ms_per_env_step_measured": _measured_step_ms(seed)}
+
+
+def _measured_step_ms(seed: int, steps: int = 200) -> float:
+    """An env step on the potentiometer, in the same run: what the camera's step is compared with."""
+    from sim.lever_pull import LeverPullEnv
+
+    env, rng = LeverPullEnv(), np.random.default_rng(seed)
+    env.reset(seed=seed)
+    began = time.perf_counter()
+    for _ in range(steps):
+        env.step(rng.uniform(-1.0, 1.0, 4))
+    elapsed = time.perf_counter() - began
+    env.close()
+    return 1e3 * elapsed / steps
 
 
 def format_in_loop(figures: dict) -> str:
-    lines = [f"in the loop, {figures['episodes']} expert episodes: success {figures['expert_success_rate']:.0%}, "
-             f"{figures['started_unseen']:.0%} started with the markers out of every view",
+    lines = [f"in the loop on `{figures['source']}`, {figures['episodes']} expert episodes: success "
+             f"{figures['expert_success_rate']:.0%}, {figures['started_unseen']:.0%} started with the markers unseen; "
+             f"an env step {figures['ms_per_env_step']:.1f} ms "
+             f"({figures['ms_per_env_step'] / figures['ms_per_env_step_measured']:.1f}x "
+             f"one on the potentiometer, {figures['ms_per_env_step_measured']:.2f} ms)",
              f"  lever angle error, all steps: median {figures['angle_err_deg_median']:.2f}, "
              f"p95 {figures['angle_err_deg_p95']:.2f} deg"]
     for name, f in figures["by_source"].items():
@@ -173,18 +251,22 @@ def plot(figures: dict, path) -> None:
     plt.close(fig)
 
 
-def format_table(figures: dict) -> str:
+def format_table(figures: dict, camera: str = "ee") -> str:
     a, p = figures["angle_err_deg"], figures["position_err_mm"]
-    fit = figures["estimate_noise_fit"]
+    if camera == "lever":
+        heading = (f"the lever camera: {figures['frames']} frames at {WIDTH}x{HEIGHT}, half with the gripper holding "
+                   f"the handle, lever {figures['lever_angle_deg'][0]:+.0f} to {figures['lever_angle_deg'][1]:+.0f} deg")
+    else:
+        heading = (f"the end-effector camera: {figures['frames']} frames at {WIDTH}x{HEIGHT}, all markers in view, "
+                   f"camera {figures['camera_distance_m'][0]:.2f}-{figures['camera_distance_m'][1]:.2f} m from the "
+                   f"hinge, lever {figures['lever_angle_deg'][0]:+.0f} to {figures['lever_angle_deg'][1]:+.0f} deg")
     lines = [
-        f"{figures['frames']} frames at {WIDTH}x{HEIGHT}, all markers in view, camera "
-        f"{figures['camera_distance_m'][0]:.2f}-{figures['camera_distance_m'][1]:.2f} m from the hinge, lever "
-        f"{figures['lever_angle_deg'][0]:+.0f} to {figures['lever_angle_deg'][1]:+.0f} deg",
-        f"detection rate          {figures['detection_rate']:.1%}",
-        f"angle error (deg)       median {a['median']:.2f}  p95 {a['p95']:.2f}  max {a['max']:.2f}",
-        f"position error (mm)     median {p['median']:.2f}  p95 {p['p95']:.2f}",
-        f"time per frame (ms)     median {figures['ms_per_frame']:.2f}  p95 {figures['ms_per_frame_p95']:.2f}",
-        "fitted [lever_pull.estimate]: " + ", ".join(f"{k} = {v:.4f}" for k, v in fit.items()),
+        heading,
+        f"  detection rate          {figures['detection_rate']:.1%}"
+        + (f" (during a grip {figures['during_grip']['detection_rate']:.1%})" if "during_grip" in figures else ""),
+        f"  angle error (deg)       median {a['median']:.2f}  p95 {a['p95']:.2f}  max {a['max']:.2f}",
+        f"  position error (mm)     median {p['median']:.2f}  p95 {p['p95']:.2f}",
+        f"  time per frame (ms)     median {figures['ms_per_frame']:.2f}  p95 {figures['ms_per_frame_p95']:.2f}",
+        "  fitted [lever_pull.estimate]: " + ", ".join(f"{k} = {v:.4f}" for k, v in figures["estimate_noise_fit"].items()),
     ]
     return "\n".join(lines)
-

@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from mimir.cli.common import LEVER_SOURCES, positive_int, seed, write_json
+from mimir.cli.common import LEVER_SOURCES, path, positive_int, seed, write_json
 from mimir.cli.learn import add_training_options, her_config
 from mimir.session import AGENTS
 
@@ -72,21 +72,29 @@ def _handover(args: argparse.Namespace) -> int:
 
 
 def _vision(args: argparse.Namespace) -> int:
-    from mimir.bench.vision import benchmark, format_in_loop, format_table, in_loop, plot
+    from mimir.bench.vision import benchmark, format_in_loop, format_table, in_loop, lever_camera_benchmark, plot
 
-    figures = benchmark(frames=args.frames, seed=args.seed)
-    print(format_table(figures))
+    cameras = ("lever", "ee") if args.camera == "both" else (args.camera,)
+    figures = {}
+    for camera in cameras:
+        run = lever_camera_benchmark if camera == "lever" else benchmark
+        figures[f"{camera}_camera"] = run(frames=args.frames, seed=args.seed)
+        print(format_table(figures[f"{camera}_camera"], camera))
     if args.in_loop:
-        figures["in_loop"] = in_loop(args.in_loop, seed=args.seed)
-        print(format_in_loop(figures["in_loop"]))
+        figures["in_loop"] = {}
+        for camera in cameras:
+            source = "vision" if camera == "lever" else "ee_vision"
+            figures["in_loop"][source] = in_loop(args.in_loop, seed=args.seed, source=source)
+            print(format_in_loop(figures["in_loop"][source]))
+    fitted = figures[f"{cameras[0]}_camera"]
     if args.png:
-        plot(figures, args.png)
+        plot(fitted, args.png)
         print(f"wrote {args.png}")
     if args.write_config:
-        fit = figures["estimate_noise_fit"]
+        fit = fitted["estimate_noise_fit"]
         args.write_config.parent.mkdir(parents=True, exist_ok=True)
-        args.write_config.write_text("# LeverPull's `estimated` lever source fitted by `mimir bench vision`\n"
-                                     "[lever_pull.estimate]\n" + "".join(f"{k} = {v:.6f}\n" for k, v in fit.items()))
+        heading = f"# LeverPull's `estimated` lever source fitted by `mimir bench vision` ({cameras[0]} camera)\n"
+        args.write_config.write_text(heading + "[lever_pull.estimate]\n" + "".join(f"{k} = {v:.6f}\n" for k, v in fit.items()))
         print(f"wrote {args.write_config} (use it with --config)")
     write_json(args.json, figures)
     return 0
@@ -163,10 +171,10 @@ def add_commands(commands) -> None:
 
     hmi = benches.add_parser("hmi", help="per-frame latency from image to filtered command")
     hmi.add_argument("--frames", type=positive_int, default=300)
-    hmi.add_argument("--landmarks", type=Path, metavar="FILE",
+    hmi.add_argument("--landmarks", type=path, metavar="FILE",
                      help="instead: finger states and gestures on a landmark file (a JSON list as "
                           "shared/testdata/real_hands/landmarks.json), by the world and the image rule")
-    hmi.add_argument("--photos", type=Path, metavar="FOLDER",
+    hmi.add_argument("--photos", type=path, metavar="FOLDER",
                      help="instead: hands found in a folder of photos, as stills and as one video stream")
     hmi.set_defaults(run=_hmi)
 
@@ -175,14 +183,17 @@ def add_commands(commands) -> None:
     handover.set_defaults(run=_handover)
     for loop_bench in (hmi, handover):
         loop_bench.add_argument("--agent", choices=AGENTS, default="auto")
-        loop_bench.add_argument("--run-dir", type=Path, help="where the run logs go (default runs/bench-...-TIME)")
+        loop_bench.add_argument("--run-dir", type=path, help="where the run logs go (default runs/bench-...-TIME)")
 
-    vision = benches.add_parser("vision", help="the lever estimator against the simulator's truth")
-    vision.add_argument("--frames", type=positive_int, default=300)
-    vision.add_argument("--png", type=Path, help="errors against lever angle and camera distance")
-    vision.add_argument("--write-config", type=Path, help="write the fitted [lever_pull.estimate] table here")
+    vision = benches.add_parser("vision", help="each camera's lever estimate against the simulator's truth")
+    vision.add_argument("--camera", choices=("lever", "ee", "both"), default="both",
+                        help="the fixed lever camera, the end-effector camera, or both (the first is fitted and plotted)")
+    vision.add_argument("--frames", type=positive_int, default=300,
+                        help="frames per camera (the lever camera: as many again gripped)")
+    vision.add_argument("--png", type=path, help="errors against lever angle and camera distance")
+    vision.add_argument("--write-config", type=path, help="write the fitted [lever_pull.estimate] table here")
     vision.add_argument("--in-loop", type=int, default=0, metavar="EPISODES",
-                        help="also run the scripted expert on the vision source this many episodes")
+                        help="also run the scripted expert on each camera's lever source this many episodes")
     vision.set_defaults(run=_vision)
 
     rig = benches.add_parser("rig", help="the bus cycle through dynamixel-sdk against the bus emulator")
@@ -193,7 +204,7 @@ def add_commands(commands) -> None:
     expert.add_argument("--episodes", type=positive_int, default=10)
     expert.add_argument("--goal-deg", type=float, help="goal lever angle in degrees (default: drawn at random)")
     expert.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
-    expert.add_argument("--config", type=Path, help="TOML file with a [lever_pull] table (see sim/lever_pull.toml)")
+    expert.add_argument("--config", type=path, help="TOML file with a [lever_pull] table (see sim/lever_pull.toml)")
     expert.add_argument("--lever-source", choices=LEVER_SOURCES,
                         help="what the expert sees of the lever (default: the config's, measured)")
     expert.set_defaults(run=_expert)
@@ -202,9 +213,9 @@ def add_commands(commands) -> None:
     safety.add_argument("--episodes", type=positive_int, default=5, help="episodes per scenario and mode")
     safety.add_argument("--reference-samples", type=int, default=10,
                         help="states on which the CasADi reference measures the linearisation gap (0: skip)")
-    safety.add_argument("--policy", type=Path, help="the policy for the policy scenarios (default: the shipped one)")
+    safety.add_argument("--policy", type=path, help="the policy for the policy scenarios (default: the shipped one)")
     safety.add_argument("--solver", help="the filter's QP solver: daqp (dual active set, the default) or osqp")
-    safety.add_argument("--png", type=Path, default=Path("runs/bench_safety.png"),
+    safety.add_argument("--png", type=path, default=Path("runs/bench_safety.png"),
                         help="where to draw the distributions (default runs/bench_safety.png)")
     safety.set_defaults(run=_safety)
 
@@ -220,4 +231,4 @@ def add_commands(commands) -> None:
     for each in (sim, hmi, handover, vision, expert, safety):
         each.add_argument("--seed", type=seed, default=0)
     for each in (sim, hmi, handover, vision, rig, expert, safety, agent):
-        each.add_argument("--json", type=Path, help="write the figures to this JSON file")
+        each.add_argument("--json", type=path, help="write the figures to this JSON file")

@@ -13,7 +13,8 @@ from pathlib import Path
 from models import LeverSource
 from models.errors import InvalidValue
 
-LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value)
+LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value,
+                 LeverSource.EE_VISION.value)
 
 
 def seed(text: str) -> int:
@@ -23,6 +24,13 @@ def seed(text: str) -> int:
 
 def positive_int(text: str) -> int:
     return _whole_number(text, 1)
+
+
+def path(text: str) -> Path:
+    """A file or folder name: the operating system takes any but one with a null byte."""
+    if "\x00" in text:
+        raise argparse.ArgumentTypeError(f"{text!r} cannot be a file name (it holds a null byte)")
+    return Path(text)
 
 
 def _whole_number(text: str, least: int) -> int:
@@ -56,7 +64,7 @@ def _argument_type(hint) -> typing.Callable[[str], object]:
     """The argparse type of a dataclass field's annotation (int, float, str, Path, or X | None)."""
     args = [a for a in typing.get_args(hint) if a is not type(None)]
     hint = args[0] if args else hint
-    return {int: int, float: finite_float, str: str, Path: Path}[hint]
+    return {int: int, float: finite_float, str: str, Path: path}[hint]
 
 
 def add_fields(parser: argparse.ArgumentParser, config_class, helps: dict[str, str],

@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from pathlib import Path
 
-from mimir.cli.common import positive_float
+from mimir.cli.common import path, positive_float
 from models.errors import InvalidValue
 
 
@@ -110,7 +109,7 @@ def add_commands(commands) -> None:
     send.add_argument("--rate", type=positive_float, default=10.0, help="readings a second")
     send.set_defaults(run=_lever_send)
     keygen = sides.add_parser("keygen", help="a new shared key for the link: copy the file to the Pi")
-    keygen.add_argument("--out", type=Path, required=True, dest="key_file", help="the key file to write")
+    keygen.add_argument("--out", type=path, required=True, dest="key_file", help="the key file to write")
     keygen.add_argument("--force", action="store_true", help="replace an existing key file")
     keygen.set_defaults(run=_keygen)
     listen = sides.add_parser("listen", help="on the host: receive, validate and print the lever angle")
@@ -119,7 +118,7 @@ def add_commands(commands) -> None:
     listen.add_argument("--seconds", type=positive_float, help="stop after this long")
     listen.set_defaults(run=_lever_listen)
     for side in (send, listen):
-        side.add_argument("--key", type=Path, help="the link's shared key file (mimir lever-sensor keygen)")
+        side.add_argument("--key", type=path, help="the link's shared key file (mimir lever-sensor keygen)")
         side.add_argument("--insecure", action="store_true",
                           help="no key although the other side is off this machine: anyone on the network can "
                                "send lever readings")

@@ -9,7 +9,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from mimir.cli.common import add_fields, dataclass_from, env_options, positive_float, positive_int, seed, write_json
+from mimir.cli.common import add_fields, dataclass_from, env_options, path, positive_float, positive_int, seed, write_json
 from models.errors import InvalidValue
 
 ENV_MODULE = "mimir.envs"  # registers mimir/LeverPull-v0
@@ -24,7 +24,7 @@ TRAINING_DEFAULTS = {"env": "mimir/LeverPull-v0", "env_module": ENV_MODULE, "exp
 def add_training_options(parser: argparse.ArgumentParser) -> None:
     from agent.config import HerConfig
 
-    parser.add_argument("--config", type=Path, dest="recipe",
+    parser.add_argument("--config", type=path, dest="recipe",
                         help="a training recipe (TOML: [lever_pull] env options, [her] settings, [training] env, "
                              "env_module, expert); flags override it")
     parser.add_argument("--env", help=f"gymnasium id of a goal environment (default {TRAINING_DEFAULTS['env']})")
@@ -149,7 +149,7 @@ def add_commands(commands) -> None:
 
     train_cmd = commands.add_parser("train", help="train DDPG + HER on a goal environment")
     add_training_options(train_cmd)
-    train_cmd.add_argument("--out", type=Path, default=Path("runs/policy"), help="policy path, without suffix")
+    train_cmd.add_argument("--out", type=path, default=Path("runs/policy"), help="policy path, without suffix")
     train_cmd.add_argument("--keep-epochs", action="store_true",
                            help="keep every epoch's policy as OUT.eN too (for mimir average)")
     train_cmd.add_argument("--until", type=float, metavar="RATE",
@@ -161,12 +161,12 @@ def add_commands(commands) -> None:
     train_cmd.set_defaults(run=_train)
 
     average_cmd = commands.add_parser("average", help="one policy from the mean weights of a run's epoch checkpoints")
-    average_cmd.add_argument("policies", nargs="+", type=Path, help="saved policies of one run (e.g. OUT.e90 ... OUT.e100)")
-    average_cmd.add_argument("--out", type=Path, required=True, help="where to save the average, without suffix")
+    average_cmd.add_argument("policies", nargs="+", type=path, help="saved policies of one run (e.g. OUT.e90 ... OUT.e100)")
+    average_cmd.add_argument("--out", type=path, required=True, help="where to save the average, without suffix")
     average_cmd.set_defaults(run=_average)
 
     eval_cmd = commands.add_parser("eval", help="success rate of a saved policy on its environment")
-    eval_cmd.add_argument("--policy", type=Path, required=True)
+    eval_cmd.add_argument("--policy", type=path, required=True)
     eval_cmd.add_argument("--episodes", type=positive_int, default=100)
     eval_cmd.add_argument("--lever-source", choices=LEVER_SOURCES)
     eval_cmd.add_argument("--env-module", default=ENV_MODULE,
@@ -174,5 +174,5 @@ def add_commands(commands) -> None:
                                f"own file is never asked which module to import)")
     eval_cmd.add_argument("--env-option", action="append", help="KEY=VALUE overriding the recorded options")
     eval_cmd.add_argument("--seed", type=seed, default=0)
-    eval_cmd.add_argument("--json", type=Path)
+    eval_cmd.add_argument("--json", type=path)
     eval_cmd.set_defaults(run=_eval)

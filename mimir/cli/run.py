@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mimir.cli.common import add_fields, dataclass_from, positive_int, write_json
+from mimir.cli.common import add_fields, dataclass_from, path, positive_int, write_json
 from mimir.gui import SCREENSHOT_TICKS
 from mimir.session import AGENTS, SessionOptions
 from models.errors import InvalidValue
@@ -90,7 +90,7 @@ def _recover(args: argparse.Namespace) -> int:
 def add_commands(commands) -> None:
     demo = commands.add_parser("demo", help="the cooperation challenge on the simulated rig, scripted operator")
     add_fields(demo, SessionOptions, SESSION_HELP, SESSION_CHOICES)
-    demo.add_argument("--json", type=Path, help="write the summary here")
+    demo.add_argument("--json", type=path, help="write the summary here")
     demo.add_argument("--gui", action="store_true", help="show the run in the operator panel (needs a display)")
     demo.set_defaults(run=_demo)
 
@@ -99,20 +99,20 @@ def add_commands(commands) -> None:
     panel.add_argument("--camera", default="scripted",
                        help="'scripted' (the demo's scripted operator), a webcam index, 'realsense', a video "
                             "file or an image folder")
-    panel.add_argument("--screenshot", type=Path, help="run --ticks ticks, save the panel as a PNG and exit")
+    panel.add_argument("--screenshot", type=path, help="run --ticks ticks, save the panel as a PNG and exit")
     panel.add_argument("--ticks", type=positive_int, default=SCREENSHOT_TICKS, help="ticks before the screenshot")
     panel.set_defaults(run=_panel)
 
     report_cmd = commands.add_parser("report", help="the figures of a run from its log")
-    report_cmd.add_argument("log", type=Path, help="a run log (run.mcap)")
-    report_cmd.add_argument("--out", type=Path, dest="out_folder",
+    report_cmd.add_argument("log", type=path, help="a run log (run.mcap)")
+    report_cmd.add_argument("--out", type=path, dest="out_folder",
                             help="folder for the PNGs and index.html (default: beside the log)")
     report_cmd.set_defaults(run=_report)
 
     log_cmd = commands.add_parser("log", help="run logs")
     log_parts = log_cmd.add_subparsers(dest="part", required=True)
     recover_cmd = log_parts.add_parser("recover", help="a killed run's log as a complete MCAP file")
-    recover_cmd.add_argument("log", type=Path, help="the run.mcap a killed run left")
-    recover_cmd.add_argument("--out", type=Path, dest="recovered_log",
+    recover_cmd.add_argument("log", type=path, help="the run.mcap a killed run left")
+    recover_cmd.add_argument("--out", type=path, dest="recovered_log",
                              help="where to write it (default LOG.recovered.mcap)")
     recover_cmd.set_defaults(run=_recover)

@@ -1,11 +1,12 @@
-"""`mimir vision calibrate`: camera intrinsics and the end-effector camera's mount."""
+"""`mimir vision calibrate`: camera intrinsics and the end-effector camera's mount;
+`mimir vision locate-lever-camera`: the fixed lever camera's pose in the world."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from mimir.cli.common import positive_int, seed
+from mimir.cli.common import path, positive_int, seed
 from models.errors import InvalidValue
 
 
@@ -31,12 +32,57 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _locate_lever_camera(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from models import scene
+    from vision.estimator import Intrinsics
+    from vision.lever_camera import calibrate_camera_pose, model_camera_pose
+
+    scene.check_lever_base_x(args.lever_x)
+    if (args.views is None) == (args.sim_views is None):
+        raise InvalidValue("give --views DIR (images and angles.json from the rig) or --sim-views N (rendered)")
+    intrinsics = Intrinsics.simulated(camera=scene.LEVER_CAMERA)
+    if args.views is not None:
+        from vision.lever_camera import load_views
+
+        views = load_views(args.views)
+    else:
+        from mimir.sim_vision import lever_camera_views
+
+        angles = np.random.default_rng(args.seed).uniform(-1.2, 1.2, args.sim_views)
+        views = lever_camera_views(list(angles), args.lever_x)
+    hinge = scene.lever_base_position()
+    hinge[0] = args.lever_x
+    pose, rms = calibrate_camera_pose(views, intrinsics, hinge)
+    model = model_camera_pose()
+    turn = np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ model[:3, :3]) - 1) / 2, -1.0, 1.0)))
+    print(f"{len(views)} views: camera at {', '.join(f'{v * 1e3:.1f}' for v in pose[:3, 3])} mm in the world, "
+          f"reprojection {rms:.2f} px rms; {np.linalg.norm(pose[:3, 3] - model[:3, 3]) * 1e3:.1f} mm and "
+          f"{turn:.2f} deg from where models/rig.xml puts it")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"camera_pose": pose.tolist(), "reprojection_px": rms, "lever_x": args.lever_x},
+                                   indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
 def add_commands(commands) -> None:
-    vision_cmd = commands.add_parser("vision", help="the end-effector camera")
+    vision_cmd = commands.add_parser("vision", help="the cameras: calibration")
     vision_commands = vision_cmd.add_subparsers(dest="vision", required=True)
     calibrate = vision_commands.add_parser("calibrate", help="camera intrinsics and the camera mount (hand-eye)")
-    calibrate.add_argument("--views", type=Path, help="folder of images with poses.json (joint angles per image)")
+    calibrate.add_argument("--views", type=path, help="folder of images with poses.json (joint angles per image)")
     calibrate.add_argument("--sim-views", type=positive_int, help="render this many views in the simulator instead")
     calibrate.add_argument("--seed", type=seed, default=0)
-    calibrate.add_argument("--out", type=Path, default=Path("runs/camera_calibration.json"))
+    calibrate.add_argument("--out", type=path, default=Path("runs/camera_calibration.json"))
     calibrate.set_defaults(run=_calibrate)
+    locate = vision_commands.add_parser("locate-lever-camera",
+                                        help="the fixed lever camera's pose, from views at potentiometer angles")
+    locate.add_argument("--views", type=path, help="folder of lever camera images with angles.json (rad per image)")
+    locate.add_argument("--sim-views", type=positive_int, help="render this many views in the simulator instead")
+    locate.add_argument("--lever-x", type=float, default=0.245, help="where the lever stands on its rail (m)")
+    locate.add_argument("--seed", type=seed, default=0)
+    locate.add_argument("--out", type=path, default=Path("runs/lever_camera.json"))
+    locate.set_defaults(run=_locate_lever_camera)

@@ -9,8 +9,8 @@ from models.errors import InvalidValue
 from sim.lever_pull import LeverPullEnv
 
 
-def test_a_vision_episode_starts_from_a_look_at_the_markers():
-    env = make_lever_pull(lever_source="vision")
+def test_an_end_effector_vision_episode_starts_from_a_look_at_the_markers():
+    env = make_lever_pull(lever_source="ee_vision")
     obs, _ = env.reset(seed=3, options={"lever_angle": -0.4, "goal": 0.2, "start_on_lever": False})
     assert env.sensor.tracker.seen_frames == 1 and obs["achieved_goal"][0] == pytest.approx(-0.4, abs=0.03)
     obs, _ = env.reset(seed=3, options={"lever_angle": 0.9, "goal": 0.2, "start_on_lever": False})
@@ -41,8 +41,9 @@ def test_gymnasium_makes_the_composed_env_and_sim_alone_refuses_the_vision_sourc
     env.reset(seed=0)
     env.step(np.zeros(4, dtype=np.float32))
     env.close()
-    with pytest.raises(InvalidValue, match="needs cameras"):
-        LeverPullEnv(lever_source="vision")
+    for source in ("vision", "ee_vision"):
+        with pytest.raises(InvalidValue, match="needs cameras"):
+            LeverPullEnv(lever_source=source)
     with pytest.raises(InvalidValue, match="true or false"):
         make_lever_pull(safety_filter="no")
 

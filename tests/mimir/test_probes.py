@@ -118,3 +118,11 @@ def test_a_negative_seed_is_one_line(capsys, tmp_path, argv):
     assert code == 2
     err = capsys.readouterr().err
     assert "whole number >= 0" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv", [["bench", "handover", "--run-dir", "run\x00"], ["demo", "--run-dir", "a\x00b"],
+                                  ["lever-sensor", "listen", "--key", "key\x00", "--bind", "127.0.0.1:0"]])
+def test_a_file_name_with_a_null_byte_is_one_line(capsys, argv):
+    # the CLI fuzz found a --run-dir with a null byte ending in a traceback from the run log
+    err = one_line(capsys, *argv)
+    assert "null byte" in err or "not a file name" in err

@@ -35,7 +35,7 @@ def test_drake_sees_the_collision_geometry(drake_rig):
 
 
 def test_marker_textures_are_what_opencv_draws():
-    for marker_id in markers.MARKER_IDS:
+    for marker_id in markers.TEXTURE_IDS:
         stored = cv2.cvtColor(cv2.imread(str(markers.texture_path(marker_id))), cv2.COLOR_BGR2RGB)
         np.testing.assert_array_equal(stored, markers.cube_texture(marker_id))
 

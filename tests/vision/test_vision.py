@@ -128,13 +128,15 @@ def test_calibrate_and_bench_commands_write_their_files(tmp_path):
     assert main(["bench", "vision", "--frames", "6", "--json", str(figures_path), "--png", str(tmp_path / "v.png"),
                  "--write-config", str(config)]) == 0
     figures = json.loads(figures_path.read_text())
-    for key in ("detection_rate", "angle_err_deg", "position_err_mm", "ms_per_frame"):
-        assert key in figures
-    assert set(figures["angle_err_deg"]) >= {"median", "p95", "max"}
+    for camera in ("lever_camera", "ee_camera"):
+        for key in ("detection_rate", "angle_err_deg", "position_err_mm", "ms_per_frame"):
+            assert key in figures[camera]
+        assert set(figures[camera]["angle_err_deg"]) >= {"median", "p95", "max"}
+    assert figures["lever_camera"]["during_grip"]["frames"] == 6
     from sim.lever_pull import LeverPullConfig
 
-    fitted = LeverPullConfig.from_toml(config).estimate
-    assert fitted.angle_sigma == pytest.approx(figures["estimate_noise_fit"]["angle_sigma"], abs=1e-6)
+    fitted = LeverPullConfig.from_toml(config).estimate  # fitted to the lever camera's errors
+    assert fitted.angle_sigma == pytest.approx(figures["lever_camera"]["estimate_noise_fit"]["angle_sigma"], abs=1e-6)
 
 
 def test_the_tracker_follows_a_held_handle_and_keeps_its_last_reading_otherwise(rendered):
@@ -197,9 +199,12 @@ def test_renders_are_spared_only_when_no_marker_can_show():
 def test_the_in_loop_benchmark_splits_the_steps_by_where_the_angle_came_from():
     from mimir.bench.vision import format_in_loop, in_loop
 
-    figures = in_loop(1, seed=0)  # starts on the lever at -32 deg, which the look sees
+    figures = in_loop(1, seed=0, source="ee_vision")  # starts on the lever at -32 deg, which the look sees
     shares = {name: f["share"] for name, f in figures["by_source"].items()}
     assert figures["started_unseen"] == 0.0 and sum(shares.values()) == pytest.approx(1.0)
     assert shares["grip"] > 0.1 and shares["stale"] > 0.1  # followed in hand, then kept after letting go
     assert figures["expert_success_rate"] == 1.0
     assert "from the grip" in format_in_loop(figures)
+    lever_camera = in_loop(1, seed=0, source="vision")
+    assert lever_camera["by_source"]["camera"]["share"] == 1.0 and lever_camera["expert_success_rate"] == 1.0
+    assert lever_camera["ms_per_env_step"] > 0 and lever_camera["ms_per_env_step_measured"] > 0
