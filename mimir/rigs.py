@@ -24,13 +24,20 @@ class Rig:
     close: Callable[[], None]
 
 
-def sim_rig(lever_x: float | None = None) -> Rig:
+def sim_rig(lever_x: float | None = None, lever_source: str = "measured") -> Rig:
+    """The simulated rig; its lever read by the potentiometer or, `lever_source` "vision", by the lever camera."""
     from sim.arm import SimArm
 
     arm = SimArm(lever_base_x=lever_x)
     arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
     arm.advance(0.3)
-    return Rig(arm, lambda: arm.lever_reading(LeverSource.MEASURED), lambda: arm.time, arm.advance,
+    read_lever = lambda: arm.lever_reading(LeverSource.MEASURED)  # noqa: E731
+    if lever_source == "vision":
+        from mimir.sim_vision import LeverCameraLever
+
+        camera = LeverCameraLever()
+        read_lever = lambda: camera.read(arm, None)  # noqa: E731
+    return Rig(arm, read_lever, lambda: arm.time, arm.advance,
                float(arm.lever_base[0]), lambda: arm.render(scene.OPERATOR_CAMERA, 320, 240), arm.close)
 
 
@@ -89,4 +96,4 @@ def open_rig(options) -> Rig:
                        options.lever_allow, options.key, options.insecure)
     if options.rig != "sim":
         raise InvalidValue(f"rig {options.rig!r} is not 'sim' or 'omx'")
-    return sim_rig(options.lever_x)
+    return sim_rig(options.lever_x, options.lever_source)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mimir.cli.common import add_fields, dataclass_from, path, positive_int, write_json
 from mimir.gui import SCREENSHOT_TICKS
-from mimir.session import AGENTS, SessionOptions
+from mimir.session import AGENTS, LOOP_LEVER_SOURCES, SessionOptions
 from models.errors import InvalidValue
 
 SESSION_HELP = {
@@ -20,6 +20,7 @@ SESSION_HELP = {
     "key": "the lever link's shared key file (mimir lever-sensor keygen); needed off loopback",
     "insecure": "take unauthenticated lever readings from off this machine",
     "lever_x": "the lever hinge's x in metres, within [0.23, 0.28]",
+    "lever_source": "what the loop reads the lever by: the potentiometer, or the fixed lever camera (simulated rig)",
     "agent": "who acts in AI control: the policy (models/policies/lever_pull, or --policy), the scripted "
              "expert, or auto: the policy if it was trained through the safety filter, else the expert",
     "policy": "a saved policy to use instead of the shipped one",
@@ -27,7 +28,7 @@ SESSION_HELP = {
     "seed": "the scripted operator's jitter",
     "run_dir": "where the run log (run.mcap) and report go (default runs/<command>-TIME)",
 }
-SESSION_CHOICES = {"rig": ("sim", "omx"), "agent": AGENTS}
+SESSION_CHOICES = {"rig": ("sim", "omx"), "agent": AGENTS, "lever_source": LOOP_LEVER_SOURCES}
 
 
 def _demo(args: argparse.Namespace) -> int:

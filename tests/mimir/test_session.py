@@ -122,3 +122,22 @@ def test_a_demo_on_an_arm_past_its_limit_brings_it_back_and_closes_everything(tm
     assert goal <= omx.UPPER[1]  # sent back inside its limit by the filter
     assert len(read_log(tmp_path / "run.mcap")["/tick"]) >= 8
     assert threading.active_count() == threads  # the lever link's receiver is gone too
+
+
+def test_the_simulated_rig_may_read_the_lever_by_the_lever_camera():
+    import math
+
+    from mimir.rigs import sim_rig
+    from models import LeverSource
+
+    rig = sim_rig(0.26, lever_source="vision")
+    rig.arm.reset(rig.arm.state().q, 0.019, -0.7, lever_base_x=0.26)
+    reading = rig.read_lever()
+    assert reading.source is LeverSource.VISION
+    assert abs(reading.angle - rig.arm.lever_angle()) < math.radians(0.3)
+    assert abs(reading.position[0] - 0.26) < 0.002
+    rig.close()
+    with pytest.raises(InvalidValue, match="potentiometer only"):
+        session_module.SessionOptions(rig="omx", port="/dev/ttyUSB0", lever_source="vision")
+    with pytest.raises(InvalidValue, match="lever source 'camera'"):
+        session_module.SessionOptions(lever_source="camera")
