@@ -30,13 +30,17 @@ class LeverSensor(Protocol):
 
 @dataclass(frozen=True)
 class EstimateNoise:
-    """How the `estimated` lever source errs: a stand-in for a camera's estimate."""
+    """How the `estimated` lever source errs: a stand-in for the lever camera's estimate. The defaults
+    are its bench on rendered frames (`mimir bench vision`, 2026-12-16: angle sigma 0.0011 rad, no
+    bias, 0.45 mm off, no frame missed in 600) with a real camera's margin: five times the noise
+    (sensor noise, motion blur of a turning handle), its pose calibration's error as bias (the lever
+    read through a located camera: within 0.3 deg and 2 mm), and one frame in fifty lost."""
 
-    angle_sigma: float = 0.02  # rad, per reading
-    angle_bias_sigma: float = 0.015  # rad, drawn once per episode
-    position_sigma: float = 0.003  # m, per reading and axis
-    position_bias_sigma: float = 0.005  # m, per episode and axis
-    dropout: float = 0.1  # chance a reading is lost and the previous one is kept
+    angle_sigma: float = 0.005  # rad, per reading
+    angle_bias_sigma: float = 0.005  # rad, drawn once per episode
+    position_sigma: float = 0.001  # m, per reading and axis
+    position_bias_sigma: float = 0.002  # m, per episode and axis
+    dropout: float = 0.02  # chance a reading is lost and the previous one is kept
 
     def __post_init__(self) -> None:
         check_fields(self, "estimate")

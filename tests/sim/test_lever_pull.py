@@ -130,7 +130,10 @@ def test_goals_are_drawn_in_range_and_away_from_the_start(env):
 
 
 def test_estimated_source_errs_and_sometimes_drops_out():
-    env = LeverPullEnv(lever_source="estimated")
+    from sim.lever_sources import EstimateNoise
+
+    noise = EstimateNoise(angle_sigma=0.02, angle_bias_sigma=0.0, dropout=0.2)
+    env = LeverPullEnv(lever_source="estimated", estimate=noise)
     env.reset(seed=5, options={"start_on_lever": False})
     errors, repeats, previous = [], 0, None
     for _ in range(60):
@@ -139,7 +142,7 @@ def test_estimated_source_errs_and_sometimes_drops_out():
         errors.append(seen - info["lever_angle"])
         repeats += previous == seen
         previous = seen
-    assert 0.005 < np.std(errors) < 0.1
+    assert 0.01 < np.std(errors) < 0.04  # 0.02 rad, less the dropped readings' repeats
     assert repeats > 0
 
 
