@@ -34,9 +34,11 @@ def observation_layout(env) -> dict:
     return layout
 
 
-def _paths(path: str | Path) -> tuple[Path, Path]:
+def policy_files(path: str | Path) -> tuple[Path, Path]:
     """NAME, NAME.pt or NAME.json -> (NAME.pt, NAME.json); a NAME with dots of its own (OUT.e12) keeps them."""
     path = Path(path)
+    if not path.name or path.name == "..":
+        raise InvalidValue(f"{str(path)!r} names a folder, not a policy: give its path as NAME, NAME.pt or NAME.json")
     stem = path.with_suffix("") if path.suffix in (".pt", ".json") else path
     return stem.parent / f"{stem.name}.pt", stem.parent / f"{stem.name}.json"
 
@@ -79,7 +81,7 @@ class Policy:
             raise InvalidValue("this policy does not fit the environment's observations: " + "; ".join(differences))
 
     def save(self, path: str | Path) -> tuple[Path, Path]:
-        weights, meta = _paths(path)
+        weights, meta = policy_files(path)
         weights.parent.mkdir(parents=True, exist_ok=True)
         tensors = {f"actor.{k}": v for k, v in self.actor.state_dict().items()}
         for name, value in (("obs_mean", self._obs_mean), ("obs_std", self._obs_std),
@@ -93,7 +95,7 @@ class Policy:
     def load(cls, path: str | Path) -> "Policy":
         """A saved policy; a missing, malformed or foreign file is one InvalidValue naming it (the
         weights are read as tensors only: a pickle never runs)."""
-        weights, meta_path = _paths(path)
+        weights, meta_path = policy_files(path)
         for file in (weights, meta_path):
             if not file.exists():
                 raise InvalidValue(f"no policy file {file}: give the path of a saved policy (NAME, NAME.pt or NAME.json)")

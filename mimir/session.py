@@ -67,11 +67,11 @@ class SessionOptions:
 def make_agent(model, choice: str, policy_path: Path | None):
     """The policy (shipped or given), or the scripted expert (planning with the rig's MuJoCo
     `model`); returns (agent, its name)."""
-    from agent.policy import SHIPPED, Policy
+    from agent.policy import SHIPPED, Policy, policy_files
     from sim.expert import ScriptedExpert
 
     path = policy_path or SHIPPED
-    have_policy = path.with_suffix(".pt").exists()
+    have_policy = policy_files(path)[0].exists()
     if choice == "policy" and not have_policy:
         raise InvalidValue(f"no policy at {path}.pt; train one with `mimir train` or use --agent expert")
     policy = Policy.load(path) if have_policy and choice != "expert" else None

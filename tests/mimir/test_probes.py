@@ -126,3 +126,10 @@ def test_a_file_name_with_a_null_byte_is_one_line(capsys, argv):
     # the CLI fuzz found a --run-dir with a null byte ending in a traceback from the run log
     err = one_line(capsys, *argv)
     assert "null byte" in err or "not a file name" in err
+
+
+@pytest.mark.parametrize("name", ["", ".", ".."])
+def test_a_folder_given_as_the_policy_is_one_line(capsys, tmp_path, name):
+    # the CLI fuzz found `panel --policy ''` ending in pathlib's "has an empty name"
+    err = one_line(capsys, "demo", "--policy", name, "--agent", "policy", "--run-dir", str(tmp_path))
+    assert "names a folder, not a policy" in err
