@@ -9,6 +9,7 @@ import io
 import os
 import signal
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
@@ -37,6 +38,21 @@ def _warm_up_torch() -> None:
 
 
 _warm_up_torch()
+
+
+@pytest.fixture(scope="module")
+def panel_warmed_up():
+    """One panel screenshot: PySide6 makes its enums on first use, and an interrupt inside that leaves
+    the attribute broken for every later example (seen: QPainter.RenderHint)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder, contextlib.redirect_stdout(io.StringIO()):
+        main(["panel", "--screenshot", f"{folder}/panel.png", "--ticks", "2", "--run-dir", folder])
+    from hmi.hand import Gesture
+    from hmi.panel import draw_workspace
+    from hmi.synthetic import POSES, landmarks
+
+    draw_workspace(np.zeros((48, 64, 3), np.uint8), landmarks(POSES[Gesture.GRIP], (0.5, 0.5), 0.5, 64, 48))
 
 RUN_SECONDS = 1.0
 MALFORMED = ["nan", "inf", "-inf", "-1", "0", "1e309", "2.5", "", "abc", "99999", "-0.0", '"no"', "true",
@@ -110,7 +126,7 @@ def in_a_scratch_folder(tmp_path, monkeypatch):
           derandomize=bool(os.environ.get("CI")), suppress_health_check=[HealthCheck.function_scoped_fixture])
 @example(argv=["bench", "agent", "--config", "", "--num-envs", "1"])  # a folder as the recipe: once a traceback
 @given(argv=command_lines())
-def test_any_command_line_ends_in_a_code_and_at_most_one_line(in_a_scratch_folder, argv):
+def test_any_command_line_ends_in_a_code_and_at_most_one_line(panel_warmed_up, in_a_scratch_folder, argv):
     err, out = io.StringIO(), io.StringIO()
     code = None
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
