@@ -63,11 +63,11 @@ class Policy:
         return np.clip((values - mean) / std, -self._clip_range, self._clip_range)
 
     def act(self, observation: dict) -> np.ndarray:
-        """The action for one dict observation, deterministic, no gradients."""
+        """The action for a dict observation (or a vector env's batch of them), deterministic, no gradients."""
         x = np.concatenate([self._normalise(observation["observation"], self._obs_mean, self._obs_std),
-                            self._normalise(observation["desired_goal"], self._goal_mean, self._goal_std)])
+                            self._normalise(observation["desired_goal"], self._goal_mean, self._goal_std)], axis=-1)
         for i, (weight, bias) in enumerate(self._layers):
-            x = weight @ x + bias
+            x = x @ weight.T + bias
             if i < len(self._layers) - 1:
                 x = np.maximum(x, 0.0)
         return np.tanh(x).astype(np.float32)

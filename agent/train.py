@@ -51,10 +51,14 @@ def make_envs(env_id: str, env_kwargs: dict, count: int):
     return gym.vector.AsyncVectorEnv(factories) if count > 1 else gym.vector.SyncVectorEnv(factories)
 
 
-def explore(agent: DDPG, rng: np.random.Generator, noise: float = 0.0, random_eps: float = 0.0):
-    """The agent's actions for a vector env's observations, with Gaussian noise and random actions."""
+def explore(agent: DDPG | Policy, rng: np.random.Generator, noise: float = 0.0, random_eps: float = 0.0):
+    """The agent's (or a policy's) actions for a vector env's observations, with Gaussian noise and
+    random actions."""
     def act(obs: dict) -> np.ndarray:
-        action = agent.act(obs["observation"], obs["desired_goal"])
+        if isinstance(agent, Policy):
+            action = np.asarray(agent.act(obs), dtype=np.float64)
+        else:
+            action = agent.act(obs["observation"], obs["desired_goal"])
         if noise or random_eps:
             action = np.clip(action + noise * rng.standard_normal(action.shape), -1.0, 1.0)
             random = rng.random(len(action)) < random_eps
@@ -157,7 +161,8 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
           progress: Callable[[dict], None] | None = None,
           on_epoch: Callable[[Policy, list[dict]], None] | None = None,
           state_dir: Path | None = None, resume: bool = False, expert: str | None = None,
-          until: float | None = None, budget_s: float = math.inf) -> tuple[Policy, list[dict]]:
+          until: float | None = None, budget_s: float = math.inf, ray_workers: int = 0,
+          ray_address: str | None = None) -> tuple[Policy, list[dict]]:
     """Train DDPG + HER; `on_epoch(policy, history)` runs after every test epoch (the CLI saves a
     checkpoint there, so a stopped run keeps its latest policy). With `state_dir`, the whole
     training state (networks, optimisers, normalizers, replay buffer, random state, history) is
@@ -165,7 +170,9 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     With `config.demo_episodes`, `expert` (MODULE:NAME, see load_expert) records them first; they
     are recorded again, identically, on resume. With `until`, training stops after the first epoch
     whose test success reaches it; with `budget_s`, after the first epoch that ends
-    past that much training time. Each epoch's record counts the training env steps so far."""
+    past that much training time. Each epoch's record counts the training env steps so far. With
+    `ray_workers`, the episodes (training and test) run on that many Ray actors (agent.ray_rollouts)
+    on the cluster at `ray_address` and this process only learns."""
     # these networks are small: one thread is faster than two fighting the env workers for the cores
     torch.set_num_threads(1)
     env_kwargs = dict(env_kwargs or {})
@@ -187,7 +194,16 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
             demo_buffer.store(episode)
             agent.obs_norm.update(episode["obs"])
     recording = time.perf_counter() - recording_began  # counted in the training time
-    envs = make_envs(env_id, env_kwargs, config.num_envs)
+    if ray_workers:
+        if config.episodes_per_cycle % ray_workers or config.test_episodes % ray_workers:
+            raise InvalidValue(f"episodes_per_cycle ({config.episodes_per_cycle}) and test_episodes "
+                               f"({config.test_episodes}) must be multiples of --workers ({ray_workers})")
+        from agent.ray_rollouts import RayRollouts  # the optional extra: only this mode needs Ray
+
+        envs = RayRollouts(env_id, env_kwargs, env_module, ray_workers, ray_address)
+    else:
+        envs = make_envs(env_id, env_kwargs, config.num_envs)
+    snapshot = lambda: _policy(agent, env_id, env_module, env_kwargs, layout, history, expert)  # noqa: E731
     buffer = None
     history: list[dict] = []
     first_epoch = 0
@@ -201,9 +217,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
             noise = config.noise_eps / (epoch + 1)
             stats = []
             for cycle in range(config.cycles):
-                for _ in range(config.episodes_per_cycle // config.num_envs):
-                    episode = rollout(envs, explore(agent, rng, noise, config.random_eps),
-                                      seed=int(rng.integers(2 ** 31)))
+                for episode in _cycle_episodes(envs, agent, snapshot, config, noise, rng):
                     if buffer is None:
                         horizon = episode["action"].shape[1]
                         buffer = EpisodeBuffer(config.buffer_episodes, horizon, dims, list(episode["info"]))
@@ -220,7 +234,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                 if progress:
                     progress({**(history[-1] if history else {}), "epoch": epoch + 1, "cycle": cycle + 1,
                               "elapsed": time.perf_counter() - began})
-            success = evaluate_agent(envs, agent, config.test_episodes, rng)
+            success = evaluate_agent(envs, agent, config.test_episodes, rng, snapshot)
             history.append({"epoch": epoch + 1, "test_success": success,
                             "mean_reward": float(np.mean([s[4] for s in stats])),
                             "mean_q": float(np.mean([s[2] for s in stats])),
@@ -272,7 +286,21 @@ def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: Her
     return buffer, progress["history"], int(progress["epoch"])
 
 
-def evaluate_agent(envs, agent: DDPG, episodes: int, rng: np.random.Generator) -> float:
+def _cycle_episodes(envs, agent: DDPG, snapshot: Callable[[], Policy], config: HerConfig, noise: float,
+                    rng: np.random.Generator):
+    """A cycle's exploring episodes: from the local vector env one batch at a time, or all at once
+    from the Ray workers (with the policy as it stands)."""
+    if not isinstance(envs, gym.vector.VectorEnv):
+        yield from envs.episodes(snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng)
+        return
+    for _ in range(config.episodes_per_cycle // config.num_envs):
+        yield rollout(envs, explore(agent, rng, noise, config.random_eps), seed=int(rng.integers(2 ** 31)))
+
+
+def evaluate_agent(envs, agent: DDPG, episodes: int, rng: np.random.Generator,
+                   snapshot: Callable[[], Policy] | None = None) -> float:
+    if not isinstance(envs, gym.vector.VectorEnv):  # the Ray workers, without exploration
+        return float(np.mean([e["success"] for e in envs.episodes(snapshot(), episodes, 0.0, 0.0, rng)]))
     outcomes = []
     while len(outcomes) < episodes:
         outcomes.extend(rollout(envs, explore(agent, rng), seed=int(rng.integers(2 ** 31)))["success"])

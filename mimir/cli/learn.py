@@ -102,7 +102,8 @@ def _train(args: argparse.Namespace) -> int:
         print(f"recording {config.demo_episodes} demonstrations of {args.expert} ...", file=sys.stderr, flush=True)
     policy, history = train(args.env, config, args.env_kwargs, args.env_module, progress, checkpoint,
                             state_dir=state_dir, resume=args.resume, expert=args.expert, until=args.until,
-                            budget_s=budget_s)
+                            budget_s=budget_s, ray_workers=args.workers if args.ray is not None else 0,
+                            ray_address=args.ray or None)
     print(file=sys.stderr)
     policy.meta["recipe"] = args.recipe_settings
     weights, meta = policy.save(args.out)
@@ -158,6 +159,11 @@ def add_commands(commands) -> None:
                            help="wall-clock budget: stop after the first epoch that ends past it")
     train_cmd.add_argument("--resume", action="store_true",
                            help="continue the run saved in OUT.state (to --epochs in all)")
+    train_cmd.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                           help="run the episodes on Ray workers: on the cluster at ADDRESS (e.g. 10.0.0.5:6379, or "
+                                "auto for the one this machine has joined), or without it on a new local one")
+    train_cmd.add_argument("--workers", type=positive_int, default=2,
+                           help="Ray rollout workers (with --ray); episodes_per_cycle and test_episodes must be multiples")
     train_cmd.set_defaults(run=_train)
 
     average_cmd = commands.add_parser("average", help="one policy from the mean weights of a run's epoch checkpoints")

@@ -65,7 +65,7 @@ SAFE_VALUES = {  # flags whose values reach a device or the network: only harmle
     "--lever-bind": ["127.0.0.1", "0.0.0.0", "abc"],
     "--camera": ["/nonexistent/folder", "99", "scripted"],
 }
-NEVER = {"--gui", "--help", "-h", "--resume"}  # an interactive window, help text, a run to resume
+NEVER = {"--gui", "--help", "-h", "--resume", "--ray"}  # an interactive window, help text, a run to resume, a cluster
 
 
 def leaves(top: argparse.ArgumentParser, prefix=()):
