@@ -100,6 +100,15 @@ def _vision(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ray(args: argparse.Namespace) -> int:
+    from mimir.bench.ray import benchmark, format_table
+
+    figures = benchmark(cycles=args.cycles, episode_steps=args.episode_steps, seed=args.seed)
+    print(format_table(figures))
+    write_json(args.json, figures)
+    return 0
+
+
 def _rig(args: argparse.Namespace) -> int:
     from mimir.bench.rig import benchmark, format_table
 
@@ -228,7 +237,12 @@ def add_commands(commands) -> None:
                        help="wall-clock budget per learner: each stops after the epoch that ends past it")
     agent.set_defaults(run=_agent)
 
-    for each in (sim, hmi, handover, vision, expert, safety):
+    ray_bench = benches.add_parser("ray", help="training env steps per second on 1 and 2 Ray workers against the local trainer")
+    ray_bench.add_argument("--cycles", type=positive_int, default=10)
+    ray_bench.add_argument("--episode-steps", type=positive_int, default=100)
+    ray_bench.set_defaults(run=_ray)
+
+    for each in (sim, hmi, handover, vision, expert, safety, ray_bench):
         each.add_argument("--seed", type=seed, default=0)
-    for each in (sim, hmi, handover, vision, rig, expert, safety, agent):
+    for each in (sim, hmi, handover, vision, rig, expert, safety, agent, ray_bench):
         each.add_argument("--json", type=path, help="write the figures to this JSON file")

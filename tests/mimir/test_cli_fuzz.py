@@ -78,7 +78,8 @@ def leaves(top: argparse.ArgumentParser, prefix=()):
     yield prefix, top
 
 
-LEAVES = sorted(leaves(parser()), key=lambda leaf: leaf[0])
+STARTS_A_CLUSTER = {("bench", "ray")}  # a Ray cluster per example would be the fuzz's whole run
+LEAVES = sorted((leaf for leaf in leaves(parser()) if leaf[0] not in STARTS_A_CLUSTER), key=lambda leaf: leaf[0])
 
 
 class StillRunning(BaseException):
