@@ -91,8 +91,12 @@ def tick_messages(tick: Tick, success: bool, estimate=None) -> dict[str, dict]:
 class RunLog:
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "wb")
+        except OSError as error:  # a folder the checks let pass but the system refuses (/proc, a full disk)
+            raise InvalidValue(f"cannot write the run log {self.path} ({error.strerror}); give --run-dir a folder "
+                               f"you can write in") from None
         self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE)
         self._writer.start(profile="", library="mimir")
         self._channels = {}

@@ -88,3 +88,12 @@ def test_a_killed_writer_loses_at_most_the_tick_it_was_writing(tmp_path):
     assert len(seeking) == len(streaming) == count >= len(TOPICS) * written
     assert [m.data for m in streaming] == [m.data for m in seeking]
     assert read_log(recovered) == read_log(path)  # nothing lost, nothing added
+
+
+def test_a_run_log_where_the_system_refuses_a_file_is_one_clear_error():
+    # the CLI fuzz found `bench hmi --run-dir /proc/x` ending in FileNotFoundError (root may "write" /proc)
+    from hmi.runlog import RunLog
+    from models.errors import InvalidValue
+
+    with pytest.raises(InvalidValue, match="cannot write the run log /proc/x/run.mcap"):
+        RunLog("/proc/x/run.mcap")
