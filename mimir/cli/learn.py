@@ -73,6 +73,16 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
     return args
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from mimir.sweep import format_summary, run_sweep
+
+    results = run_sweep(args.sweep, args.out, args.ray or None)
+    print(format_summary(results))
+    print(f"wrote each trial's policy, JSON and PNG in {args.out}, the summary in {args.out / 'summary.json'}")
+    write_json(args.json, results)
+    return 0
+
+
 def her_config(args: argparse.Namespace):
     return resolve(args).her
 
@@ -165,6 +175,14 @@ def add_commands(commands) -> None:
     train_cmd.add_argument("--workers", type=positive_int, default=2,
                            help="Ray rollout workers (with --ray); episodes_per_cycle and test_episodes must be multiples")
     train_cmd.set_defaults(run=_train)
+
+    sweep_cmd = commands.add_parser("sweep", help="seeds x settings of a training recipe as Ray tasks, resumable")
+    sweep_cmd.add_argument("sweep", type=path, help="the sweep file (TOML: recipe, seeds, [[settings]]; see mimir/sweep.py)")
+    sweep_cmd.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                           help="the Ray cluster's address (default: a new local one)")
+    sweep_cmd.add_argument("--out", type=path, default=Path("runs/sweep"), help="where each trial's files go")
+    sweep_cmd.add_argument("--json", type=path, help="write the summary here too")
+    sweep_cmd.set_defaults(run=_sweep)
 
     average_cmd = commands.add_parser("average", help="one policy from the mean weights of a run's epoch checkpoints")
     average_cmd.add_argument("policies", nargs="+", type=path, help="saved policies of one run (e.g. OUT.e90 ... OUT.e100)")

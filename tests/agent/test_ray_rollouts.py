@@ -64,3 +64,50 @@ def test_episodes_that_the_workers_cannot_share_evenly_are_refused():
                     layers=1)
     with pytest.raises(InvalidValue, match="multiples of --workers"):
         train("mimir/LeverPull-v0", odd, ENV_KWARGS, "mimir.envs", ray_workers=2)
+
+
+def test_a_sweep_trains_every_trial_on_ray_and_a_second_run_reads_the_done_ones_back(local_ray, tmp_path):
+    from mimir.cli import main
+
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text("""seeds = [1, 2]
+[[settings]]
+name = "tiny"
+[settings.lever_pull]
+max_episode_steps = 5
+[settings.her]
+epochs = 1
+cycles = 1
+batches = 1
+batch_size = 8
+test_episodes = 1
+num_envs = 1
+episodes_per_cycle = 1
+hidden = 8
+layers = 1
+""")
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep), "--ray", "--out", str(out)]) == 0
+    for seed in (1, 2):
+        for suffix in (".pt", ".json", ".png"):
+            assert (out / f"tiny-s{seed}{suffix}").exists()
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["trial"] for r in summary] == ["tiny-s1", "tiny-s2"] and all(r["epochs"] == 1 for r in summary)
+    stamp = (out / "tiny-s1.pt").stat().st_mtime_ns
+    assert main(["sweep", str(sweep), "--ray", "--out", str(out)]) == 0
+    assert (out / "tiny-s1.pt").stat().st_mtime_ns == stamp  # done: read back, not trained again
+
+
+def test_a_bad_sweep_file_is_one_clear_error(tmp_path):
+    from mimir.sweep import read_sweep
+    from models.errors import InvalidValue as Invalid
+
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text('seeds = [1, -2]\n')
+    with pytest.raises(Invalid, match="seeds must be a list of whole numbers"):
+        read_sweep(sweep)
+    sweep.write_text('seeds = [1]\n[[settings]]\nname = "a"\n[[settings]]\nname = "a"\n')
+    with pytest.raises(Invalid, match="setting names must differ"):
+        read_sweep(sweep)
