@@ -20,6 +20,17 @@ from agent.train import explore, import_env_module, make_envs, rollout
 from models.errors import InvalidValue
 
 
+def join_ray(address: str | None) -> None:
+    """Join the Ray cluster at `address` (None: a new local one), unless this process has already."""
+    if ray.is_initialized():
+        return
+    try:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    except (ConnectionError, ValueError, RuntimeError) as error:
+        raise InvalidValue(f"cannot join the Ray cluster at {address or 'a new local one'} ({error}); "
+                           f"start one with `ray start --head` and give its address to --ray") from None
+
+
 class RolloutWorker:
     """One Ray actor: an environment, episodes on request."""
 
@@ -47,12 +58,7 @@ class RayRollouts:
                  address: str | None = None):
         if workers < 1:
             raise InvalidValue(f"--workers must be at least 1, got {workers}")
-        if not ray.is_initialized():
-            try:
-                ray.init(address=address, include_dashboard=False, log_to_driver=False)
-            except (ConnectionError, ValueError, RuntimeError) as error:
-                raise InvalidValue(f"cannot join the Ray cluster at {address or 'a new local one'} ({error}); "
-                                   f"start one with `ray start --head` and give its address to --ray") from None
+        join_ray(address)
         actor = ray.remote(max_restarts=-1, max_task_retries=-1)(RolloutWorker)
         self.workers = [actor.remote(env_id, env_kwargs, env_module) for _ in range(workers)]
         ray.get([worker.pid.remote() for worker in self.workers])  # every env made before the first cycle

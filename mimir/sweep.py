@@ -94,15 +94,12 @@ def summarise(name: str, history: list[dict]) -> dict:
 def run_sweep(path: Path, out: Path, address: str | None = None) -> list[dict]:
     import ray
 
+    from agent.ray_rollouts import join_ray
+
     sweep = read_sweep(path)
     planned = trials(sweep)
     out.mkdir(parents=True, exist_ok=True)
-    if not ray.is_initialized():
-        try:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
-        except (ConnectionError, ValueError, RuntimeError) as error:
-            raise InvalidValue(f"cannot join the Ray cluster at {address or 'a new local one'} ({error}); start one "
-                               f"with `ray start --head` and give its address to --ray") from None
+    join_ray(address)
     task = ray.remote(num_cpus=1, max_retries=3)(run_trial)
     results = ray.get([task.remote(trial, sweep["training"], out.resolve()) for trial in planned])
     (out / "summary.json").write_text(json.dumps(results, indent=2) + "\n")
