@@ -55,6 +55,9 @@ def panel_warmed_up():
     draw_workspace(np.zeros((48, 64, 3), np.uint8), landmarks(POSES[Gesture.GRIP], (0.5, 0.5), 0.5, 64, 48))
 
 RUN_SECONDS = 1.0
+# an interrupt raised where Python swallows exceptions (a gc callback, a __del__) is lost and the
+# command runs on: the alarm repeats until the example ends, slowly enough not to cut its clean-up short
+REPEAT_SECONDS = 5.0
 MALFORMED = ["nan", "inf", "-inf", "-1", "0", "1e309", "2.5", "", "abc", "99999", "-0.0", '"no"', "true",
              "/proc/x", "/nonexistent/file", ".", "1,2", "KEY", "KEY=", "=1", "reward=5", "max_episode_steps=2.5",
              "min_goal_change=10", "lever_source=vision2", "127.0.0.1:99999", "localhost:0", "models/policies/none"]
@@ -131,7 +134,7 @@ def test_any_command_line_ends_in_a_code_and_at_most_one_line(panel_warmed_up, i
     err, out = io.StringIO(), io.StringIO()
     code = None
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
-        signal.setitimer(signal.ITIMER_REAL, RUN_SECONDS)
+        signal.setitimer(signal.ITIMER_REAL, RUN_SECONDS, REPEAT_SECONDS)
         try:
             code = main(argv)
         except SystemExit as exit:
