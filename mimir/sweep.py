@@ -92,13 +92,13 @@ def summarise(name: str, history: list[dict]) -> dict:
 
 
 def run_sweep(path: Path, out: Path, address: str | None = None) -> list[dict]:
+    sweep = read_sweep(path)  # a bad file is refused before Ray is even imported
+    planned = trials(sweep)
+    out.mkdir(parents=True, exist_ok=True)
     import ray
 
     from agent.ray_rollouts import join_ray
 
-    sweep = read_sweep(path)
-    planned = trials(sweep)
-    out.mkdir(parents=True, exist_ok=True)
     join_ray(address)
     task = ray.remote(num_cpus=1, max_retries=3)(run_trial)
     results = ray.get([task.remote(trial, sweep["training"], out.resolve()) for trial in planned])

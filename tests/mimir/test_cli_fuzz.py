@@ -19,7 +19,7 @@ from mimir.cli import main, parser
 # Everything the commands import, imported now: an interrupt that lands inside an import leaves a
 # half-made module behind for every later example.
 for _module in ("sympy.printing", "torch.utils._sympy.functions", "torch._dynamo", "torch.optim", "torch.distributions",
-                "stable_baselines3", "casadi", "cv2", "mediapipe",
+                "stable_baselines3", "casadi", "cv2", "mediapipe", "ray",
                 "PySide6.QtWidgets", "matplotlib.pyplot", "mimir.bench.agent", "mimir.bench.safety", "mimir.bench.sim",
                 "mimir.bench.vision", "mimir.bench.hmi", "mimir.bench.rig", "mimir.bench.expert", "mimir.gui",
                 "mimir.envs", "agent.train", "hmi.report", "hmi.camera", "hmi.tracking", "safety.reference",
