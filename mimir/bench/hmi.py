@@ -201,7 +201,7 @@ OPERATOR_PITCH = np.pi / 2  # rad: the tool tilted at most straight up or down
 
 
 def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tuple[float, float] = (-1.0, 1.0),
-             run_dir: Path | None = None) -> dict:
+             run_dir: Path | None = None, policy: Path | None = None) -> dict:
     """AI control from poses an operator may leave the arm in: random joints within the limits
     with the tool clear of the floor and the lever, pointing no further back than straight up or
     down (|pitch| <= 90 deg: the operator's tilt gestures, not a gripper folded back over the
@@ -229,7 +229,8 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
                 or clearance.clearances().closest()[0] < 0.03):
             continue
         goal = float(rng.uniform(*goal_range))
-        options = SessionOptions(agent=agent, goal_deg=float(np.degrees(goal)), run_dir=run_dir / f"pose-{len(results):03d}")
+        options = SessionOptions(agent=agent, policy=policy, goal_deg=float(np.degrees(goal)),
+                                 run_dir=run_dir / f"pose-{len(results):03d}")
         with Session(options, "bench-handover") as session:
             arm, loop = session.rig.arm, session.loop
             agent_name = session.agent_name

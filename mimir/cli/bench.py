@@ -60,7 +60,7 @@ def _hand_model(args: argparse.Namespace) -> int:
 def _handover(args: argparse.Namespace) -> int:
     from mimir.bench.hmi import handover
 
-    figures = handover(poses=args.poses, seed=args.seed, agent=args.agent, run_dir=args.run_dir)
+    figures = handover(poses=args.poses, seed=args.seed, agent=args.agent, run_dir=args.run_dir, policy=args.policy)
     for i, r in enumerate(figures["results"]):
         print(f"pose {i}: q {r['q']}, goal {math.degrees(r['goal']):+.1f} deg: "
               f"{'SUCCESS' if r['success'] else 'FAILED (' + r['phase'] + ')'}, final error "
@@ -189,6 +189,7 @@ def add_commands(commands) -> None:
 
     handover = benches.add_parser("handover", help="AI control from random poses an operator leaves")
     handover.add_argument("--poses", type=positive_int, default=20)
+    handover.add_argument("--policy", type=path, help="a saved policy for --agent policy (default: the shipped one)")
     handover.set_defaults(run=_handover)
     for loop_bench in (hmi, handover):
         loop_bench.add_argument("--agent", choices=AGENTS, default="auto")
