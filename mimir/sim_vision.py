@@ -149,7 +149,8 @@ class LeverCameraLever:
     """LeverPull's `vision` source: the fixed lever camera every step. Only the window of its frame
     that the marker can be in is rendered (LEVER_WINDOW, without shadows). A frame that shows no
     usable marker keeps the last reading, its timestamp saying how old; before any, the model's
-    nominal lever. Its uncertainty is the estimated model's bound until the camera's errors are fitted."""
+    nominal lever. Its uncertainty is the `estimated` source's bound, whose noise is this camera's
+    bench with a real camera's margin (sim.lever_sources.EstimateNoise)."""
 
     name = LeverSource.VISION.value
 
