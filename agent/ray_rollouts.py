@@ -72,9 +72,6 @@ class RayRollouts:
                 for worker in self.workers]
         return [episode for batch in ray.get(jobs) for episode in batch]
 
-    def pids(self) -> list[int]:
-        return ray.get([worker.pid.remote() for worker in self.workers])
-
     def close(self) -> None:
         for worker in self.workers:
             ray.kill(worker)

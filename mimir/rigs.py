@@ -24,7 +24,7 @@ class Rig:
     close: Callable[[], None]
 
 
-def sim_rig(lever_x: float | None = None, lever_source: str = "measured") -> Rig:
+def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASURED.value) -> Rig:
     """The simulated rig; its lever read by the potentiometer or, `lever_source` "vision", by the lever camera."""
     from sim.arm import SimArm
 
@@ -32,7 +32,7 @@ def sim_rig(lever_x: float | None = None, lever_source: str = "measured") -> Rig
     arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
     arm.advance(0.3)
     read_lever = lambda: arm.lever_reading(LeverSource.MEASURED)  # noqa: E731
-    if lever_source == "vision":
+    if lever_source == LeverSource.VISION.value:
         from mimir.sim_vision import LeverCameraLever
 
         camera = LeverCameraLever()

@@ -17,12 +17,12 @@ from hmi.ai import AiControl
 from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick, state_name, visited
 from hmi.runlog import RunLog
 from mimir.rigs import Rig, open_rig
-from models import task
+from models import LeverSource, task
 from models.errors import InvalidValue, check_fields
 from safety.filter import SafetyFilter, agent_filter
 
 AGENTS = ("auto", "policy", "expert")  # who acts in AI control
-LOOP_LEVER_SOURCES = ("measured", "vision")  # the potentiometer, the lever camera
+LOOP_LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.VISION.value)  # the potentiometer, the lever camera
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ class SessionOptions:
     key: Path | None = None  # the lever link's shared key (mimir lever-sensor keygen)
     insecure: bool = False  # take unauthenticated lever readings from off this machine
     lever_x: float | None = None  # m, the lever hinge's x on the rig
-    lever_source: str = "measured"  # what the loop reads the lever by: the potentiometer or the lever camera
+    lever_source: str = LeverSource.MEASURED.value  # what the loop reads the lever by: the potentiometer or the lever camera
     agent: str = "auto"
     policy: Path | None = None  # a saved policy instead of the shipped one
     goal_deg: float = -45.0
@@ -53,7 +53,7 @@ class SessionOptions:
             raise InvalidValue("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
         if self.lever_source not in LOOP_LEVER_SOURCES:
             raise InvalidValue(f"lever source {self.lever_source!r} is not one of {', '.join(LOOP_LEVER_SOURCES)}")
-        if self.rig == "omx" and self.lever_source != "measured":
+        if self.rig == "omx" and self.lever_source != LeverSource.MEASURED.value:
             raise InvalidValue("the real rig reads the lever by its potentiometer only: the lever camera's driver is "
                                "not built yet; leave --lever-source measured")
         if self.agent not in AGENTS:

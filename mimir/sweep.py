@@ -65,10 +65,11 @@ def trials(sweep: dict) -> list[dict]:
 
 def run_trial(trial: dict, training: dict, out: Path) -> dict:
     """One trial, resumed from its state if it has one; its summary. Runs in a Ray task."""
+    from agent.policy import policy_files
     from agent.train import plot_history, train
 
     policy_path = out / trial["name"]
-    meta = policy_path.with_name(policy_path.name + ".json")
+    weights, meta = policy_files(policy_path)
     if meta.exists():
         history = json.loads(meta.read_text()).get("history", [])
         if len(history) >= trial["config"].epochs:
@@ -77,7 +78,7 @@ def run_trial(trial: dict, training: dict, out: Path) -> dict:
 
     def checkpoint(policy, history: list[dict]) -> None:
         policy.save(policy_path)
-        plot_history(history, policy_path.with_name(policy_path.name + ".png"))
+        plot_history(history, weights.with_suffix(".png"))
 
     _, history = train(training["env"], trial["config"], trial["env_kwargs"], training["env_module"], None, checkpoint,
                        state_dir=state, resume=(state / "progress.json").exists(), expert=training["expert"])

@@ -195,12 +195,16 @@ class SimArm:
     # --- cameras -------------------------------------------------------------------------
     def render(self, camera: str = scene.EE_CAMERA, width: int = 640, height: int = 480) -> np.ndarray:
         """An RGB image (height x width x 3, uint8) from a named camera; needs MUJOCO_GL=egl headless."""
+        renderer = self._renderer(width, height)
+        renderer.update_scene(self.data, camera=camera, scene_option=self._camera_view)
+        return renderer.render()
+
+    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
+        """One renderer (one GL context) per image size, made on first use."""
         key = (width, height)
         if key not in self._renderers:
             self._renderers[key] = mujoco.Renderer(self.model, height, width)
-        renderer = self._renderers[key]
-        renderer.update_scene(self.data, camera=camera, scene_option=self._camera_view)
-        return renderer.render()
+        return self._renderers[key]
 
     def render_window(self, camera: str, window: tuple[int, int], frame_height: int = 480,
                       shadows: bool = False) -> np.ndarray:
@@ -214,10 +218,7 @@ class SimArm:
         fovy = float(self.model.cam_fovy[cam])
         self.model.cam_fovy[cam] = math.degrees(2.0 * math.atan(math.tan(math.radians(fovy) / 2.0) * height / frame_height))
         try:
-            key = (width, height)
-            if key not in self._renderers:
-                self._renderers[key] = mujoco.Renderer(self.model, height, width)
-            renderer = self._renderers[key]
+            renderer = self._renderer(width, height)
             renderer.update_scene(self.data, camera=camera, scene_option=self._camera_view)
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = shadows

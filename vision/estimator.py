@@ -63,6 +63,11 @@ def transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     return frame
 
 
+def rotation_between(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle (rad) of the rotation taking frame `a` to frame `b` (4x4 or 3x3)."""
+    return math.acos(float(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def model_mount() -> np.ndarray:
     """H_EF^C from the rig model: the OpenCV camera frame (x right, y down, z forward) in the tool
     frame. MuJoCo's camera looks along -Z with Y up: OpenCV's turned half a turn about X."""

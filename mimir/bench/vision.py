@@ -23,8 +23,6 @@ from sim.arm import SimArm
 from vision.estimator import LeverEstimator
 from vision.lever_camera import LeverCameraEstimator
 
-CAMERAS = ("lever", "ee")
-
 
 def vary(image: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
     """Sensor noise and blur on a rendered frame."""

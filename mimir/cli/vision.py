@@ -38,7 +38,7 @@ def _locate_lever_camera(args: argparse.Namespace) -> int:
     import numpy as np
 
     from models import scene
-    from vision.estimator import Intrinsics
+    from vision.estimator import Intrinsics, rotation_between
     from vision.lever_camera import calibrate_camera_pose, model_camera_pose
 
     scene.check_lever_base_x(args.lever_x)
@@ -58,7 +58,7 @@ def _locate_lever_camera(args: argparse.Namespace) -> int:
     hinge[0] = args.lever_x
     pose, rms = calibrate_camera_pose(views, intrinsics, hinge)
     model = model_camera_pose()
-    turn = np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ model[:3, :3]) - 1) / 2, -1.0, 1.0)))
+    turn = np.degrees(rotation_between(pose, model))
     print(f"{len(views)} views: camera at {', '.join(f'{v * 1e3:.1f}' for v in pose[:3, 3])} mm in the world, "
           f"reprojection {rms:.2f} px rms; {np.linalg.norm(pose[:3, 3] - model[:3, 3]) * 1e3:.1f} mm and "
           f"{turn:.2f} deg from where models/rig.xml puts it")

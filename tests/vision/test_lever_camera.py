@@ -10,6 +10,7 @@ from mimir.sim_vision import LEVER_WINDOW, lever_camera_views, window_offset
 from models import markers, omx, scene
 from models.errors import InvalidValue
 from sim.arm import SimArm
+from vision.estimator import rotation_between
 from vision.lever_camera import (
     CalibrationView,
     LeverCameraEstimator,
@@ -104,7 +105,7 @@ def test_the_cameras_pose_is_found_from_views_at_potentiometer_angles():
     guess[:3, 3] += [0.01, -0.02, 0.01]  # start the solve 2.4 cm off
     pose, rms = calibrate_camera_pose(views, LeverCameraEstimator().intrinsics, hinge, guess=guess)
     truth = model_camera_pose()
-    turn = math.degrees(math.acos(np.clip((np.trace(pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1.0, 1.0)))
+    turn = math.degrees(rotation_between(pose, truth))
     assert rms < 0.5 and turn < 0.5
     assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.006  # 3.7 mm here: a 40 mm marker's scale at 0.45 m
     calibrated = LeverCameraEstimator(camera_pose=pose)

@@ -8,7 +8,7 @@ from mimir.sim_vision import place_in_view, rendered_views
 from models import scene
 from sim.arm import SimArm
 from vision.calibration import calibrate_intrinsics, calibrate_mount
-from vision.estimator import Intrinsics, LeverEstimator, column_angle, model_mount
+from vision.estimator import Intrinsics, LeverEstimator, column_angle, model_mount, rotation_between
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +109,7 @@ def test_hand_eye_recovers_the_mount(calibration_views):
     views, truth = calibration_views
     mount = calibrate_mount(views, truth)
     expected = model_mount()
-    angle = math.degrees(np.arccos(np.clip((np.trace(mount[:3, :3].T @ expected[:3, :3]) - 1) / 2, -1, 1)))
+    angle = math.degrees(rotation_between(mount, expected))
     assert angle < 0.5
     assert np.linalg.norm(mount[:3, 3] - expected[:3, 3]) < 0.002
 
