@@ -30,6 +30,9 @@ before it is trusted. If the QP is infeasible or the solver
 fails, the filter applies the next step of the last certified plan (or holds still): it never
 passes an uncertified command.
 
+A step's arithmetic on these few-element arrays runs compiled (safety.kernels): in NumPy calls it
+cost several times Drake's distance query.
+
 The filter certifies set points, the positions the servos are told to go to: it tracks the set
 point it last let through and falls back to the measured joints when the two disagree by more than
 `resync_tolerance` (after a reset, or when something held the arm).
@@ -51,6 +54,7 @@ import scipy.sparse as sparse
 
 from models import ArmState, Command, LeverReading, lever, omx, scene, task
 from models.errors import InvalidValue, check_fields
+from safety import kernels
 from safety.commands import SERVO_SPEED
 from safety.model import SafetyModel
 
@@ -64,6 +68,7 @@ UNREACHABLE_MARGIN = 1e-9  # m or rad: a row this close to reachable is kept
 # limit); farther is outside, and the filter sends it back
 LIMIT_TOLERANCE = 0.01
 MAX_RECOVERY = 30.0  # s at most for the move back inside the limits (the servos' longest profiled move)
+ARM_CHAIN = np.array([omx.BASE_X, omx.D1, omx.A2, omx.UPPER_ARM_OFFSET, omx.A3, omx.A4])  # as kernels.tool_rows takes it
 HANDLE = scene.Touches.LEVER_HANDLE.value  # the geometry that may be nearer by the lever reading's uncertainty
 
 
@@ -127,7 +132,6 @@ class SafetyFilter:
         self.movable = np.array(movable, dtype=bool)
         self.active = np.flatnonzero(self.movable)  # the QP's variables are these joints only
         self._layout = _Layout(self.config, len(self.active))
-        self._steps_into_plan = np.arange(self.config.horizon)[:, None]
         self._solver: osqp.OSQP | None = None
         self._handle_slack = 0.0  # m more than d_safe kept from the lever handle: its angle's uncertainty
         self.reset()
@@ -171,19 +175,20 @@ class SafetyFilter:
     def _filter(self, state: ArmState, command: Command) -> tuple[Command, SafetyReport]:
         began = time.perf_counter()
         _check(state, command)
-        command = replace(command, gripper=float(np.clip(command.gripper, *omx.GRIPPER_RANGE)))
-        if not omx.within_limits(np.asarray(state.q, dtype=float), -LIMIT_TOLERANCE):
-            return self._back_inside(state, command, began)
-        nominal = np.where(self.movable, np.asarray(command.dq, dtype=float), 0.0)  # joints it may not move stay put
-        q0 = self._start(state)
+        gripper = min(max(float(command.gripper), omx.GRIPPER_RANGE[0]), omx.GRIPPER_RANGE[1])
         measured = np.asarray(state.q, dtype=float)
+        if not omx.within_limits(measured, -LIMIT_TOLERANCE):
+            return self._back_inside(state, replace(command, gripper=gripper), began)
+        requested = np.where(self.movable, np.asarray(command.dq, dtype=float), 0.0)  # joints it may not move stay put
+        q0 = self._start(measured)
         self._last_step = np.where(self.movable, np.asarray(state.dq, dtype=float) * command.duration, 0.0)
-        requested = nominal
-        nominal, pushed = self._back_off_end_stops(q0, measured, nominal, command.duration)
+        nominal, pushed = kernels.back_off_end_stops(q0, measured, requested, self.movable,
+                                                     self.config.velocity_limit * command.duration, omx.LOWER,
+                                                     omx.UPPER, self.config.limit_margin, SOLVER_SLACK)
         # while a load holds a joint near its end stop, no other set point may lead its joint by more
         # than it does now: the arm pushes no harder on whatever holds it
         max_lag = np.where(pushed | ~pushed.any(), self.config.max_lag, 0.0)
-        self.model.set_arm(q0, float(np.clip(state.gripper, *omx.GRIPPER_RANGE)))
+        self.model.set_arm(q0, min(max(float(state.gripper), omx.GRIPPER_RANGE[0]), omx.GRIPPER_RANGE[1]))
         problem = self._constraints(q0, measured, command.duration, max_lag)
         plan, backup, infeasible = self._certified_plan(problem, nominal, command.duration)
         step = plan[0]
@@ -194,7 +199,7 @@ class SafetyFilter:
         report = SafetyReport(
             intervened=delta > 1e-6, delta_norm=delta, min_clearance=closest, closest_pair=pair,
             solve_time=time.perf_counter() - began, backup_used=backup, infeasible=infeasible)
-        return replace(command, dq=step, setpoint=self._setpoint.copy()), report
+        return replace(command, dq=step, gripper=gripper, setpoint=self._setpoint.copy()), report
 
     def _back_inside(self, state: ArmState, command: Command, began: float) -> tuple[Command, SafetyReport]:
         """The arm is outside its joint limits (a load forced it, or a reading is wrong): send it
@@ -209,39 +214,20 @@ class SafetyFilter:
                               backup_used=False, infeasible=False, outside_limits=True)
         return replace(command, dq=inside - q, duration=duration, setpoint=inside), report
 
-    def _start(self, state: ArmState) -> np.ndarray:
-        q = np.asarray(state.q, dtype=float)
-        if self._setpoint is None or np.abs(self._setpoint - q).max() > self.config.resync_tolerance:
-            self._setpoint = q.copy()
+    def _start(self, measured: np.ndarray) -> np.ndarray:
+        if self._setpoint is None or np.abs(self._setpoint - measured).max() > self.config.resync_tolerance:
+            self._setpoint = measured.copy()
             self._plan = None
         return self._setpoint
-
-    def _back_off_end_stops(self, q0: np.ndarray, measured: np.ndarray, nominal: np.ndarray,
-                            dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """A load that pushes a joint past its set point after the set point reached its limit holds the
-        joint nearer its end stop than the margin: command that set point back (at most at full speed).
-        (The nominal so backed off, and which joints are so pushed.)"""
-        speed = self.config.velocity_limit * dt
-        low, high = setpoint_limits(q0, measured, self.config.limit_margin)
-        rise, fall = low - q0, high - q0  # rise > 0: the set point must rise; fall < 0: it must fall
-        if rise.max() <= SOLVER_SLACK and fall.min() >= -SOLVER_SLACK:
-            return nominal, np.zeros(JOINTS, dtype=bool)  # every set point inside its limits: the usual case
-        rise, fall = np.where(rise > SOLVER_SLACK, rise, 0.0), np.where(fall < -SOLVER_SLACK, fall, 0.0)
-        backed = np.where(rise > 0, np.maximum(nominal, np.minimum(rise, speed)), nominal)
-        backed = np.where(fall < 0, np.minimum(backed, np.maximum(fall, -speed)), backed)
-        pushed = self.movable & ((rise > 0) | (fall < 0))
-        if pushed.any():  # the other joints yield to the load: their set points go to where they are
-            backed = np.where(pushed, backed, np.clip(measured - q0, -speed, speed))
-        return np.where(self.movable, backed, nominal), pushed
 
     def _certified_plan(self, problem: "_Problem", nominal: np.ndarray, dt: float
                         ) -> tuple[np.ndarray, bool, bool]:
         """(plan of increments, N x 4; backup used; QP infeasible)."""
-        for first in self._quick_candidates(nominal, dt):
-            quick = self._then_stop(first, dt)
-            if quick is not None and problem.satisfied(np.cumsum(quick[:, self.active], axis=0).ravel(),
-                                                       self.config.tolerance):
-                return quick, False, False
+        speed = np.where(self.movable, self.config.velocity_limit * dt, 0.0)
+        quick, passes = kernels.quick_plan(nominal, self._last_step, speed, problem.change_bound, self.config.horizon,
+                                           self.active, *problem.rows, self.config.tolerance)
+        if passes:
+            return quick, False, False
         solution, solved = self._solve(problem, nominal)
         if not solved and problem.demands_recovery:
             problem = problem.relaxed()
@@ -252,28 +238,7 @@ class SafetyFilter:
 
     def increments(self, offsets: np.ndarray) -> np.ndarray:
         """The plan's joint increments (N x 4) from the QP's stacked offsets of the active joints."""
-        positions = np.zeros((self.config.horizon, JOINTS))
-        positions[:, self.active] = offsets.reshape(self.config.horizon, -1)
-        return np.diff(positions, axis=0, prepend=np.zeros((1, JOINTS)))
-
-    def _quick_candidates(self, nominal: np.ndarray, dt: float) -> list[np.ndarray]:
-        """The nominal step, and the nominal held to the velocity and acceleration limits. When no
-        pair or position limit binds, the second is the QP's own first step (the limits on d_1 are a
-        box, and every later step wants the same direction), so it can pass without a solve."""
-        speed = np.where(self.movable, self.config.velocity_limit * dt, 0.0)
-        change = self._acceleration_bound(dt)
-        limited = _clip(_clip(nominal, self._last_step - change, self._last_step + change), -speed, speed)
-        if np.array_equal(limited, nominal):
-            return [nominal]
-        if np.abs(limited - nominal).max() > 3 * self.config.tolerance:
-            return [limited]  # the nominal breaks a limit by more than the check allows (of two clips): it cannot pass
-        return [nominal, limited]
-
-    def _then_stop(self, first: np.ndarray, dt: float) -> np.ndarray | None:
-        """`first`, then braking as hard as the acceleration limit allows; None if no stop in time."""
-        braked = self._steps_into_plan * self._acceleration_bound(dt)
-        plan = np.sign(first) * np.maximum(np.abs(first) - braked, 0.0)
-        return plan if not plan[-1].any() else None
+        return kernels.plan_increments(offsets, self.active, JOINTS)
 
     def _backup(self) -> np.ndarray:
         if self._plan is None:
@@ -293,7 +258,7 @@ class SafetyFilter:
         max_lag = np.full(JOINTS, cfg.max_lag) if max_lag is None else max_lag
         clearances = self.model.clearances(nearest=cfg.max_pairs)
         a = self.active
-        faces_handle = np.array([faces == HANDLE for _, faces in clearances.pairs], dtype=bool)
+        faces_handle = clearances.facing(HANDLE)
         floor = cfg.d_safe + self._handle_slack * faces_handle
         tool_margin, tool_gradient = _tool_constraints(q0, cfg)
         return _Problem(self._layout, a, q0, measured, max_lag[a], np.full(len(a), cfg.velocity_limit * dt),
@@ -302,10 +267,9 @@ class SafetyFilter:
 
     def _solve(self, problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:
         """(the QP's offsets, solved)."""
-        q = self._layout.linear_cost(nominal[self.active])
         if self.config.solver == "daqp":
-            return _solve_daqp(self._layout, problem, q)
-        return self._solve_osqp(problem, q)
+            return _solve_daqp(self._layout, problem, nominal[self.active])
+        return self._solve_osqp(problem, self._layout.linear_cost(nominal[self.active]))
 
     def _solve_osqp(self, problem: "_Problem", q: np.ndarray) -> tuple[np.ndarray, bool]:
         layout = self._layout
@@ -322,26 +286,17 @@ class SafetyFilter:
         return (np.asarray(result.x) if solved else np.zeros(layout.n)), solved
 
 
-def _solve_daqp(layout: "_Layout", problem: "_Problem", q: np.ndarray) -> tuple[np.ndarray, bool]:
+def _solve_daqp(layout: "_Layout", problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:
     """The QP by DAQP, in the scaled increments z (offsets e = C z, see _Layout), where the cost is
     |z|^2 / 2 + (C'q) z: the increment rows are DAQP's simple bounds, and its set-up (a Cholesky
     factor R of the Hessian, then A R^-1) is trivial on the identity: 13 us a call here, against 44 us
     on H. Rows that no plan within the increment limits can bring to their bound are left out (they
     cannot bind, and DAQP's time grows with its rows; rows of empty pair slots go with them)."""
-    n, steps = layout.n, layout.cfg.horizon
-    increments = slice(n, 2 * n)
-    reach = np.cumsum(problem.upper[increments].reshape(steps, -1), axis=0).ravel()  # |e| <= reach
-    span = np.abs(problem.A) @ reach  # how far each row's value can move from 0
-    can_bind = (problem.lower > -span - UNREACHABLE_MARGIN) | (problem.upper < span + UNREACHABLE_MARGIN)
-    can_bind[increments] = False  # the simple bounds
-    can_bind[2 * n:3 * n] = True  # the change rows
-    rows = np.flatnonzero(can_bind)
-    scale = layout.increment_scale
-    upper = np.minimum(np.concatenate([problem.upper[increments] * scale, problem.upper[rows]]), DAQP_INFINITY)
-    lower = np.maximum(np.concatenate([problem.lower[increments] * scale, problem.lower[rows]]), -DAQP_INFINITY)
-    z, _, exitflag, _ = daqp.solve(layout.identity, layout.C.T @ q, problem.A[rows] @ layout.C, upper, lower)
+    A, upper, lower = kernels.daqp_problem(problem.A, problem.lower, problem.upper, layout.C, layout.increment_scale,
+                                           layout.cfg.horizon, UNREACHABLE_MARGIN, DAQP_INFINITY)
+    z, _, exitflag, _ = daqp.solve(layout.identity, layout.scaled_cost_of_nominal @ nominal, A, upper, lower)
     solved = exitflag == DAQP_OPTIMAL
-    return (layout.C @ z if solved else np.zeros(n)), solved
+    return (layout.C @ z if solved else np.zeros(layout.n)), solved
 
 
 def agent_filter(lever_base_x: float, action_scale: float = task.ACTION_SCALE, period: float = task.CONTROL_PERIOD,
@@ -364,48 +319,42 @@ def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray
 def _check(state: ArmState, command: Command) -> None:
     """Shapes and finiteness of what the filter is given, each field named (Drake would otherwise
     stop the process on a NaN)."""
-    for name, values, size, what in (("state.q", state.q, JOINTS, "joint angles (rad)"),
-                                     ("state.dq", state.dq, JOINTS, "joint velocities (rad/s)"),
-                                     ("state.gripper", state.gripper, 0, "finger position (m)"),
-                                     ("command.dq", command.dq, JOINTS, "joint increments (rad)"),
-                                     ("command.gripper", command.gripper, 0, "finger position (m)"),
-                                     ("command.duration", command.duration, 0, "duration (s)")):
-        array = np.asarray(values)
-        if array.dtype.kind not in "biuf" or array.shape != ((size,) if size else ()) or \
-                not np.isfinite(array.astype(float)).all():
-            raise InvalidValue(f"the safety filter needs {name} as {size or 'a'} finite {what}, got {values!r}")
+    fields = (("state.q", state.q, JOINTS, "joint angles (rad)"),
+              ("state.dq", state.dq, JOINTS, "joint velocities (rad/s)"),
+              ("state.gripper", state.gripper, 0, "finger position (m)"),
+              ("command.dq", command.dq, JOINTS, "joint increments (rad)"),
+              ("command.gripper", command.gripper, 0, "finger position (m)"),
+              ("command.duration", command.duration, 0, "duration (s)"))
+    for name, values, size, what in fields:
+        if not _plainly_valid(values, size):
+            array = np.asarray(values)
+            if array.dtype.kind not in "biuf" or array.shape != ((size,) if size else ()) or \
+                    not np.isfinite(array.astype(float)).all():
+                raise InvalidValue(f"the safety filter needs {name} as {size or 'a'} finite {what}, got {values!r}")
     if command.duration <= 0:
         raise InvalidValue(f"the safety filter needs command.duration > 0 s, got {command.duration}")
 
 
-def _clip(values: np.ndarray, low, high) -> np.ndarray:
-    """np.clip without its dispatch overhead (a few microseconds a call on 4-vectors, in the hot path)."""
-    return np.minimum(np.maximum(values, low), high)
-
-
-def setpoint_limits(q0: np.ndarray, measured: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper) bounds for the set points q0: the margin inside each joint limit, and further in
-    by how far a load (the lever, the floor) holds a joint past its set point toward that limit, so
-    the joint itself keeps the margin off its end stop."""
-    return (omx.LOWER + margin + np.maximum(q0 - measured, 0.0),
-            omx.UPPER - margin - np.maximum(measured - q0, 0.0))
+def _plainly_valid(values, size: int) -> bool:
+    """The usual case, checked quickly: a finite float, or a float array of the size with a finite sum
+    (so every element finite). False sends the value to the full check."""
+    if size == 0:
+        return type(values) is float and math.isfinite(values)
+    return (type(values) is np.ndarray and values.dtype == np.float64 and values.shape == (size,)
+            and math.isfinite(values.sum()))
 
 
 def required_clearance(distance: np.ndarray, floor: np.ndarray | float, recovery: float) -> np.ndarray:
     """The distance each pair must keep at every step of the plan: its floor (d_safe), or, for a pair
     already inside it, where it is plus `recovery` of its shortfall."""
-    return np.where(distance < floor, distance + recovery * (floor - distance), floor)
+    distance = np.asarray(distance, dtype=float)
+    return kernels.required_clearance(distance, np.broadcast_to(np.asarray(floor, dtype=float), distance.shape).copy(),
+                                      recovery)
 
 
 def _tool_constraints(q0: np.ndarray, cfg: SafetyConfig) -> tuple[np.ndarray, np.ndarray]:
     """(margins h(q0) >= 0 wanted, gradients dh/dq) for ceiling, inner and outer cylinder."""
-    (x, y, z), jac = omx.tool_point_jacobian(q0)
-    radial = np.array([x - omx.BASE_X, y])
-    r = float(np.hypot(*radial))
-    dr = (radial @ jac[:2]) / max(r, 1e-9)
-    margins = np.array([cfg.ceiling - z, r - cfg.inner_radius, cfg.outer_radius - r])
-    gradients = np.vstack([-jac[2], dr, -dr])
-    return margins, gradients
+    return kernels.tool_rows(np.asarray(q0, dtype=float), ARM_CHAIN, cfg.ceiling, cfg.inner_radius, cfg.outer_radius)
 
 
 TOOL_ROWS = 3
@@ -429,10 +378,13 @@ class _Layout:
         self._difference = difference
         self.H = 2.0 * difference.T @ (self._weights[:, None] * difference)  # the cost's Hessian
         self.P = sparse.csc_matrix(self.H)
+        # the cost's linear term, -2 D' W (nominal at every step), as one matrix on the nominal
+        self._cost_of_nominal = -2.0 * difference.T @ (self._weights[:, None] * np.tile(eye, (steps, 1)))
         # H = R'R with R = diag(s) D, s = sqrt(2 w): in z = R e (increments scaled by s) the cost's
         # Hessian is the identity; e = C z, C = D^-1 diag(1/s) (D^-1 sums the increments up)
         self.increment_scale = np.sqrt(2.0 * self._weights)
         self.C = np.kron(np.tril(np.ones((steps, steps))), eye) / self.increment_scale
+        self.scaled_cost_of_nominal = self.C.T @ self._cost_of_nominal  # the linear term in z
         self.identity = np.eye(self.n)
         self.pair_rows = slice(3 * self.n, 3 * self.n + steps * cfg.max_pairs)
         self.tool_rows = slice(self.pair_rows.stop, self.pair_rows.stop + steps * TOOL_ROWS)
@@ -452,7 +404,7 @@ class _Layout:
         self.shape = pattern.shape
 
     def linear_cost(self, nominal: np.ndarray) -> np.ndarray:
-        return -2.0 * self._difference.T @ (self._weights * np.tile(nominal, self.cfg.horizon))
+        return self._cost_of_nominal @ nominal
 
     def values(self, dense: np.ndarray) -> np.ndarray:
         return dense[self._rows, self._cols]
@@ -469,46 +421,18 @@ class _Problem:
 
     def __init__(self, layout: _Layout, active, q0, measured, max_lag, step_bound, accel_bound, last_step, distance,
                  floor, gradient, tool, closest):
-        cfg, steps, m = layout.cfg, layout.cfg.horizon, layout.joints
+        cfg = layout.cfg
         self._layout = layout
         self.closest = closest
-        lower_limit, upper_limit = (limit[active] for limit in setpoint_limits(q0, measured, cfg.limit_margin))
-        q0, measured = q0[active], measured[active]
-        self._pairs = np.zeros((cfg.max_pairs, m))
-        pair_low = np.full(cfg.max_pairs, -np.inf)
-        self._pairs[:len(distance)] = gradient
-        lag = q0 - measured
-        pair_low[:len(distance)] = required_clearance(distance, floor, cfg.recovery) - distance  # grad . e_k >= this
-        self.demands_recovery = bool(np.any(distance < floor)) and cfg.recovery > 0
+        self.change_bound = accel_bound
         tool_margin, self._tool_gradient = tool
-        tool_low = np.minimum(0.0, tool_margin) - tool_margin
-
-        self.lower, self.upper = np.empty(layout.shape[0]), np.full(layout.shape[0], np.inf)
-        low, high = (bound[:layout.n].reshape(steps, m) for bound in (self.lower, self.upper))
-        low[:], high[:] = np.minimum(lower_limit, q0) - q0, np.maximum(upper_limit, q0) - q0
-        # following error: q_1 within max_lag of the measured joints, or at least no farther than now
-        low[0] = np.maximum(low[0], np.minimum(-max_lag - lag, 0.0))
-        high[0] = np.minimum(high[0], np.maximum(max_lag - lag, 0.0))
-        increments = slice(layout.n, 2 * layout.n)
-        self.upper[increments].reshape(steps, m)[:] = step_bound
-        self.upper[increments.stop - m:increments.stop] = 0.0  # the plan ends stopped
-        self.lower[increments] = -self.upper[increments]
-        changes = slice(2 * layout.n, 3 * layout.n)
-        self.lower[changes], self.upper[changes] = -accel_bound, accel_bound
-        self.lower[changes.start:changes.start + m] += last_step  # d_1 - d_0, d_0 the arm's present motion
-        self.upper[changes.start:changes.start + m] += last_step
-        self.lower[layout.pair_rows].reshape(steps, cfg.max_pairs)[:] = pair_low
-        self.lower[layout.tool_rows].reshape(steps, TOOL_ROWS)[:] = tool_low
+        self.lower, self.upper, self._pairs, self.demands_recovery = kernels.plan_bounds(
+            cfg.horizon, active, q0, measured, omx.LOWER, omx.UPPER, cfg.limit_margin, max_lag, step_bound, accel_bound,
+            last_step, distance, floor, cfg.recovery, gradient, cfg.max_pairs, tool_margin)
 
     @functools.cached_property
     def A(self) -> np.ndarray:
-        layout = self._layout
-        steps, m, pairs = layout.cfg.horizon, layout.joints, layout.cfg.max_pairs
-        A = layout.template.copy()
-        every = np.arange(steps)  # step k's pair and tool rows act on q_k alone: block diagonal
-        A[layout.pair_rows].reshape(steps, pairs, steps, m)[every, :, every, :] = self._pairs
-        A[layout.tool_rows].reshape(steps, TOOL_ROWS, steps, m)[every, :, every, :] = self._tool_gradient
-        return A
+        return kernels.plan_matrix(self._layout.template, self._layout.cfg.horizon, self._pairs, self._tool_gradient)
 
     def relaxed(self) -> "_Problem":
         """This problem with pairs closer than d_safe asked only to get no closer."""
@@ -519,16 +443,15 @@ class _Problem:
         relaxed.demands_recovery = False
         return relaxed
 
+    @property
+    def rows(self) -> tuple:
+        """(pair gradients, tool gradients, lower, upper): what a plan is checked against."""
+        return self._pairs, self._tool_gradient, self.lower, self.upper
+
     def values(self, offsets: np.ndarray) -> np.ndarray:
         """A @ offsets, row by row as A has them, from the rows' structure."""
-        positions = offsets.reshape(self._layout.cfg.horizon, self._layout.joints)
-        increments = positions.copy()
-        increments[1:] -= positions[:-1]
-        changes = increments.copy()
-        changes[1:] -= increments[:-1]
-        return np.concatenate([offsets, increments.ravel(), changes.ravel(), (positions @ self._pairs.T).ravel(),
-                               (positions @ self._tool_gradient.T).ravel()])
+        return kernels.plan_values(offsets, self._layout.cfg.horizon, self._pairs, self._tool_gradient)
 
     def satisfied(self, offsets: np.ndarray, tolerance: float) -> bool:
-        values = self.values(offsets)
-        return bool((values >= self.lower - tolerance).all() and (values <= self.upper + tolerance).all())
+        return kernels.plan_satisfied(offsets, self._layout.cfg.horizon, self._pairs, self._tool_gradient,
+                                      self.lower, self.upper, tolerance)

@@ -12,8 +12,11 @@ task) and pairs with no arm geometry in them are left out.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 from functools import lru_cache
+from operator import attrgetter
 
 import numpy as np
 from pydrake.geometry import CollisionFilterDeclaration, GeometrySet, Role
@@ -24,23 +27,37 @@ from pydrake.multibody.tree import FixedOffsetFrame, JacobianWrtVariable, Prisma
 from pydrake.systems.framework import DiagramBuilder
 
 from models import omx, scene
+from safety import kernels
 
 
 @dataclass(frozen=True)
 class Clearances:
-    """Signed distances (m) of the arm's geometry pairs and their gradients for joints 1-4."""
+    """Signed distances (m) of the arm's geometry pairs and their gradients for joints 1-4; each pair
+    by its geometries' rows in `names`, the arm's geometry first."""
 
-    pairs: list[tuple[str, str]]  # (arm geometry, what it faces)
+    arm_rows: np.ndarray  # (P,)
+    faced_rows: np.ndarray  # (P,): what each faces
     distance: np.ndarray  # (P,)
     gradient: np.ndarray  # (P, 4): d distance / d q
+    names: list[str]
+
+    @functools.cached_property
+    def pairs(self) -> list[tuple[str, str]]:
+        """(arm geometry, what it faces) by name."""
+        return [(self.names[i], self.names[j]) for i, j in zip(self.arm_rows, self.faced_rows)]
+
+    def facing(self, name: str) -> np.ndarray:
+        """Which pairs face the geometry `name`."""
+        return self.faced_rows == self.names.index(name)
 
     def closest(self) -> tuple[float, tuple[str, str] | None]:
-        if not self.pairs:
+        if not len(self.distance):
             return float("inf"), None
         i = int(np.argmin(self.distance))
-        return float(self.distance[i]), self.pairs[i]
+        return float(self.distance[i]), (self.names[self.arm_rows[i]], self.names[self.faced_rows[i]])
 
 
+_DISTANCE = attrgetter("distance")
 LEVER_BASE_JOINT = "lever_base_x"  # the prismatic joint the lever base stands on here
 
 
@@ -134,7 +151,7 @@ class SafetyModel:
         moved = [np.abs(self.plant.CalcJacobianSpatialVelocity(
             self.plant_context, JacobianWrtVariable.kQDot, body.body_frame(), np.zeros(3), world, world
         )[:3, self._arm_index]).sum(axis=0) > 0.5 for body in self._arm_bodies]
-        self._moved_by_or_not = np.array(moved + [np.zeros(4, dtype=bool)], dtype=float)  # (bodies + 1, 4)
+        self._moved_by = np.array(moved, dtype=float)  # (bodies, 4)
 
     def set_lever_base_x(self, x: float) -> None:
         """Stand the lever base at `x` (m, world) on the rig's rail."""
@@ -174,46 +191,26 @@ class SafetyModel:
         query = self.plant.get_geometry_query_input_port().Eval(self._context())
         found = query.ComputeSignedDistancePairwiseClosestPoints(self.influence)
         if not found:
-            return Clearances([], np.zeros(0), np.zeros((0, 4)))
-        distance = np.array([pair.distance for pair in found])
+            return Clearances(np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0), np.zeros((0, 4)), self._names)
         if nearest is not None:  # the rest need no closest points or gradients
-            order = np.argsort(distance)[:nearest]
-            found, distance = [found[i] for i in order], distance[order]
+            found = sorted(found, key=_DISTANCE)[:nearest]
+        distance = np.array([pair.distance for pair in found])
         row_of = self._row_of_id
-        a = np.array([row_of[pair.id_A.get_value()] for pair in found], dtype=int)
-        b = np.array([row_of[pair.id_B.get_value()] for pair in found], dtype=int)
-        p_a = np.array([pair.p_ACa for pair in found])
-        p_b = np.array([pair.p_BCb for pair in found])
+        geometry = np.array([row_of[pair.id_A.get_value()] for pair in found]
+                            + [row_of[pair.id_B.get_value()] for pair in found])
+        points = np.array([pair.p_ACa for pair in found] + [pair.p_BCb for pair in found])
         normal = np.array([pair.nhat_BA_W for pair in found])
-        gradient = self._gradients(normal, a, p_a, b, p_b)
-        for row in np.flatnonzero(~np.isfinite(gradient).all(axis=1)):
-            gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
+        gradient = kernels.pair_gradients(normal, points, geometry, self._slot, self._in_body, self._body_poses(),
+                                          self._joint_child, self._joint_origin_axis, self._moved_by)
+        a, b = geometry[:len(found)], geometry[len(found):]
+        if not math.isfinite(gradient.sum()):
+            for row in np.flatnonzero(~np.isfinite(gradient).all(axis=1)):
+                gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
         flip = self._slot[a] < 0  # name the arm geometry first
-        a, b = np.where(flip, b, a), np.where(flip, a, b)
-        return Clearances([(self._names[i], self._names[j]) for i, j in zip(a, b)], distance, gradient)
-
-    def _gradients(self, normal: np.ndarray, a: np.ndarray, p_a: np.ndarray, b: np.ndarray, p_b: np.ndarray
-                   ) -> np.ndarray:
-        """n . (J_A(p_A) - J_B(p_B)) for every pair (closest points p_A, p_B in their geometries'
-        frames). The column of revolute joint j (axis w_j through o_j) at a world point p of a body
-        it moves is w_j x (p - o_j), so n . column = (p x n) . w_j - n . (w_j x o_j). A scene
-        geometry's point (slot -1) is moved by no joint: the last row of `_moved_by_or_not`."""
-        count = len(normal)
-        geometry = np.concatenate([a, b])
-        slot = self._slot[geometry]
-        signed = np.concatenate([normal, -normal])  # B's points move the distance the other way
-        poses = self._body_poses()
-        to_world = poses[slot] @ self._in_body[geometry]  # each geometry's pose in the world
-        world = (to_world[:, :3, :3] @ np.concatenate([p_a, p_b])[:, :, None])[:, :, 0] + to_world[:, :3, 3]
-        joints = poses[self._joint_child] @ self._joint_origin_axis  # (4, 4, 2): origins and axes in the world
-        origins, axes = joints[:, :3, 0], joints[:, :3, 1]
-        along = omx.cross_rows(world, signed) @ axes.T - signed @ omx.cross_rows(axes, origins).T
-        along *= self._moved_by_or_not[slot]
-        return along[:count] + along[count:]
+        return Clearances(np.where(flip, b, a), np.where(flip, a, b), distance, gradient, self._names)
 
     def _body_poses(self) -> np.ndarray:
-        """World poses (bodies, 4, 4) of the arm bodies (a scene geometry's slot -1 picks the last:
-        its points are moved by no joint, so whichever pose it gets is multiplied by zero)."""
+        """World poses (bodies, 4, 4) of the arm bodies."""
         every = self.plant.get_body_poses_output_port().Eval(self._context())  # one call for all bodies
         return np.array([every[index].GetAsMatrix4() for index in self._arm_body_indices])
 

@@ -1,0 +1,327 @@
+"""The safety filter's per-step arithmetic, compiled with numba.
+
+Every NumPy call on the filter's few-element arrays costs microseconds of Python around
+nanoseconds of arithmetic, and one filter step made several hundred of them: most of the step, far
+more than Drake's distance query. Here each piece is one compiled loop. Compiled on first use and
+cached beside this file (the cache is rebuilt when the code changes).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+compiled = numba.njit(cache=True)
+
+
+@compiled
+def pair_gradients(normal, points, geometry, slot, in_body, body_poses, joint_child, joint_origin_axis, moved_by):
+    """n . (J_A(p_A) - J_B(p_B)) for P pairs, (P, joints). `normal` (P, 3) is n_BA in the world;
+    `points` (2P, 3) the closest points of A then of B in their geometries' frames, `geometry` (2P,)
+    their geometry rows, `slot` each geometry row's arm body (-1: the scene, moved by no joint).
+    The column of revolute joint j (axis w through o) at a world point p of a body it moves is
+    w x (p - o), so n . column = n . (w x (p - o))."""
+    count = normal.shape[0]
+    joints = joint_child.shape[0]
+    origins = np.empty((joints, 3))
+    axes = np.empty((joints, 3))
+    for j in range(joints):
+        pose = body_poses[joint_child[j]]
+        for i in range(3):
+            origins[j, i] = pose[i, 3]
+            axes[j, i] = 0.0
+            for k in range(3):
+                origins[j, i] += pose[i, k] * joint_origin_axis[j, k, 0]
+                axes[j, i] += pose[i, k] * joint_origin_axis[j, k, 1]
+    gradient = np.zeros((count, joints))
+    for row in range(2 * count):
+        body = slot[geometry[row]]
+        if body < 0:
+            continue
+        pair = row % count
+        sign = 1.0 if row < count else -1.0  # B's points move the distance the other way
+        n = normal[pair] * sign
+        to_world = body_poses[body] @ in_body[geometry[row]]
+        p = np.empty(3)
+        for i in range(3):
+            p[i] = to_world[i, 3]
+            for k in range(3):
+                p[i] += to_world[i, k] * points[row, k]
+        for j in range(joints):
+            if moved_by[body, j] == 0.0:
+                continue
+            r = p - origins[j]
+            w = axes[j]
+            gradient[pair, j] += (n[0] * (w[1] * r[2] - w[2] * r[1]) + n[1] * (w[2] * r[0] - w[0] * r[2])
+                                  + n[2] * (w[0] * r[1] - w[1] * r[0]))
+    return gradient
+
+
+@compiled
+def required_clearance(distance, floor, recovery):
+    """The distance each pair must keep at every step of the plan: its floor (d_safe and more), or, for
+    a pair already inside it, where it is plus `recovery` of its shortfall."""
+    kept = floor.copy()
+    for p in range(distance.shape[0]):
+        if distance[p] < floor[p]:
+            kept[p] = distance[p] + recovery * (floor[p] - distance[p])
+    return kept
+
+
+@compiled
+def plan_bounds(steps, active, q0, measured, lower, upper, margin, max_lag, step_bound, accel_bound, last_step,
+                distance, floor, recovery, gradient, max_pairs, tool_margin):
+    """The plan's rows l <= A e <= u in the filter's row order: positions, increments, changes of
+    increment, pair distances (max_pairs a step), tool point (its rows a step). (lower, upper, the pair
+    rows' gradients (max_pairs, m; empty slots zero), whether a pair must regain clearance.) `q0`,
+    `measured`, `lower`, `upper` are of every joint; `max_lag`, `step_bound`, `last_step`, the
+    gradients (pairs, m) of the active ones (m of them); `lower`, `upper` the joint limits, `margin`
+    kept inside them (setpoint_limits)."""
+    m = active.shape[0]
+    n = steps * m
+    tool_rows = tool_margin.shape[0]
+    limit_low, limit_high = setpoint_limits(q0, measured, lower, upper, margin)
+    pair_low = required_clearance(distance, floor, recovery) - distance  # grad . e_k >= this
+    pairs = np.zeros((max_pairs, m))
+    pairs[:distance.shape[0]] = gradient
+    rows = 3 * n + steps * (max_pairs + tool_rows)
+    low_rows, high_rows = np.empty(rows), np.full(rows, np.inf)
+    for k in range(steps):
+        for i in range(m):
+            j = active[i]
+            low = min(limit_low[j], q0[j]) - q0[j]
+            high = max(limit_high[j], q0[j]) - q0[j]
+            if k == 0:  # following error: q_1 within max_lag of the measured joints, or no farther than now
+                lag = q0[j] - measured[j]
+                low = max(low, min(-max_lag[i] - lag, 0.0))
+                high = min(high, max(max_lag[i] - lag, 0.0))
+            low_rows[k * m + i], high_rows[k * m + i] = low, high
+            bound = 0.0 if k == steps - 1 else step_bound[i]  # the plan ends stopped
+            low_rows[n + k * m + i], high_rows[n + k * m + i] = -bound, bound
+            first = last_step[i] if k == 0 else 0.0  # d_1 - d_0, d_0 the arm's present motion
+            low_rows[2 * n + k * m + i], high_rows[2 * n + k * m + i] = first - accel_bound, first + accel_bound
+        start = 3 * n + k * max_pairs
+        for p in range(max_pairs):
+            low_rows[start + p] = pair_low[p] if p < pair_low.shape[0] else -np.inf
+        start = 3 * n + steps * max_pairs + k * tool_rows
+        for t in range(tool_rows):
+            low_rows[start + t] = min(0.0, tool_margin[t]) - tool_margin[t]
+    demands_recovery = recovery > 0 and (distance < floor).any()
+    return low_rows, high_rows, pairs, demands_recovery
+
+
+@compiled
+def plan_values(offsets, steps, pairs, tool_gradient):
+    """A @ offsets, row by row as the plan's rows are (see plan_bounds), from their structure:
+    pair and tool rows of step k act on q_k - q_0 alone."""
+    m = pairs.shape[1]
+    n = steps * m
+    max_pairs, tool_rows = pairs.shape[0], tool_gradient.shape[0]
+    values = np.empty(3 * n + steps * (max_pairs + tool_rows))
+    for k in range(steps):
+        for i in range(m):
+            r = k * m + i
+            increment = offsets[r] - (offsets[r - m] if k > 0 else 0.0)
+            before = (offsets[r - m] - (offsets[r - 2 * m] if k > 1 else 0.0)) if k > 0 else 0.0
+            values[r], values[n + r], values[2 * n + r] = offsets[r], increment, increment - before
+        _rows_on_step(values, 3 * n + k * max_pairs, pairs, offsets[k * m:(k + 1) * m])
+        _rows_on_step(values, 3 * n + steps * max_pairs + k * tool_rows, tool_gradient, offsets[k * m:(k + 1) * m])
+    return values
+
+
+@compiled
+def _rows_on_step(values, start, gradient, offset):
+    for p in range(gradient.shape[0]):
+        total = 0.0
+        for i in range(offset.shape[0]):
+            total += gradient[p, i] * offset[i]
+        values[start + p] = total
+
+
+@compiled
+def plan_satisfied(offsets, steps, pairs, tool_gradient, lower, upper, tolerance):
+    values = plan_values(offsets, steps, pairs, tool_gradient)
+    for r in range(values.shape[0]):
+        if values[r] < lower[r] - tolerance or values[r] > upper[r] + tolerance:
+            return False
+    return True
+
+
+@compiled
+def plan_matrix(template, steps, pairs, tool_gradient):
+    """The plan's rows as a dense matrix A: the fixed template, with each step's pair and tool rows
+    acting on that step's offsets."""
+    m = pairs.shape[1]
+    n = steps * m
+    max_pairs, tool_rows = pairs.shape[0], tool_gradient.shape[0]
+    A = template.copy()
+    for k in range(steps):
+        for p in range(max_pairs):
+            A[3 * n + k * max_pairs + p, k * m:(k + 1) * m] = pairs[p]
+        for t in range(tool_rows):
+            A[3 * n + steps * max_pairs + k * tool_rows + t, k * m:(k + 1) * m] = tool_gradient[t]
+    return A
+
+
+@compiled
+def stopping_plan(first, braking, steps):
+    """`first` as the plan's first increment, then braking by `braking` a step down to rest: (the plan,
+    steps x joints; whether it is at rest by its last step)."""
+    joints = first.shape[0]
+    plan = np.empty((steps, joints))
+    stopped = True
+    for k in range(steps):
+        for j in range(joints):
+            speed = max(abs(first[j]) - k * braking, 0.0)
+            plan[k, j] = speed if first[j] > 0 else -speed
+            if k == steps - 1 and speed != 0.0:
+                stopped = False
+    return plan, stopped
+
+
+@compiled
+def offsets_of(plan, active):
+    """The QP's stacked offsets q_k - q_0 of the active joints from a plan of increments."""
+    steps = plan.shape[0]
+    m = active.shape[0]
+    offsets = np.empty(steps * m)
+    for i in range(m):
+        total = 0.0
+        for k in range(steps):
+            total += plan[k, active[i]]
+            offsets[k * m + i] = total
+    return offsets
+
+
+@compiled
+def daqp_problem(A, lower, upper, C, increment_scale, steps, unreachable_margin, infinity):
+    """The plan's QP as DAQP takes it, in the scaled increments z (e = C z): (A' = rows of A C, upper,
+    lower), the increment rows as DAQP's simple bounds first (scaled), then only the rows some plan within
+    the increment bounds can bring to their bound (the others cannot bind, and DAQP's time grows with
+    its rows); the change rows are always kept."""
+    n = C.shape[0]
+    m = n // steps
+    reach = np.empty(n)  # |e_r| <= reach[r]: the increments' bounds summed up
+    for r in range(n):
+        reach[r] = upper[n + r] + (reach[r - m] if r >= m else 0.0)
+    rows = []
+    for r in range(A.shape[0]):
+        if n <= r < 2 * n:
+            continue  # the simple bounds
+        span = 0.0
+        for c in range(n):
+            span += abs(A[r, c]) * reach[c]
+        if 2 * n <= r < 3 * n or lower[r] > -span - unreachable_margin or upper[r] < span + unreachable_margin:
+            rows.append(r)
+    kept = np.array(rows, dtype=np.int64)
+    product = np.ascontiguousarray(A[kept]) @ C
+    count = n + kept.shape[0]
+    bound_upper, bound_lower = np.empty(count), np.empty(count)
+    for r in range(n):
+        bound_upper[r] = min(upper[n + r] * increment_scale[r], infinity)
+        bound_lower[r] = max(lower[n + r] * increment_scale[r], -infinity)
+    for j in range(kept.shape[0]):
+        bound_upper[n + j] = min(upper[kept[j]], infinity)
+        bound_lower[n + j] = max(lower[kept[j]], -infinity)
+    return product, bound_upper, bound_lower
+
+
+@compiled
+def setpoint_limits(q0, measured, lower, upper, margin):
+    """(lower, upper) bounds for the set points q0: the margin inside each joint limit, and further in
+    by how far a load (the lever, the floor) holds a joint past its set point toward that limit, so
+    the joint itself keeps the margin off its end stop."""
+    low, high = np.empty(q0.shape[0]), np.empty(q0.shape[0])
+    for j in range(q0.shape[0]):
+        low[j] = lower[j] + margin + max(q0[j] - measured[j], 0.0)
+        high[j] = upper[j] - margin - max(measured[j] - q0[j], 0.0)
+    return low, high
+
+
+@compiled
+def back_off_end_stops(q0, measured, nominal, movable, speed, lower, upper, margin, slack):
+    """A load that pushes a joint past its set point after the set point reached its limit holds the
+    joint nearer its end stop than the margin: command that set point back (at most at `speed`); the
+    other joints yield to the load, their set points going to where they are. (The nominal so backed
+    off, and which joints are so pushed.)"""
+    joints = q0.shape[0]
+    low, high = setpoint_limits(q0, measured, lower, upper, margin)
+    backed = nominal.copy()
+    pushed = np.zeros(joints, dtype=np.bool_)
+    for j in range(joints):
+        rise, fall = low[j] - q0[j], high[j] - q0[j]  # rise > 0: the set point must rise; fall < 0: fall
+        if rise > slack:
+            backed[j] = max(backed[j], min(rise, speed))
+        if fall < -slack:
+            backed[j] = min(backed[j], max(fall, -speed))
+        pushed[j] = movable[j] and (rise > slack or fall < -slack)
+    if pushed.any():
+        for j in range(joints):
+            if movable[j] and not pushed[j]:
+                backed[j] = min(max(measured[j] - q0[j], -speed), speed)
+    for j in range(joints):
+        if not movable[j]:
+            backed[j] = nominal[j]
+    return backed, pushed
+
+
+@compiled
+def quick_plan(nominal, last_step, speed, change, steps, active, pairs, tool_gradient, lower, upper, tolerance):
+    """The nominal step, or failing that the nominal held to the velocity (`speed`, per joint) and
+    acceleration (`change`) limits, each followed by the quickest stop, if it meets every row: (the
+    plan, steps x joints; found). When no pair or position limit binds, the held nominal is the QP's
+    own first step (the limits on d_1 are a box, and every later step wants the same direction)."""
+    joints = nominal.shape[0]
+    limited = np.empty(joints)
+    for j in range(joints):
+        limited[j] = min(max(min(max(nominal[j], last_step[j] - change), last_step[j] + change), -speed[j]), speed[j])
+    differs = np.abs(limited - nominal).max()
+    passes = differs <= 3 * tolerance  # a nominal that breaks a limit by more (of two clips) cannot pass
+    tries = 2 if 0.0 < differs and passes else 1
+    plan = np.zeros((steps, joints))
+    for attempt in range(tries):
+        first = nominal if attempt == 0 and passes else limited
+        plan, stopped = stopping_plan(first, change, steps)
+        if stopped and plan_satisfied(offsets_of(plan, active), steps, pairs, tool_gradient, lower, upper, tolerance):
+            return plan, True
+    return plan, False
+
+
+@compiled
+def tool_rows(q, chain, ceiling, inner_radius, outer_radius):
+    """(margins h(q) >= 0 wanted, gradients dh/dq, 3 x 4) of the tool point's workspace: below the
+    ceiling, outside the inner and inside the outer cylinder about joint 1's axis. `chain` is the arm's
+    (base x, shoulder height, upper arm, its angle offset, forearm, hand), as models.omx has it; the
+    tool point and its Jacobian in closed form as models.omx.tool_point_jacobian gives them."""
+    base_x, shoulder, upper_arm, offset, forearm, hand = chain[0], chain[1], chain[2], chain[3], chain[4], chain[5]
+    links = np.array([upper_arm, forearm, hand])
+    elevations = np.array([np.pi / 2 - offset - q[1], -(q[1] + q[2]), -(q[1] + q[2] + q[3])])
+    out, up = links * np.cos(elevations), links * np.sin(elevations)
+    reach, c1, s1 = out.sum(), np.cos(q[0]), np.sin(q[0])
+    x, y, z = base_x + reach * c1, reach * s1, shoulder + up.sum()
+    jac = np.zeros((3, 4))
+    jac[0, 0], jac[1, 0] = -reach * s1, reach * c1
+    for joint in range(1, 4):  # joint j turns link j and every link after it; its angle enters with a minus
+        d_reach = up[joint - 1:].sum()
+        jac[0, joint], jac[1, joint], jac[2, joint] = d_reach * c1, d_reach * s1, -out[joint - 1:].sum()
+    radial_x, radial_y = x - base_x, y
+    r = np.hypot(radial_x, radial_y)
+    margins = np.array([ceiling - z, r - inner_radius, outer_radius - r])
+    gradients = np.empty((3, 4))
+    for j in range(4):
+        dr = (radial_x * jac[0, j] + radial_y * jac[1, j]) / max(r, 1e-9)
+        gradients[0, j], gradients[1, j], gradients[2, j] = -jac[2, j], dr, -dr
+    return margins, gradients
+
+
+@compiled
+def plan_increments(offsets, active, joints):
+    """The plan's joint increments (steps x joints) from the QP's stacked offsets q_k - q_0 of the
+    active joints (the others stay put)."""
+    m = active.shape[0]
+    steps = offsets.shape[0] // m
+    plan = np.zeros((steps, joints))
+    for k in range(steps):
+        for i in range(m):
+            plan[k, active[i]] = offsets[k * m + i] - (offsets[(k - 1) * m + i] if k > 0 else 0.0)
+    return plan
