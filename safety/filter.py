@@ -179,22 +179,19 @@ class SafetyFilter:
         measured = np.asarray(state.q, dtype=float)
         if not omx.within_limits(measured, -LIMIT_TOLERANCE):
             return self._back_inside(state, replace(command, gripper=gripper), began)
-        requested = np.where(self.movable, np.asarray(command.dq, dtype=float), 0.0)  # joints it may not move stay put
         q0 = self._start(measured)
-        self._last_step = np.where(self.movable, np.asarray(state.dq, dtype=float) * command.duration, 0.0)
-        nominal, pushed = kernels.back_off_end_stops(q0, measured, requested, self.movable,
-                                                     self.config.velocity_limit * command.duration, omx.LOWER,
-                                                     omx.UPPER, self.config.limit_margin, SOLVER_SLACK)
-        # while a load holds a joint near its end stop, no other set point may lead its joint by more
-        # than it does now: the arm pushes no harder on whatever holds it
-        max_lag = np.where(pushed | ~pushed.any(), self.config.max_lag, 0.0)
+        cfg = self.config
+        requested, nominal, self._last_step, max_lag = kernels.step_start(
+            q0, measured, np.asarray(command.dq, dtype=float), np.asarray(state.dq, dtype=float), command.duration,
+            self.movable, omx.LOWER, omx.UPPER, cfg.limit_margin, cfg.max_lag, cfg.velocity_limit * command.duration,
+            SOLVER_SLACK)
         self.model.set_arm(q0, min(max(float(state.gripper), omx.GRIPPER_RANGE[0]), omx.GRIPPER_RANGE[1]))
         problem = self._constraints(q0, measured, command.duration, max_lag)
         plan, backup, infeasible = self._certified_plan(problem, nominal, command.duration)
         step = plan[0]
         self._plan = plan
         self._setpoint = q0 + step
-        delta = float(np.linalg.norm(step - requested))
+        delta = math.hypot(*(step - requested))
         closest, pair = problem.closest
         report = SafetyReport(
             intervened=delta > 1e-6, delta_norm=delta, min_clearance=closest, closest_pair=pair,

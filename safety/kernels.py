@@ -239,30 +239,39 @@ def setpoint_limits(q0, measured, lower, upper, margin):
 
 
 @compiled
-def back_off_end_stops(q0, measured, nominal, movable, speed, lower, upper, margin, slack):
-    """A load that pushes a joint past its set point after the set point reached its limit holds the
-    joint nearer its end stop than the margin: command that set point back (at most at `speed`); the
-    other joints yield to the load, their set points going to where they are. (The nominal so backed
-    off, and which joints are so pushed.)"""
+def step_start(q0, measured, command, motion, duration, movable, lower, upper, margin, max_lag, speed, slack):
+    """What a filter step starts from, every vector of all joints: (the command's increments on the
+    joints it may move, the others held; the nominal, backed off the end stops; the arm's present
+    motion over the step, d_0; each joint's max_lag for q_1). `motion` is the measured joint
+    velocities, `speed` the most a set point moves in a step.
+
+    A load that pushes a joint past its set point after the set point reached its limit holds the
+    joint nearer its end stop than the margin: the nominal commands that set point back (at most at
+    `speed`), and the other joints yield to the load, their set points going to where they are;
+    while so pushed, no other set point may lead its joint by more than it does now (max_lag 0):
+    the arm pushes no harder on whatever holds it."""
     joints = q0.shape[0]
+    requested, last_step = np.zeros(joints), np.zeros(joints)
+    for j in range(joints):
+        if movable[j]:
+            requested[j], last_step[j] = command[j], motion[j] * duration
     low, high = setpoint_limits(q0, measured, lower, upper, margin)
-    backed = nominal.copy()
+    nominal = requested.copy()
     pushed = np.zeros(joints, dtype=np.bool_)
     for j in range(joints):
         rise, fall = low[j] - q0[j], high[j] - q0[j]  # rise > 0: the set point must rise; fall < 0: fall
-        if rise > slack:
-            backed[j] = max(backed[j], min(rise, speed))
-        if fall < -slack:
-            backed[j] = min(backed[j], max(fall, -speed))
         pushed[j] = movable[j] and (rise > slack or fall < -slack)
+        if pushed[j]:
+            nominal[j] = max(nominal[j], min(rise, speed)) if rise > slack else nominal[j]
+            nominal[j] = min(nominal[j], max(fall, -speed)) if fall < -slack else nominal[j]
+    lags = np.full(joints, max_lag)
     if pushed.any():
         for j in range(joints):
-            if movable[j] and not pushed[j]:
-                backed[j] = min(max(measured[j] - q0[j], -speed), speed)
-    for j in range(joints):
-        if not movable[j]:
-            backed[j] = nominal[j]
-    return backed, pushed
+            if not pushed[j]:
+                lags[j] = 0.0
+                if movable[j]:
+                    nominal[j] = min(max(measured[j] - q0[j], -speed), speed)
+    return requested, nominal, last_step, lags
 
 
 @compiled
