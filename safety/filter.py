@@ -177,7 +177,7 @@ class SafetyFilter:
         _check(state, command)
         gripper = min(max(float(command.gripper), omx.GRIPPER_RANGE[0]), omx.GRIPPER_RANGE[1])
         measured = np.asarray(state.q, dtype=float)
-        if not omx.within_limits(measured, -LIMIT_TOLERANCE):
+        if kernels.outside_limits(measured, omx.LOWER, omx.UPPER, LIMIT_TOLERANCE):
             return self._back_inside(state, replace(command, gripper=gripper), began)
         q0 = self._start(measured)
         cfg = self.config
@@ -254,13 +254,10 @@ class SafetyFilter:
         cfg = self.config
         max_lag = np.full(JOINTS, cfg.max_lag) if max_lag is None else max_lag
         clearances = self.model.clearances(nearest=cfg.max_pairs)
-        a = self.active
-        faces_handle = clearances.facing(HANDLE)
-        floor = cfg.d_safe + self._handle_slack * faces_handle
-        tool_margin, tool_gradient = _tool_constraints(q0, cfg)
-        return _Problem(self._layout, a, q0, measured, max_lag[a], np.full(len(a), cfg.velocity_limit * dt),
-                        self._acceleration_bound(dt), self._last_step[a], clearances.distance, floor,
-                        clearances.gradient[:, a], (tool_margin, tool_gradient[:, a]), clearances.closest())
+        floor = cfg.d_safe + self._handle_slack * clearances.facing(HANDLE)
+        return _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
+                        self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
+                        clearances.gradient, _tool_constraints(q0, cfg), clearances.closest())
 
     def _solve(self, problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:
         """(the QP's offsets, solved)."""
@@ -316,29 +313,30 @@ def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray
 def _check(state: ArmState, command: Command) -> None:
     """Shapes and finiteness of what the filter is given, each field named (Drake would otherwise
     stop the process on a NaN)."""
-    fields = (("state.q", state.q, JOINTS, "joint angles (rad)"),
-              ("state.dq", state.dq, JOINTS, "joint velocities (rad/s)"),
-              ("state.gripper", state.gripper, 0, "finger position (m)"),
-              ("command.dq", command.dq, JOINTS, "joint increments (rad)"),
-              ("command.gripper", command.gripper, 0, "finger position (m)"),
-              ("command.duration", command.duration, 0, "duration (s)"))
-    for name, values, size, what in fields:
-        if not _plainly_valid(values, size):
-            array = np.asarray(values)
-            if array.dtype.kind not in "biuf" or array.shape != ((size,) if size else ()) or \
-                    not np.isfinite(array.astype(float)).all():
-                raise InvalidValue(f"the safety filter needs {name} as {size or 'a'} finite {what}, got {values!r}")
+    if _plainly_valid(state, command):
+        return
+    for name, values, size, what in (("state.q", state.q, JOINTS, "joint angles (rad)"),
+                                     ("state.dq", state.dq, JOINTS, "joint velocities (rad/s)"),
+                                     ("state.gripper", state.gripper, 0, "finger position (m)"),
+                                     ("command.dq", command.dq, JOINTS, "joint increments (rad)"),
+                                     ("command.gripper", command.gripper, 0, "finger position (m)"),
+                                     ("command.duration", command.duration, 0, "duration (s)")):
+        array = np.asarray(values)
+        if array.dtype.kind not in "biuf" or array.shape != ((size,) if size else ()) or \
+                not np.isfinite(array.astype(float)).all():
+            raise InvalidValue(f"the safety filter needs {name} as {size or 'a'} finite {what}, got {values!r}")
     if command.duration <= 0:
         raise InvalidValue(f"the safety filter needs command.duration > 0 s, got {command.duration}")
 
 
-def _plainly_valid(values, size: int) -> bool:
-    """The usual case, checked quickly: a finite float, or a float array of the size with a finite sum
-    (so every element finite). False sends the value to the full check."""
-    if size == 0:
-        return type(values) is float and math.isfinite(values)
-    return (type(values) is np.ndarray and values.dtype == np.float64 and values.shape == (size,)
-            and math.isfinite(values.sum()))
+def _plainly_valid(state: ArmState, command: Command) -> bool:
+    """The usual case, checked quickly: float arrays of 4 joints and floats, every one finite (their sum
+    is), a positive duration. False sends them to the full check, which names what is wrong."""
+    arrays, numbers = (state.q, state.dq, command.dq), (state.gripper, command.gripper, command.duration)
+    if not (all(type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (JOINTS,) for a in arrays)
+            and all(type(x) is float for x in numbers)):
+        return False
+    return math.isfinite(state.q.sum() + state.dq.sum() + command.dq.sum() + sum(numbers)) and command.duration > 0
 
 
 def required_clearance(distance: np.ndarray, floor: np.ndarray | float, recovery: float) -> np.ndarray:
@@ -411,10 +409,10 @@ class _Layout:
 
 
 class _Problem:
-    """This step's rows l <= A e <= u, over the active joints (every vector here is of those). A is
-    assembled only for a solver: a plan is checked against the rows' structure (positions,
-    increments, their changes, and per step the pair and tool rows on q_k alone), which costs a
-    tenth as much."""
+    """This step's rows l <= A e <= u, over the active joints (it is given vectors and gradients of
+    all joints, and keeps those of the active ones). A is assembled only for a solver: a plan is
+    checked against the rows' structure (positions, increments, their changes, and per step the pair
+    and tool rows on q_k alone), which costs a tenth as much."""
 
     def __init__(self, layout: _Layout, active, q0, measured, max_lag, step_bound, accel_bound, last_step, distance,
                  floor, gradient, tool, closest):
@@ -422,10 +420,9 @@ class _Problem:
         self._layout = layout
         self.closest = closest
         self.change_bound = accel_bound
-        tool_margin, self._tool_gradient = tool
-        self.lower, self.upper, self._pairs, self.demands_recovery = kernels.plan_bounds(
+        self.lower, self.upper, self._pairs, self._tool_gradient, self.demands_recovery = kernels.plan_bounds(
             cfg.horizon, active, q0, measured, omx.LOWER, omx.UPPER, cfg.limit_margin, max_lag, step_bound, accel_bound,
-            last_step, distance, floor, cfg.recovery, gradient, cfg.max_pairs, tool_margin)
+            last_step, distance, floor, cfg.recovery, gradient, cfg.max_pairs, *tool)
 
     @functools.cached_property
     def A(self) -> np.ndarray:

@@ -70,20 +70,22 @@ def required_clearance(distance, floor, recovery):
 
 @compiled
 def plan_bounds(steps, active, q0, measured, lower, upper, margin, max_lag, step_bound, accel_bound, last_step,
-                distance, floor, recovery, gradient, max_pairs, tool_margin):
+                distance, floor, recovery, gradient, max_pairs, tool_margin, tool_gradient):
     """The plan's rows l <= A e <= u in the filter's row order: positions, increments, changes of
-    increment, pair distances (max_pairs a step), tool point (its rows a step). (lower, upper, the pair
-    rows' gradients (max_pairs, m; empty slots zero), whether a pair must regain clearance.) `q0`,
-    `measured`, `lower`, `upper` are of every joint; `max_lag`, `step_bound`, `last_step`, the
-    gradients (pairs, m) of the active ones (m of them); `lower`, `upper` the joint limits, `margin`
-    kept inside them (setpoint_limits)."""
+    increment, pair distances (max_pairs a step), tool point (its rows a step), over the active joints
+    (m of them). (lower, upper, the pair rows' gradients (max_pairs, m; empty slots zero), the tool
+    rows' (rows, m), whether a pair must regain clearance.) Every vector and gradient given is of all
+    joints; `lower`, `upper` are the joint limits, `margin` kept inside them (setpoint_limits);
+    `step_bound` the most a set point moves in a step."""
     m = active.shape[0]
     n = steps * m
     tool_rows = tool_margin.shape[0]
     limit_low, limit_high = setpoint_limits(q0, measured, lower, upper, margin)
     pair_low = required_clearance(distance, floor, recovery) - distance  # grad . e_k >= this
-    pairs = np.zeros((max_pairs, m))
-    pairs[:distance.shape[0]] = gradient
+    pairs, tool = np.zeros((max_pairs, m)), np.empty((tool_rows, m))
+    for i in range(m):
+        pairs[:distance.shape[0], i] = gradient[:, active[i]]
+        tool[:, i] = tool_gradient[:, active[i]]
     rows = 3 * n + steps * (max_pairs + tool_rows)
     low_rows, high_rows = np.empty(rows), np.full(rows, np.inf)
     for k in range(steps):
@@ -93,12 +95,12 @@ def plan_bounds(steps, active, q0, measured, lower, upper, margin, max_lag, step
             high = max(limit_high[j], q0[j]) - q0[j]
             if k == 0:  # following error: q_1 within max_lag of the measured joints, or no farther than now
                 lag = q0[j] - measured[j]
-                low = max(low, min(-max_lag[i] - lag, 0.0))
-                high = min(high, max(max_lag[i] - lag, 0.0))
+                low = max(low, min(-max_lag[j] - lag, 0.0))
+                high = min(high, max(max_lag[j] - lag, 0.0))
             low_rows[k * m + i], high_rows[k * m + i] = low, high
-            bound = 0.0 if k == steps - 1 else step_bound[i]  # the plan ends stopped
+            bound = 0.0 if k == steps - 1 else step_bound  # the plan ends stopped
             low_rows[n + k * m + i], high_rows[n + k * m + i] = -bound, bound
-            first = last_step[i] if k == 0 else 0.0  # d_1 - d_0, d_0 the arm's present motion
+            first = last_step[j] if k == 0 else 0.0  # d_1 - d_0, d_0 the arm's present motion
             low_rows[2 * n + k * m + i], high_rows[2 * n + k * m + i] = first - accel_bound, first + accel_bound
         start = 3 * n + k * max_pairs
         for p in range(max_pairs):
@@ -107,7 +109,16 @@ def plan_bounds(steps, active, q0, measured, lower, upper, margin, max_lag, step
         for t in range(tool_rows):
             low_rows[start + t] = min(0.0, tool_margin[t]) - tool_margin[t]
     demands_recovery = recovery > 0 and (distance < floor).any()
-    return low_rows, high_rows, pairs, demands_recovery
+    return low_rows, high_rows, pairs, tool, demands_recovery
+
+
+@compiled
+def outside_limits(q, lower, upper, tolerance):
+    """Whether a joint is past its limit by more than `tolerance`."""
+    for j in range(q.shape[0]):
+        if q[j] < lower[j] - tolerance or q[j] > upper[j] + tolerance:
+            return True
+    return False
 
 
 @compiled
