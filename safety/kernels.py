@@ -12,6 +12,7 @@ import numba
 import numpy as np
 
 compiled = numba.njit(cache=True)
+WELD, REVOLUTE, PRISMATIC = 0, 1, 2  # joint kinds of body_poses
 
 
 @compiled
@@ -345,3 +346,30 @@ def plan_increments(offsets, active, joints):
         for i in range(m):
             plan[k, active[i]] = offsets[k * m + i] - (offsets[(k - 1) * m + i] if k > 0 else 0.0)
     return plan
+
+
+@compiled
+def body_poses(positions, parent, kind, index, on_parent, on_child, axis):
+    """World poses (bodies, 4, 4) of a chain of bodies, each on its inboard joint (`kind`) to its
+    `parent` (an earlier body, or -1: the world): X_WC = X_WP X_PF X_FM(q) X_CM^-1, where q is
+    `positions[index]`, X_PF the joint's frame on the parent (`on_parent`), X_CM its frame on the
+    child (`on_child`), and X_FM a turn about or a shift along `axis` by q (nothing for a weld)."""
+    bodies = parent.shape[0]
+    poses = np.empty((bodies, 4, 4))
+    for b in range(bodies):
+        moved = np.eye(4)
+        if kind[b] != WELD:
+            q, a = positions[index[b]], axis[b]
+            if kind[b] == REVOLUTE:
+                c, s = np.cos(q), np.sin(q)
+                cross = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+                moved[:3, :3] = c * np.eye(3) + s * cross + (1.0 - c) * np.outer(a, a)
+            else:
+                moved[:3, 3] = q * a
+        on_child_inverse = np.eye(4)
+        rotation = on_child[b, :3, :3].T.copy()
+        on_child_inverse[:3, :3] = rotation
+        on_child_inverse[:3, 3] = -(rotation @ on_child[b, :3, 3].copy())
+        inboard = np.eye(4) if parent[b] < 0 else poses[parent[b]]
+        poses[b] = inboard @ on_parent[b] @ moved @ on_child_inverse
+    return poses

@@ -106,9 +106,9 @@ class SafetyModel:
     def _classify_geometry(self) -> None:
         inspector = self.scene_graph.model_inspector()
         self._arm_bodies = [self.plant.GetBodyByName(n) for n in scene.ARM_BODIES]
-        self._arm_body_indices = [int(body.index()) for body in self._arm_bodies]
         slot_of_body = {body.index(): slot for slot, body in enumerate(self._arm_bodies)}
         self._locate_joints(slot_of_body)
+        self._chain = self._arm_chain(slot_of_body)
         ids = inspector.GetAllGeometryIds(Role.kProximity)
         # the proximity geometries as rows: by Drake id, their id, name, arm body slot (-1 for the
         # scene) and pose in that body's frame
@@ -152,6 +152,31 @@ class SafetyModel:
             self.plant_context, JacobianWrtVariable.kQDot, body.body_frame(), np.zeros(3), world, world
         )[:3, self._arm_index]).sum(axis=0) > 0.5 for body in self._arm_bodies]
         self._moved_by = np.array(moved, dtype=float)  # (bodies, 4)
+
+    def _arm_chain(self, slot_of_body: dict) -> tuple:
+        """Each arm body's inboard joint, for kernels.body_poses: (parent slot, -1 the world; kind;
+        position index; parent-to-joint pose; child-to-joint pose; axis in the joint's frame)."""
+        parents, kinds, indices, on_parent, on_child, axes = [], [], [], [], [], []
+        for slot, body in enumerate(self._arm_bodies):
+            joint = next(self.plant.get_joint(i) for i in self.plant.GetJointIndices()
+                         if self.plant.get_joint(i).child_body().index() == body.index())
+            parent = slot_of_body.get(joint.parent_body().index(), -1)
+            if parent >= slot:
+                raise AssertionError(f"arm body {body.name()} comes before its parent in scene.ARM_BODIES")
+            kind = {"weld": kernels.WELD, "revolute": kernels.REVOLUTE, "prismatic": kernels.PRISMATIC}[joint.type_name()]
+            pose = joint.frame_on_parent().GetFixedPoseInBodyFrame()
+            if kind == kernels.WELD:
+                pose = pose @ joint.X_FM()
+            axis = (joint.revolute_axis() if kind == kernels.REVOLUTE else
+                    joint.translation_axis() if kind == kernels.PRISMATIC else np.zeros(3))
+            parents.append(parent)
+            kinds.append(kind)
+            indices.append(joint.position_start() if joint.num_positions() else -1)
+            on_parent.append(pose.GetAsMatrix4())
+            on_child.append(joint.frame_on_child().GetFixedPoseInBodyFrame().GetAsMatrix4())
+            axes.append(axis)
+        return (np.array(parents), np.array(kinds), np.array(indices), np.array(on_parent), np.array(on_child),
+                np.array(axes, dtype=float))
 
     def set_lever_base_x(self, x: float) -> None:
         """Stand the lever base at `x` (m, world) on the rig's rail."""
@@ -210,9 +235,9 @@ class SafetyModel:
         return Clearances(np.where(flip, b, a), np.where(flip, a, b), distance, gradient, self._names)
 
     def _body_poses(self) -> np.ndarray:
-        """World poses (bodies, 4, 4) of the arm bodies."""
-        every = self.plant.get_body_poses_output_port().Eval(self._context())  # one call for all bodies
-        return np.array([every[index].GetAsMatrix4() for index in self._arm_body_indices])
+        """World poses (bodies, 4, 4) of the arm bodies, from the arm's joints (Drake's own cost 40 us a
+        call in conversions to Python)."""
+        return kernels.body_poses(self._positions, *self._chain)
 
     def _numeric_gradient(self, a, b, step: float = 1e-5) -> np.ndarray:
         """Central differences of one pair's signed distance over the arm joints."""

@@ -63,3 +63,13 @@ def test_one_plant_serves_every_lever_position_and_moving_the_lever_moves_its_ge
     assert _distances(near, q)[pair] == pytest.approx(at_far, abs=1e-12)
     with pytest.raises(ValueError, match="lever base x"):
         near.set_lever_base_x(0.5)
+
+
+def test_the_arm_bodies_are_where_drake_puts_them(model):
+    """The model places the arm's bodies from its joints itself; Drake's own poses are the reference."""
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        model.set_configuration(rng.uniform(omx.LOWER, omx.UPPER), rng.uniform(*omx.GRIPPER_RANGE), rng.uniform(-1, 1))
+        every = model.plant.get_body_poses_output_port().Eval(model._context())
+        drake = np.array([every[int(body.index())].GetAsMatrix4() for body in model._arm_bodies])
+        assert np.abs(model._body_poses() - drake).max() < 1e-12
