@@ -356,20 +356,51 @@ def body_poses(positions, parent, kind, index, on_parent, on_child, axis):
     child (`on_child`), and X_FM a turn about or a shift along `axis` by q (nothing for a weld)."""
     bodies = parent.shape[0]
     poses = np.empty((bodies, 4, 4))
+    moved, child_inverse = np.zeros((4, 4)), np.zeros((4, 4))
     for b in range(bodies):
-        moved = np.eye(4)
-        if kind[b] != WELD:
-            q, a = positions[index[b]], axis[b]
-            if kind[b] == REVOLUTE:
-                c, s = np.cos(q), np.sin(q)
-                cross = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-                moved[:3, :3] = c * np.eye(3) + s * cross + (1.0 - c) * np.outer(a, a)
-            else:
-                moved[:3, 3] = q * a
-        on_child_inverse = np.eye(4)
-        rotation = on_child[b, :3, :3].T.copy()
-        on_child_inverse[:3, :3] = rotation
-        on_child_inverse[:3, 3] = -(rotation @ on_child[b, :3, 3].copy())
-        inboard = np.eye(4) if parent[b] < 0 else poses[parent[b]]
-        poses[b] = inboard @ on_parent[b] @ moved @ on_child_inverse
+        _joint_motion(moved, kind[b], positions[index[b]] if index[b] >= 0 else 0.0, axis[b])
+        _inverse_pose(child_inverse, on_child[b])
+        inboard = _product(np.eye(4) if parent[b] < 0 else poses[parent[b]], on_parent[b])
+        poses[b] = _product(_product(inboard, moved), child_inverse)
     return poses
+
+
+@compiled
+def _joint_motion(out, kind, q, a):
+    """X_FM of a joint: a turn about the unit axis `a` by q (Rodrigues), a shift along it, or nothing."""
+    out[:] = 0.0
+    for i in range(4):
+        out[i, i] = 1.0
+    if kind == REVOLUTE:
+        c, s = np.cos(q), np.sin(q)
+        for i in range(3):
+            for j in range(3):
+                out[i, j] = (c if i == j else 0.0) + (1.0 - c) * a[i] * a[j]
+        out[0, 1] -= s * a[2]
+        out[0, 2] += s * a[1]
+        out[1, 0] += s * a[2]
+        out[1, 2] -= s * a[0]
+        out[2, 0] -= s * a[1]
+        out[2, 1] += s * a[0]
+    elif kind == PRISMATIC:
+        for i in range(3):
+            out[i, 3] = q * a[i]
+
+
+@compiled
+def _inverse_pose(out, pose):
+    out[:] = 0.0
+    out[3, 3] = 1.0
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = pose[j, i]
+        out[i, 3] = -(pose[0, i] * pose[0, 3] + pose[1, i] * pose[1, 3] + pose[2, i] * pose[2, 3])
+
+
+@compiled
+def _product(a, b):
+    out = np.empty((4, 4))
+    for i in range(4):
+        for j in range(4):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j] + a[i, 3] * b[3, j]
+    return out
