@@ -97,6 +97,7 @@ class SafetyModel:
         self._lever_index = self.plant.GetJointByName(scene.LEVER_JOINT).position_start()
         self._base_index = self.plant.GetJointByName(LEVER_BASE_JOINT).position_start()
         self._positions = np.zeros(self.plant.num_positions())
+        self._query_port = self.plant.get_geometry_query_input_port()
         self._stale = True
         self._classify_geometry()
         self.set_lever_base_x(scene.lever_base_position()[0] if lever_base_x is None else lever_base_x)
@@ -213,7 +214,7 @@ class SafetyModel:
         only the `nearest` closest of them, closest first."""
         if q is not None:
             self.set_arm(q)
-        query = self.plant.get_geometry_query_input_port().Eval(self._context())
+        query = self._query_port.Eval(self._context())
         found = query.ComputeSignedDistancePairwiseClosestPoints(self.influence)
         if not found:
             return Clearances(np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0), np.zeros((0, 4)), self._names)
