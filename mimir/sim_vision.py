@@ -13,7 +13,7 @@ from models import LeverReading, LeverSource, lever, omx, scene
 from sim.arm import SimArm
 from sim.lever_sources import EstimateNoise
 from vision.estimator import Intrinsics, LeverEstimator, marker_layout
-from vision.lever_camera import CalibrationView, LeverCameraEstimator
+from vision.lever_camera import CalibrationView, LeverCameraEstimator, calibration_view
 from vision.tracker import LeverTracker
 
 LOOK_TRIES = 2000  # random poses tried for a view of the markers before a vision episode
@@ -179,9 +179,9 @@ def lever_camera_views(angles: list[float], lever_x: float) -> list[CalibrationV
     arm, estimator, views = SimArm(), LeverCameraEstimator(), []
     for angle in angles:
         arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], angle, lever_base_x=lever_x)
-        pixels = estimator.find_marker(arm.render(scene.LEVER_CAMERA, estimator.intrinsics.width,
-                                                  estimator.intrinsics.height))
-        if pixels is not None:
-            views.append(CalibrationView(lever.quantize(arm.lever_angle()), pixels))
+        image = arm.render(scene.LEVER_CAMERA, estimator.intrinsics.width, estimator.intrinsics.height)
+        view = calibration_view(estimator, image, lever.quantize(arm.lever_angle()))
+        if view is not None:
+            views.append(view)
     arm.close()
     return views

@@ -3,7 +3,8 @@
 `python -m models.markers` writes the cube textures that models/rig.xml uses (the marker on one
 face, white on the other five) and the printable sheet at true scale (A4 at 300 dpi: markers 0, 1
 and 3 as they are stacked on the handle's face toward the arm, marker 5 on its 52 mm plate for
-the lever camera, and a 100 mm bar to check the printer's scale). tests/models check that the
+the lever camera, marker 6 on its 68 mm plate for locating that camera, and a 100 mm bar to check
+the printer's scale). tests/models check that the
 files in the repository are exactly what this code draws.
 """
 
@@ -20,10 +21,13 @@ MARKER_SIZE = 0.0245  # m, the black square's side
 HINGE_MARKER_ID = 5  # the lever camera's, on the handle's side, centred on the hinge
 HINGE_MARKER_SIZE = 0.040  # m
 HINGE_PLATE_SIZE = 0.052  # m, the white plate it is printed on
+CALIBRATION_MARKER_ID = 6  # fixed on the lever base, for locating the lever camera
+CALIBRATION_MARKER_SIZE = 0.060  # m
+CALIBRATION_PLATE_SIZE = 0.068  # m
 MARKER_STACK_BOTTOMS = {3: 0.0, 1: 0.026, 0: 0.052}  # m, each marker's lower edge up the handle (FACTS §4)
 SHEET_DPI = 300
 SHEET_SIZE = (0.210, 0.297)  # m, A4
-TEXTURE_IDS = (*MARKER_IDS, HINGE_MARKER_ID)
+TEXTURE_IDS = (*MARKER_IDS, HINGE_MARKER_ID, CALIBRATION_MARKER_ID)
 ASSETS = Path(__file__).parent / "assets"
 
 FACE_PIXELS = 240  # 8 cells of the 6x6 marker with its border: 30 px a cell
@@ -89,7 +93,7 @@ def sheet() -> np.ndarray:
     lowest = scene.frame_of("geom", "aruco_3")[1][2] - MARKER_SIZE / 2
     label(f"on the handle's face toward the arm, 1.5 mm apart, id 3's lower edge {lowest * 1e3:.1f} mm above the hinge axis",
           left, top + _px(stack_top) + _px(0.008))
-    plate_x, plate_y = left, top + _px(stack_top) + _px(0.03)
+    plate_x, plate_y = left, top + _px(stack_top) + _px(0.02)
     plate = _px(HINGE_PLATE_SIZE)
     cv2.rectangle(page, (plate_x, plate_y), (plate_x + plate, plate_y + plate), 0, 1)  # cut line
     margin = (plate - _px(HINGE_MARKER_SIZE)) // 2
@@ -97,7 +101,15 @@ def sheet() -> np.ndarray:
     label(f"id {HINGE_MARKER_ID}, {HINGE_MARKER_SIZE * 1e3:.0f} mm on a {HINGE_PLATE_SIZE * 1e3:.0f} mm plate: "
           "handle's +Y side,", plate_x + plate + _px(0.005), plate_y + plate // 2)
     label("centred on the hinge axis, for the lever camera", plate_x + plate + _px(0.005), plate_y + plate // 2 + _px(0.006))
-    bar_y = plate_y + plate + _px(0.03)
+    plate_y += plate + _px(0.01)
+    plate = _px(CALIBRATION_PLATE_SIZE)
+    cv2.rectangle(page, (plate_x, plate_y), (plate_x + plate, plate_y + plate), 0, 1)
+    margin = (plate - _px(CALIBRATION_MARKER_SIZE)) // 2
+    place(CALIBRATION_MARKER_ID, CALIBRATION_MARKER_SIZE, plate_x + margin, plate_y + margin)
+    label(f"id {CALIBRATION_MARKER_ID}, {CALIBRATION_MARKER_SIZE * 1e3:.0f} mm on a {CALIBRATION_PLATE_SIZE * 1e3:.0f} mm "
+          "plate: on the lever base's", plate_x + plate + _px(0.005), plate_y + plate // 2)
+    label("bracket, for locating the lever camera", plate_x + plate + _px(0.005), plate_y + plate // 2 + _px(0.006))
+    bar_y = plate_y + plate + _px(0.015)
     page[bar_y:bar_y + _px(0.002), left:left + _px(0.1)] = 0
     label("100 mm: measure it to check the print's scale", left, bar_y + _px(0.01))
     return page

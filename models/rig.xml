@@ -51,6 +51,8 @@
     <material name="aruco_3" texture="aruco_3"/>
     <texture name="aruco_5" type="cube" file="aruco_5.png" gridsize="3 4" gridlayout=".U..LFRB.D.."/>
     <material name="aruco_5" texture="aruco_5"/>
+    <texture name="aruco_6" type="cube" file="aruco_6.png" gridsize="3 4" gridlayout=".U..LFRB.D.."/>
+    <material name="aruco_6" texture="aruco_6"/>
   </asset>
 
   <worldbody>
@@ -129,6 +131,15 @@
       <geom name="lever_axle" type="cylinder" fromto="0 -0.03 0 0 -0.017 0" size="0.004" material="bracket"
             contype="0" conaffinity="0"/>
       <site name="lever_hinge" size="0.003" rgba="0.2 0.2 1 1" group="2"/>
+      <!-- marker 6 for locating the lever camera: 60 mm on a white 68 mm plate on a bracket of the lever
+           base, facing the camera 133 mm nearer it than marker 5 and beside the handle's sweep (70 mm to
+           +X, its centre 24 mm below the hinge), so the camera's pose rests on corners at two depths.
+           A calibration fixture: fitted while the camera is located and taken off after, so visual
+           only (not an obstacle here nor in the safety model) -->
+      <geom name="calibration_marker_plate" type="box" pos="0.07 0.15 -0.024" size="0.034 0.0001 0.034"
+            material="lever" contype="0" conaffinity="0" group="1"/>
+      <geom name="aruco_6" class="marker" pos="0.07 0.1503 -0.024" xyaxes="0 -1 0 1 0 0" size="0.0003 0.030 0.030"
+            material="aruco_6"/>
       <body name="lever_handle">
         <joint name="lever" type="hinge" axis="0 -1 0" range="-1.57 1.57" frictionloss="0.05" damping="0.01"
                armature="0.005" solreffriction="0.002 1" solimpfriction="0.99 0.999 0.001"/>

@@ -29,6 +29,7 @@ EE_CAMERA = "ee_camera"
 OPERATOR_CAMERA = "operator"
 LEVER_CAMERA = "lever_camera"  # fixed beside the lever, looking along the hinge axis
 HINGE_MARKER_GEOM = "aruco_5"  # the marker it reads, on the handle
+CALIBRATION_MARKER_GEOM = "aruco_6"  # the marker on the lever base it is located by
 
 LEVER_BASE_X_RANGE = (0.23, 0.28)  # m, where the lever base may stand (thesis §3.5)
 

@@ -10,7 +10,7 @@ position in closed form, with the fit's residual as the check.
 
 The camera's pose in the world comes from the model (`model_camera_pose`) or from
 `calibrate_camera_pose`: views of the marker at angles the potentiometer reads, with the lever at
-a known place on its rail.
+a known place on its rail, and of marker 6, a fixture on the lever base nearer the camera.
 """
 
 from __future__ import annotations
@@ -27,6 +27,9 @@ from vision.estimator import Intrinsics, transform
 
 MAX_FIT_MM = 2.0  # rms distance (mm, in the marker's plane) of the corners from the fitted marker: more is refused
 MIN_CALIBRATION_VIEWS = 3
+# px that OpenCV's AprilTag corner refinement puts corners right and down of where its other methods do (it
+# counts pixel centres at +0.5): on rendered frames 0.42 px in x and in y, sub-pixel corners 0.00
+APRILTAG_PIXEL_OFFSET = 0.5
 
 
 def model_camera_pose() -> np.ndarray:
@@ -38,9 +41,21 @@ def model_camera_pose() -> np.ndarray:
 def hinge_marker_corners() -> np.ndarray:
     """Marker 5's corners in the handle's frame (origin on the hinge; the lever upright), in ArUco's
     order as the lever camera sees them: top-left, top-right, bottom-right, bottom-left."""
-    _, centre, axes = scene.frame_of("geom", scene.HINGE_MARKER_GEOM)
-    depth = scene.geom_half_size(scene.HINGE_MARKER_GEOM)[0]
-    half = markers.HINGE_MARKER_SIZE / 2
+    return _marker_corners(scene.HINGE_MARKER_GEOM, markers.HINGE_MARKER_SIZE)
+
+
+def calibration_marker_corners(lever_x: float) -> np.ndarray:
+    """Marker 6's corners in the world with the lever base at `lever_x` on its rail (ArUco's order)."""
+    base = scene.lever_base_position()
+    base[0] = lever_x
+    return _marker_corners(scene.CALIBRATION_MARKER_GEOM, markers.CALIBRATION_MARKER_SIZE) + base
+
+
+def _marker_corners(geom: str, size: float) -> np.ndarray:
+    """A marker's corners in its body's frame; the marker geom's -X face is the marker, facing the camera."""
+    _, centre, axes = scene.frame_of("geom", geom)
+    depth = scene.geom_half_size(geom)[0]
+    half = size / 2
     local = np.array([[-depth, half, half], [-depth, -half, half], [-depth, -half, -half], [-depth, half, -half]])
     return local @ axes.T + centre
 
@@ -100,14 +115,15 @@ class LeverCameraEstimator:
     def find_marker(self, image: np.ndarray, offset: tuple[int, int] = (0, 0)) -> np.ndarray | None:
         """Marker 5's corners (px in the full frame) in `image`, a window of the frame whose top-left
         pixel is at `offset`; None when it is not seen."""
+        return self.find_markers(image, offset).get(markers.HINGE_MARKER_ID)
+
+    def find_markers(self, image: np.ndarray, offset: tuple[int, int] = (0, 0)) -> dict[int, np.ndarray]:
+        """Every marker's corners (px in the full frame) in `image`, by id."""
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         corners, ids, _ = self._detector.detectMarkers(gray)
-        if ids is None:
-            return None
-        for marker_id, quad in zip(ids.ravel(), corners):
-            if int(marker_id) == markers.HINGE_MARKER_ID:
-                return quad.reshape(4, 2).astype(np.float64) + np.asarray(offset, dtype=float)
-        return None
+        shift = np.asarray(offset, dtype=float) - APRILTAG_PIXEL_OFFSET
+        return {} if ids is None else {int(found): quad.reshape(4, 2).astype(np.float64) + shift
+                                       for found, quad in zip(ids.ravel(), corners)}
 
     def reading_from_corners(self, pixels: np.ndarray, timestamp: float) -> LeverReading | None:
         """The lever from the marker's corners, or None when they do not fit the marker (refused)."""
@@ -137,19 +153,26 @@ class LeverCameraEstimator:
 class CalibrationView:
     angle: float  # rad, as the potentiometer read it
     pixels: np.ndarray  # (4, 2) marker 5's corners, ArUco's order
+    fixed_pixels: np.ndarray | None = None  # (4, 2) marker 6's, when it is seen
 
 
 def calibrate_camera_pose(views: list[CalibrationView], intrinsics: Intrinsics, hinge: np.ndarray,
                           guess: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """(H_W^C, rms reprojection px) of the lever camera from views of marker 5 at known angles with
-    the hinge at `hinge` (the lever at a known place on its rail): every view's corners placed in the
-    world by the model, one PnP over them all, refined by Levenberg-Marquardt."""
+    the hinge at `hinge` (the lever at a known place on its rail), and of marker 6 on the lever base
+    where seen: every view's corners placed in the world by the model, one PnP over them all, refined
+    by Levenberg-Marquardt. Marker 5 turns in one plane, which leaves the camera's distance resting on
+    the marker's scale in the image; marker 6, 133 mm nearer the camera, adds a second depth."""
     angles = {round(v.angle, 3) for v in views}
     if len(views) < MIN_CALIBRATION_VIEWS or len(angles) < MIN_CALIBRATION_VIEWS:
         raise InvalidValue(f"the lever camera's pose needs views at {MIN_CALIBRATION_VIEWS} or more lever angles, "
                            f"got {len(views)} views at {len(angles)} angles: turn the lever between views")
-    world = np.concatenate([marker_corners_in_world(v.angle, np.asarray(hinge, dtype=float)) for v in views])
-    pixels = np.concatenate([v.pixels for v in views]).astype(np.float64)
+    hinge = np.asarray(hinge, dtype=float)
+    fixed = calibration_marker_corners(float(hinge[0]))
+    world = np.concatenate([marker_corners_in_world(v.angle, hinge) for v in views]
+                           + [fixed for v in views if v.fixed_pixels is not None])
+    pixels = np.concatenate([v.pixels for v in views]
+                            + [v.fixed_pixels for v in views if v.fixed_pixels is not None]).astype(np.float64)
     matrix, distortion = intrinsics.matrix(), np.array(intrinsics.distortion)
     start = np.linalg.inv(guess if guess is not None else model_camera_pose())  # H_C^W
     rvec, tvec = cv2.Rodrigues(start[:3, :3])[0], start[:3, 3].reshape(3, 1).copy()
@@ -162,6 +185,15 @@ def calibrate_camera_pose(views: list[CalibrationView], intrinsics: Intrinsics, 
     projected, _ = cv2.projectPoints(world, rvec, tvec, matrix, distortion)
     rms = float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - pixels) ** 2, axis=1))))
     return np.linalg.inv(transform(cv2.Rodrigues(rvec)[0], tvec.ravel())), rms
+
+
+def calibration_view(estimator: LeverCameraEstimator, image: np.ndarray, angle: float) -> CalibrationView | None:
+    """The view an image gives at a potentiometer angle: marker 5's corners and marker 6's where seen
+    (None without marker 5)."""
+    found = estimator.find_markers(image)
+    if markers.HINGE_MARKER_ID not in found:
+        return None
+    return CalibrationView(angle, found[markers.HINGE_MARKER_ID], found.get(markers.CALIBRATION_MARKER_ID))
 
 
 def load_views(folder) -> list[CalibrationView]:
@@ -182,7 +214,7 @@ def load_views(folder) -> list[CalibrationView]:
         image = cv2.imread(str(folder / name))
         if image is None:
             raise InvalidValue(f"{folder / name} (named in angles.json) is not an image OpenCV can read")
-        pixels = estimator.find_marker(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
-        if pixels is not None:
-            views.append(CalibrationView(float(angle), pixels))
+        view = calibration_view(estimator, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), float(angle))
+        if view is not None:
+            views.append(view)
     return views

@@ -98,7 +98,7 @@ def test_corners_that_do_not_fit_the_marker_are_refused_and_the_last_reading_kep
 def test_the_cameras_pose_is_found_from_views_at_potentiometer_angles():
     angles = list(np.linspace(-1.2, 1.2, 12))
     views = lever_camera_views(angles, 0.245)
-    assert len(views) == 12
+    assert len(views) == 12 and all(view.fixed_pixels is not None for view in views)  # marker 6 in every view
     hinge = scene.lever_base_position()
     hinge[0] = 0.245
     guess = model_camera_pose()
@@ -107,7 +107,11 @@ def test_the_cameras_pose_is_found_from_views_at_potentiometer_angles():
     truth = model_camera_pose()
     turn = math.degrees(rotation_between(pose, truth))
     assert rms < 0.5 and turn < 0.5
-    assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.006  # 3.7 mm here: a 40 mm marker's scale at 0.45 m
+    assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.002
+    # marker 5 alone turns in one plane, which leaves the distance on its scale: the second depth is what helps
+    alone = [CalibrationView(view.angle, view.pixels) for view in views]
+    pose_alone, _ = calibrate_camera_pose(alone, LeverCameraEstimator().intrinsics, hinge, guess=guess)
+    assert np.linalg.norm(pose_alone[:3, 3] - truth[:3, 3]) > 2 * np.linalg.norm(pose[:3, 3] - truth[:3, 3])
     calibrated = LeverCameraEstimator(camera_pose=pose)
     arm = SimArm()
     arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], -0.4, lever_base_x=0.27)  # turned and moved since
