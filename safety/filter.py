@@ -45,7 +45,7 @@ import functools
 import gc
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import daqp
 import numpy as np
@@ -97,6 +97,9 @@ class SafetyConfig:
 
     def __post_init__(self) -> None:
         check_fields(self, "safety setting")
+        for setting in fields(self):  # floats, as the compiled kernels take them (an int compiles them anew)
+            if setting.type == "float":
+                object.__setattr__(self, setting.name, float(getattr(self, setting.name)))
         if self.horizon < 2:
             raise InvalidValue(f"horizon must be at least 2 steps, got {self.horizon}")
         for name in ("d_safe", "influence", "velocity_limit", "acceleration_limit", "first_step_weight"):
@@ -182,7 +185,7 @@ class SafetyFilter:
         q0 = self._start(measured)
         cfg = self.config
         requested, nominal, self._last_step, max_lag = kernels.step_start(
-            q0, measured, np.asarray(command.dq, dtype=float), np.asarray(state.dq, dtype=float), command.duration,
+            q0, measured, np.asarray(command.dq, dtype=float), np.asarray(state.dq, dtype=float), float(command.duration),
             self.movable, omx.LOWER, omx.UPPER, cfg.limit_margin, cfg.max_lag, cfg.velocity_limit * command.duration,
             SOLVER_SLACK)
         self.model.set_arm(q0, min(max(float(state.gripper), omx.GRIPPER_RANGE[0]), omx.GRIPPER_RANGE[1]))

@@ -40,6 +40,28 @@ def _warm_up_torch() -> None:
 _warm_up_torch()
 
 
+def _warm_up_the_filter() -> None:
+    """One filtered step and one QP solve: the filter's compiled kernels are made on first use, and an
+    interrupt inside numba's compiler could leave its state half made for every later example."""
+    from models import ArmState, Command, omx
+    from models.types import CommandSource
+    from safety.filter import SafetyFilter, required_clearance
+
+    guard = SafetyFilter(lever_base_x=0.25)
+    q = np.array([0.0, 0.9, 0.3, 0.2])
+    guard.filter(ArmState(q, np.zeros(4), omx.GRIPPER_RANGE[1], 0.0),
+                 Command(np.array([0.0, 0.05, 0.0, 0.0]), omx.GRIPPER_RANGE[1], CommandSource.OPERATOR, 0.05))
+    guard.reset()
+    problem = guard._constraints(q, q, 0.05)
+    offsets, _ = guard._solve(problem, np.array([0.0, 0.3, 0.3, 0.3]))
+    problem.satisfied(offsets, 1e-5)
+    guard.increments(offsets)
+    required_clearance(np.array([0.01]), 0.012, 0.2)
+
+
+_warm_up_the_filter()
+
+
 @pytest.fixture(scope="module")
 def panel_warmed_up():
     """One panel screenshot: PySide6 makes its enums on first use, and an interrupt inside that leaves

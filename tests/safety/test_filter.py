@@ -340,3 +340,14 @@ def test_from_outside_the_limits_the_set_point_goes_back_inside_and_says_so(guar
     assert speed <= guard.config.velocity_limit + 1e-9 or safe.duration == pytest.approx(30.0)
     inside, report = guard.filter(at(safe.setpoint), step([0.0, 0.01, 0.0, 0.0]))  # back inside: planning again
     assert not report.outside_limits and np.isfinite(inside.setpoint).all()
+
+
+def test_whole_numbers_in_the_settings_and_the_command_filter_as_the_same_floats():
+    state = ArmState(np.array([0.0, 0.9, 0.3, 0.2]), np.zeros(4), 0.019, 0.0)
+    down = Command(np.array([0.0, 0.1, 0.1, 0.1]), 0.019, CommandSource.OPERATOR, 1)
+    whole = SafetyFilter(SafetyConfig(max_lag=1, acceleration_limit=20, recovery=0), lever_base_x=0.25)
+    floats = SafetyFilter(SafetyConfig(max_lag=1.0, acceleration_limit=20.0, recovery=0.0), lever_base_x=0.25)
+    assert isinstance(whole.config.max_lag, float)
+    a, _ = whole.filter(state, down)
+    b, _ = floats.filter(state, replace(down, duration=1.0))
+    np.testing.assert_array_equal(a.dq, b.dq)
