@@ -42,7 +42,7 @@ def pair_gradients(normal, points, geometry, slot, in_body, body_poses, joint_ch
         pair = row % count
         sign = 1.0 if row < count else -1.0  # B's points move the distance the other way
         n = normal[pair] * sign
-        to_world = body_poses[body] @ in_body[geometry[row]]
+        to_world = _product(body_poses[body], in_body[geometry[row]])
         p = np.empty(3)
         for i in range(3):
             p[i] = to_world[i, 3]
