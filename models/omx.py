@@ -135,11 +135,11 @@ def tool_point_jacobian(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     up = [a * math.sin(e) for a, e in zip(links, elevations)]
     reach, c1, s1 = sum(out), math.cos(q1), math.sin(q1)
     point = np.array([BASE_X + reach * c1, reach * s1, D1 + sum(up)])
-    # joint j (2-4) turns link j and every link after it; its angle enters with a minus
-    d_reach, d_up = [sum(up[j:]) for j in range(3)], [-sum(out[j:]) for j in range(3)]
-    jac = np.array([[-reach * s1, *(d * c1 for d in d_reach)],
-                    [reach * c1, *(d * s1 for d in d_reach)],
-                    [0.0, *d_up]])
+    jac = np.zeros((3, 4))
+    jac[:, 0] = (-reach * s1, reach * c1, 0.0)
+    for joint in (1, 2, 3):  # joint j turns link j and every link after it; its angle enters with a minus
+        d_reach, d_up = sum(up[joint - 1:]), -sum(out[joint - 1:])
+        jac[:, joint] = (d_reach * c1, d_reach * s1, d_up)
     return point, jac
 
 

@@ -178,9 +178,9 @@ class SafetyFilter:
     def _filter(self, state: ArmState, command: Command) -> tuple[Command, SafetyReport]:
         began = time.perf_counter()
         _check(state, command)
-        gripper = min(max(float(command.gripper), omx.GRIPPER_RANGE[0]), omx.GRIPPER_RANGE[1])
+        gripper = _in_gripper_range(command.gripper)
         measured = np.asarray(state.q, dtype=float)
-        if kernels.outside_limits(measured, omx.LOWER, omx.UPPER, LIMIT_TOLERANCE):
+        if kernels.outside_bounds(measured, omx.LOWER, omx.UPPER, LIMIT_TOLERANCE):
             return self._back_inside(state, replace(command, gripper=gripper), began)
         q0 = self._start(measured)
         cfg = self.config
@@ -188,7 +188,7 @@ class SafetyFilter:
             q0, measured, np.asarray(command.dq, dtype=float), np.asarray(state.dq, dtype=float), float(command.duration),
             self.movable, omx.LOWER, omx.UPPER, cfg.limit_margin, cfg.max_lag, cfg.velocity_limit * command.duration,
             SOLVER_SLACK)
-        self.model.set_arm(q0, min(max(float(state.gripper), omx.GRIPPER_RANGE[0]), omx.GRIPPER_RANGE[1]))
+        self.model.set_arm(q0, _in_gripper_range(state.gripper))
         problem = self._constraints(q0, measured, command.duration, max_lag)
         plan, backup, infeasible = self._certified_plan(problem, nominal, command.duration)
         step = plan[0]
@@ -330,6 +330,10 @@ def _check(state: ArmState, command: Command) -> None:
             raise InvalidValue(f"the safety filter needs {name} as {size or 'a'} finite {what}, got {values!r}")
     if command.duration <= 0:
         raise InvalidValue(f"the safety filter needs command.duration > 0 s, got {command.duration}")
+
+
+def _in_gripper_range(finger: float) -> float:
+    return min(max(float(finger), omx.GRIPPER_RANGE[0]), omx.GRIPPER_RANGE[1])
 
 
 def _plainly_valid(state: ArmState, command: Command) -> bool:

@@ -114,10 +114,11 @@ def plan_bounds(steps, active, q0, measured, lower, upper, margin, max_lag, step
 
 
 @compiled
-def outside_limits(q, lower, upper, tolerance):
-    """Whether a joint is past its limit by more than `tolerance`."""
-    for j in range(q.shape[0]):
-        if q[j] < lower[j] - tolerance or q[j] > upper[j] + tolerance:
+def outside_bounds(values, lower, upper, tolerance):
+    """Whether a value lies outside its [lower, upper] by more than `tolerance` (a joint past its
+    limit, a plan's row past its bound)."""
+    for i in range(values.shape[0]):
+        if values[i] < lower[i] - tolerance or values[i] > upper[i] + tolerance:
             return True
     return False
 
@@ -152,11 +153,7 @@ def _rows_on_step(values, start, gradient, offset):
 
 @compiled
 def plan_satisfied(offsets, steps, pairs, tool_gradient, lower, upper, tolerance):
-    values = plan_values(offsets, steps, pairs, tool_gradient)
-    for r in range(values.shape[0]):
-        if values[r] < lower[r] - tolerance or values[r] > upper[r] + tolerance:
-            return False
-    return True
+    return not outside_bounds(plan_values(offsets, steps, pairs, tool_gradient), lower, upper, tolerance)
 
 
 @compiled

@@ -351,3 +351,19 @@ def test_whole_numbers_in_the_settings_and_the_command_filter_as_the_same_floats
     a, _ = whole.filter(state, down)
     b, _ = floats.filter(state, replace(down, duration=1.0))
     np.testing.assert_array_equal(a.dq, b.dq)
+
+
+def test_the_tool_rows_follow_the_arms_own_kinematics():
+    """The filter's compiled tool point (its workspace rows) against models.omx's closed form."""
+    from safety.filter import _tool_constraints
+
+    config = SafetyConfig()
+    for q in np.random.default_rng(5).uniform(omx.LOWER, omx.UPPER, (200, 4)):
+        (x, y, z), jac = omx.tool_point_jacobian(q)
+        radial = np.array([x - omx.BASE_X, y])
+        r = np.hypot(*radial)
+        dr = radial @ jac[:2] / r
+        margins, gradients = _tool_constraints(q, config)
+        np.testing.assert_allclose(margins, [config.ceiling - z, r - config.inner_radius, config.outer_radius - r],
+                                   atol=1e-12)
+        np.testing.assert_allclose(gradients, np.vstack([-jac[2], dr, -dr]), atol=1e-12)
