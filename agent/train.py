@@ -308,25 +308,41 @@ def evaluate_agent(envs, agent: DDPG, episodes: int, rng: np.random.Generator,
 
 
 def evaluate(policy: Policy, episodes: int, seed: int = 0, env_kwargs: dict | None = None,
-             env_module: str | None = None) -> dict:
-    """Success over `episodes` episodes of the policy's own environment (options may be overridden).
-    Only `env_module` is imported, never a module the policy's file names: a file is data."""
+             env_module: str | None = None, workers: int = 1) -> dict:
+    """Success over `episodes` episodes of the policy's own environment (options may be overridden),
+    episode i from seed + i, in `workers` processes at once (the same figure however many). Only
+    `env_module` is imported, never a module the policy's file names: a file is data."""
     import_env_module(env_module)
     kwargs = {**policy.meta.get("env_kwargs", {}), **(env_kwargs or {})}
-    env = make_env(policy.env_id, kwargs)
-    policy.check_env(env)
-    successes = 0
-    for episode in range(episodes):
-        obs, info = env.reset(seed=seed + episode)
-        done = False
-        while not done:
-            obs, _, terminated, truncated, info = env.step(policy.act(obs))
-            done = terminated or truncated
-        successes += bool(info.get("is_success", False))
-    env.close()
+    seeds = [range(seed + w, seed + episodes, workers) for w in range(min(workers, episodes))]
+    if len(seeds) == 1:
+        successes = _successes(policy, kwargs, env_module, seeds[0])
+    else:
+        # fork: the workers inherit the imported env module, as the vector env's workers do
+        with ProcessPoolExecutor(len(seeds), mp_context=multiprocessing.get_context("fork")) as pool:
+            successes = sum(pool.map(_successes, *zip(*[(policy, kwargs, env_module, part) for part in seeds])))
     low, high = wilson_interval(successes, episodes)
     return {"env_id": policy.env_id, "env_kwargs": kwargs, "episodes": episodes, "successes": successes,
             "success_rate": successes / episodes, "ci95": [low, high], "seed": seed}
+
+
+def _successes(policy: Policy, env_kwargs: dict, env_module: str | None, seeds: range) -> int:
+    """How many of the episodes from these seeds the policy ends at its goal."""
+    import_env_module(env_module)
+    env = make_env(policy.env_id, env_kwargs)
+    policy.check_env(env)
+    successes = 0
+    try:
+        for seed in seeds:
+            obs, info = env.reset(seed=seed)
+            done = False
+            while not done:
+                obs, _, terminated, truncated, info = env.step(policy.act(obs))
+                done = terminated or truncated
+            successes += bool(info.get("is_success", False))
+    finally:
+        env.close()
+    return successes
 
 
 def plot_history(history: list[dict], path) -> None:

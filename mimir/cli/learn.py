@@ -147,7 +147,7 @@ def _eval(args: argparse.Namespace) -> int:
     overrides = env_options(args.env_option)
     if args.lever_source:
         overrides["lever_source"] = args.lever_source
-    result = evaluate(policy, args.episodes, args.seed, overrides, args.env_module)
+    result = evaluate(policy, args.episodes, args.seed, overrides, args.env_module, args.workers)
     low, high = result["ci95"]
     print(f"{result['env_id']}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.3f} "
           f"(95 % Wilson interval {low:.3f}-{high:.3f})")
@@ -197,6 +197,8 @@ def add_commands(commands) -> None:
                           help=f"module that registers the policy's environment (default {ENV_MODULE}; the policy's "
                                f"own file is never asked which module to import)")
     eval_cmd.add_argument("--env-option", action="append", help="KEY=VALUE overriding the recorded options")
-    eval_cmd.add_argument("--seed", type=seed, default=0)
+    eval_cmd.add_argument("--seed", type=seed, default=0, help="episode i starts from seed + i")
+    eval_cmd.add_argument("--workers", type=positive_int, default=1,
+                          help="processes sharing the episodes (the same figure however many)")
     eval_cmd.add_argument("--json", type=path)
     eval_cmd.set_defaults(run=_eval)

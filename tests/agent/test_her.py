@@ -78,6 +78,7 @@ def test_training_improves_on_a_generic_goal_environment(tmp_path):
     np.testing.assert_allclose(loaded.act(obs), policy.act(obs), atol=1e-6)
     result = evaluate(loaded, 20, seed=100)
     assert result["success_rate"] >= 0.6 and result["episodes"] == 20 and len(result["ci95"]) == 2
+    assert evaluate(loaded, 20, seed=100, workers=3)["successes"] == result["successes"]  # the same episodes, shared out
 
 
 def test_a_policy_refuses_an_environment_with_another_layout(tmp_path):
