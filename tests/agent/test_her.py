@@ -281,4 +281,5 @@ def test_the_shipped_recipe_reads():
     add_training_options(parser)
     shipped = Path(__file__).resolve().parents[2] / "models" / "policies" / "lever_pull_filtered.toml"
     args = resolve(parser.parse_args(["--config", str(shipped)]))
-    assert args.env_kwargs == {"safety_filter": True} and args.her.seed == 1 and args.her.epochs == 200
+    assert args.env_kwargs == {"safety_filter": True, "max_episode_steps": 200} and args.her.seed == 1
+    assert args.her.epochs == 300
