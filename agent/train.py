@@ -117,18 +117,22 @@ def demonstrations(env_id: str, env_kwargs: dict, expert: str, episodes: int, se
     load_expert(expert)  # a bad name is one error here, not one per worker
     quotas = [len(range(w, episodes, workers)) for w in range(workers)]
     jobs = [(env_id, env_kwargs, env_module, expert, quota, seed + w, workers) for w, quota in enumerate(quotas) if quota]
-    if len(jobs) == 1:
-        found = [_record_demonstrations(*jobs[0])]
-    else:
-        # fork: the workers inherit the imported env module, as the vector env's workers do
-        with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("fork")) as pool:
-            found = list(pool.map(_record_demonstrations, *zip(*jobs)))
+    found = _in_processes(_record_demonstrations, jobs)
     kept = [episode for worker in found for episode in worker[0]]
     if len(kept) < episodes:
         tried = sum(worker[1] for worker in found)
         raise InvalidValue(f"the expert succeeded in {len(kept)} of {tried} episodes, fewer than the "
                            f"{episodes} demonstrations asked for; ask for fewer or use a better expert")
     return kept
+
+
+def _in_processes(function: Callable, jobs: list[tuple]) -> list:
+    """function(*job) for each job, each in a process of its own (here when there is one job)."""
+    if len(jobs) == 1:
+        return [function(*jobs[0])]
+    # fork: the workers inherit the imported env module, as the vector env's workers do
+    with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("fork")) as pool:
+        return list(pool.map(function, *zip(*jobs)))
 
 
 def _record_demonstrations(env_id: str, env_kwargs: dict, env_module: str | None, expert: str, quota: int,
@@ -314,21 +318,15 @@ def evaluate(policy: Policy, episodes: int, seed: int = 0, env_kwargs: dict | No
     `env_module` is imported, never a module the policy's file names: a file is data."""
     import_env_module(env_module)
     kwargs = {**policy.meta.get("env_kwargs", {}), **(env_kwargs or {})}
-    seeds = [range(seed + w, seed + episodes, workers) for w in range(min(workers, episodes))]
-    if len(seeds) == 1:
-        successes = _successes(policy, kwargs, env_module, seeds[0])
-    else:
-        # fork: the workers inherit the imported env module, as the vector env's workers do
-        with ProcessPoolExecutor(len(seeds), mp_context=multiprocessing.get_context("fork")) as pool:
-            successes = sum(pool.map(_successes, *zip(*[(policy, kwargs, env_module, part) for part in seeds])))
+    parts = [range(seed + w, seed + episodes, workers) for w in range(min(workers, episodes))]
+    successes = sum(_in_processes(_successes, [(policy, kwargs, part) for part in parts]))
     low, high = wilson_interval(successes, episodes)
     return {"env_id": policy.env_id, "env_kwargs": kwargs, "episodes": episodes, "successes": successes,
             "success_rate": successes / episodes, "ci95": [low, high], "seed": seed}
 
 
-def _successes(policy: Policy, env_kwargs: dict, env_module: str | None, seeds: range) -> int:
-    """How many of the episodes from these seeds the policy ends at its goal."""
-    import_env_module(env_module)
+def _successes(policy: Policy, env_kwargs: dict, seeds: range) -> int:
+    """How many of the episodes from these seeds the policy ends at its goal (its env module imported)."""
     env = make_env(policy.env_id, env_kwargs)
     policy.check_env(env)
     successes = 0
