@@ -48,6 +48,10 @@ class LeverSource(str, enum.Enum):
     GROUND_TRUTH = "ground_truth"
 
 
+# what an agent may see the lever by (LeverPull's lever_source); ground truth is for judging only
+AGENT_LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value,
+                       LeverSource.EE_VISION.value)
+
 @dataclass(frozen=True)
 class LeverReading:
     """The lever angle (rad, negative when pointing away from the arm), hinge position (m, world),

@@ -21,15 +21,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from models import LeverReading, LeverSource, omx, scene, task
+from models import AGENT_LEVER_SOURCES, LeverReading, LeverSource, omx, scene, task
 from models.errors import InvalidValue, check_fields
 from models.lever import CLAMPED_FINGERS, LEVER_RANGE
 from sim.arm import SimArm
 from sim.grasp import GraspPlanner, perpendicular_pitch
 from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, MeasuredLever
 
-LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value,
-                 LeverSource.EE_VISION.value)
 SETTLE_TIME = 0.3  # s the rig rests after a reset, so episodes start still
 START_DRAWS = 100  # draws of a start from home before it falls back to home itself
 
@@ -51,7 +49,7 @@ class LeverPullConfig:
     goal_range: tuple[float, float] = (-1.2, 1.2)  # rad: the scripted expert reaches these
     min_goal_change: float = 0.1  # rad between the starting angle and the goal
     reward: str = "sparse"
-    lever_source: str = LeverSource.MEASURED.value  # what the agent sees the lever by (LEVER_SOURCES)
+    lever_source: str = LeverSource.MEASURED.value  # what the agent sees the lever by (AGENT_LEVER_SOURCES)
     estimate: EstimateNoise = field(default_factory=EstimateNoise)  # how the `estimated` source errs
 
     def __post_init__(self) -> None:
@@ -60,8 +58,8 @@ class LeverPullConfig:
             raise InvalidValue(f"LeverPull option estimate must be a table of {EstimateNoise.__name__} fields")
         if self.reward not in task.REWARDS:
             raise InvalidValue(f"reward {self.reward!r} is not one of {task.REWARDS}")
-        if self.lever_source not in LEVER_SOURCES:
-            raise InvalidValue(f"lever_source {self.lever_source!r} is not one of {LEVER_SOURCES}")
+        if self.lever_source not in AGENT_LEVER_SOURCES:
+            raise InvalidValue(f"lever_source {self.lever_source!r} is not one of {AGENT_LEVER_SOURCES}")
         if not 0.0 <= self.grip_chance <= 1.0:
             raise InvalidValue(f"grip_chance {self.grip_chance} must be a probability in [0, 1]")
         low, high = self.goal_range

@@ -7,9 +7,10 @@ import math
 import sys
 from pathlib import Path
 
-from mimir.cli.common import LEVER_SOURCES, path, positive_int, seed, write_json
+from mimir.cli.common import path, positive_int, seed, write_json
 from mimir.cli.learn import add_training_options, her_config
 from mimir.session import AGENTS
+from models import AGENT_LEVER_SOURCES
 
 
 def _sim(args: argparse.Namespace) -> int:
@@ -215,7 +216,7 @@ def add_commands(commands) -> None:
     expert.add_argument("--goal-deg", type=float, help="goal lever angle in degrees (default: drawn at random)")
     expert.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
     expert.add_argument("--config", type=path, help="TOML file with a [lever_pull] table (see sim/lever_pull.toml)")
-    expert.add_argument("--lever-source", choices=LEVER_SOURCES,
+    expert.add_argument("--lever-source", choices=AGENT_LEVER_SOURCES,
                         help="what the expert sees of the lever (default: the config's, measured)")
     expert.set_defaults(run=_expert)
 

@@ -10,11 +10,7 @@ import os
 import typing
 from pathlib import Path
 
-from models import LeverSource
 from models.errors import InvalidValue
-
-LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value,
-                 LeverSource.EE_VISION.value)
 
 
 def seed(text: str) -> int:

@@ -156,7 +156,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def add_commands(commands) -> None:
-    from mimir.cli.common import LEVER_SOURCES
+    from models import AGENT_LEVER_SOURCES
 
     train_cmd = commands.add_parser("train", help="train DDPG + HER on a goal environment")
     add_training_options(train_cmd)
@@ -192,7 +192,7 @@ def add_commands(commands) -> None:
     eval_cmd = commands.add_parser("eval", help="success rate of a saved policy on its environment")
     eval_cmd.add_argument("--policy", type=path, required=True)
     eval_cmd.add_argument("--episodes", type=positive_int, default=100)
-    eval_cmd.add_argument("--lever-source", choices=LEVER_SOURCES)
+    eval_cmd.add_argument("--lever-source", choices=AGENT_LEVER_SOURCES)
     eval_cmd.add_argument("--env-module", default=ENV_MODULE,
                           help=f"module that registers the policy's environment (default {ENV_MODULE}; the policy's "
                                f"own file is never asked which module to import)")

@@ -26,8 +26,3 @@ def test_bench_sim_writes_its_figures(tmp_path, capsys):
     assert "env / raw" in capsys.readouterr().out
 
 
-def test_the_commands_lever_sources_are_the_environments():
-    from mimir.cli import common
-    from sim.lever_pull import LEVER_SOURCES
-
-    assert common.LEVER_SOURCES == LEVER_SOURCES
