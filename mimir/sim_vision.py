@@ -23,7 +23,7 @@ MIN_FACING = 0.3  # cosine between a marker's normal and the direction to the ca
 POSE_LOW = np.array([-0.2, -1.3, -0.6, -0.9])  # where arm poses are drawn from (rad)
 POSE_HIGH = np.array([0.9, 0.3, 1.0, 1.2])
 # px: the centred window of the lever camera's frame that marker 5 can be in (the hinge moves +-25 mm
-# on its rail, 35 px at 0.45 m; the plate's corners turn 37 mm about it, 51 px)
+# on its rail, 35 px at 0.43 m; the plate's corners turn 37 mm about it, 51 px)
 LEVER_WINDOW = (192, 128)
 
 

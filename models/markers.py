@@ -99,7 +99,7 @@ def sheet() -> np.ndarray:
     margin = (plate - _px(HINGE_MARKER_SIZE)) // 2
     place(HINGE_MARKER_ID, HINGE_MARKER_SIZE, plate_x + margin, plate_y + margin)
     label(f"id {HINGE_MARKER_ID}, {HINGE_MARKER_SIZE * 1e3:.0f} mm on a {HINGE_PLATE_SIZE * 1e3:.0f} mm plate: "
-          "handle's +Y side,", plate_x + plate + _px(0.005), plate_y + plate // 2)
+          "a dial on the hinge axle,", plate_x + plate + _px(0.005), plate_y + plate // 2)
     label("centred on the hinge axis, for the lever camera", plate_x + plate + _px(0.005), plate_y + plate // 2 + _px(0.006))
     plate_y += plate + _px(0.01)
     plate = _px(CALIBRATION_PLATE_SIZE)

@@ -66,13 +66,15 @@
     <camera name="operator" pos="0.2 -0.75 0.45" xyaxes="1 0 0 0 0.5 0.866" fovy="42"/>
 
     <!-- The lever camera (eye-to-hand): a RealSense D435 (90 x 25 x 25 mm) on a post beside the lever,
-         its lens 0.45 m out on +Y at the hinge's height, looking along the hinge axis at marker 5, so
-         the marker turns in the image plane with the handle. 0.45 m from the lever and 0.5 m from
-         joint 1's axis: out of the arm's reach (0.39 m). Visual only (contype 0): not an obstacle. -->
-    <camera name="lever_camera" pos="0.255 0.45 0.04" xyaxes="-1 0 0 0 0 1" fovy="42"/>
-    <geom name="lever_camera_body" type="box" pos="0.255 0.4625 0.04" size="0.045 0.0125 0.0125" material="servo"
+         on the housing's side (-Y), its lens at the hinge's height 0.43 m from marker 5 (the dial on
+         the hinge axle's far end, below), looking along the hinge axis, so the marker turns in the
+         image plane with the handle. From -Y the dial is nearer the camera than any part of the arm
+         can come: on +Y the palm (84 mm wide) and on -Y the end-effector camera hid it from some
+         poses. 0.54 m from the lever: out of the arm's reach (0.39 m). Visual only (contype 0). -->
+    <camera name="lever_camera" pos="0.255 -0.5378 0.04" xyaxes="1 0 0 0 0 1" fovy="42"/>
+    <geom name="lever_camera_body" type="box" pos="0.255 -0.5503 0.04" size="0.045 0.0125 0.0125" material="servo"
           contype="0" conaffinity="0"/>
-    <geom name="lever_camera_post" type="cylinder" fromto="0.255 0.4625 -0.02 0.255 0.4625 0.0275" size="0.006"
+    <geom name="lever_camera_post" type="cylinder" fromto="0.255 -0.5503 -0.02 0.255 -0.5503 0.0275" size="0.006"
           material="bracket" contype="0" conaffinity="0"/>
 
     <body name="link1">
@@ -128,17 +130,18 @@
          hard (solref/solimp) so the handle holds its angle under gravity instead of creeping. -->
     <body name="lever_base" pos="0.245 0 0.04">
       <geom name="lever_housing" type="box" pos="0 -0.055 -0.0225" size="0.035 0.025 0.0375" material="servo"/>
-      <geom name="lever_axle" type="cylinder" fromto="0 -0.03 0 0 -0.017 0" size="0.004" material="bracket"
+      <!-- the hinge axle, through the housing and 25 mm beyond its -Y face, where the dial (marker 5) sits -->
+      <geom name="lever_axle" type="cylinder" fromto="0 -0.1048 0 0 -0.017 0" size="0.004" material="bracket"
             contype="0" conaffinity="0"/>
       <site name="lever_hinge" size="0.003" rgba="0.2 0.2 1 1" group="2"/>
       <!-- marker 6 for locating the lever camera: 60 mm on a white 68 mm plate on a bracket of the lever
-           base, facing the camera 133 mm nearer it than marker 5 and beside the handle's sweep (70 mm to
+           base, facing the camera 133 mm nearer it than marker 5 and beside the dial's sweep (70 mm to
            +X, its centre 24 mm below the hinge), so the camera's pose rests on corners at two depths.
            A calibration fixture: fitted while the camera is located and taken off after, so visual
            only (not an obstacle here nor in the safety model) -->
-      <geom name="calibration_marker_plate" type="box" pos="0.07 0.15 -0.024" size="0.034 0.0001 0.034"
+      <geom name="calibration_marker_plate" type="box" pos="0.07 -0.2378 -0.024" size="0.034 0.0001 0.034"
             material="lever" contype="0" conaffinity="0" group="1"/>
-      <geom name="aruco_6" class="marker" pos="0.07 0.1503 -0.024" xyaxes="0 -1 0 1 0 0" size="0.0003 0.030 0.030"
+      <geom name="aruco_6" class="marker" pos="0.07 -0.2381 -0.024" xyaxes="0 1 0 -1 0 0" size="0.0003 0.030 0.030"
             material="aruco_6"/>
       <body name="lever_handle">
         <joint name="lever" type="hinge" axis="0 -1 0" range="-1.57 1.57" frictionloss="0.05" damping="0.01"
@@ -154,12 +157,11 @@
         <geom name="aruco_3" class="marker" pos="-0.0063 0 0.02255" material="aruco_3"/>
         <geom name="aruco_1" class="marker" pos="-0.0063 0 0.04855" material="aruco_1"/>
         <geom name="aruco_0" class="marker" pos="-0.0063 0 0.07455" material="aruco_0"/>
-        <!-- marker 5 for the lever camera: 40 mm, on a white 52 mm plate on the handle's +Y side, centred
-             on the hinge axis (the fingers hold the handle 78 mm up), facing +Y; the geom's -X face is
-             the marker -->
-        <geom name="hinge_marker_plate" type="box" pos="0 0.0171 0" size="0.026 0.0001 0.026" material="lever"
-              contype="0" conaffinity="0" group="1"/>
-        <geom name="aruco_5" class="marker" pos="0 0.0173 0" xyaxes="0 -1 0 1 0 0" size="0.0003 0.020 0.020"
+        <!-- marker 5 for the lever camera: 40 mm, on a white 52 mm plate, the dial: on the hinge axle 25 mm
+             beyond the housing's -Y face, centred on the axis, turning with the handle, facing -Y; the
+             geom's -X face is the marker. The dial is an obstacle (the arm must keep clear of it) -->
+        <geom name="hinge_marker_plate" type="box" pos="0 -0.1049 0" size="0.026 0.0001 0.026" material="lever"/>
+        <geom name="aruco_5" class="marker" pos="0 -0.1051 0" xyaxes="0 1 0 -1 0 0" size="0.0003 0.020 0.020"
               material="aruco_5"/>
       </body>
     </body>

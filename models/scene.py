@@ -50,6 +50,9 @@ SCENE_GEOMS = {
     "platform": Touches.PLATFORM,
     "lever_housing": Touches.LEVER_HOUSING,
     "lever_handle": Touches.LEVER_HANDLE,
+    # the dial on the hinge axle's far end, beyond the housing: it turns with the handle, but the arm
+    # has no business touching it any more than the housing
+    "hinge_marker_plate": Touches.LEVER_HOUSING,
 }
 ARM_BODIES = ("link1", "link2", "link3", "link4", "link5", "finger_left", "finger_right")
 # The parts of the arm that may touch the lever handle: that is the task.

@@ -1,8 +1,8 @@
 """The lever from the fixed lever camera (eye-to-hand).
 
-The camera stands beside the lever and looks along the hinge axis at marker 5, which sits on the
-handle's side centred on the hinge, so the handle turns the marker in the image plane, the
-gripper holding the handle 78 mm up never covers it, and no angle turns it away. Each detected
+The camera stands beside the lever and looks along the hinge axis at marker 5, a dial on the hinge
+axle beyond the lever's housing, so the handle turns the marker in the image plane, no part of the
+arm facing the lever comes between them, and no angle turns it away. Each detected
 corner is cast onto the marker's plane (a plane of constant y in the world: the hinge axis is
 world Y and the rig keeps the lever at y = 0), and a rotation about the hinge plus a shift in
 that plane is fitted to the marker's corners as the model places them: the angle and the hinge

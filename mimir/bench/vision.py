@@ -7,7 +7,7 @@ each through `LeverCameraEstimator`. The end-effector camera: random arm poses, 
 positions from which all three of its markers are in view and face it, the same variations,
 through `LeverEstimator`. Both report detection rate, angle and position errors and time per
 frame; the `estimated` noise model of LeverPull is fitted to the lever camera's errors. In the
-loop: the scripted expert on each camera's lever source.
+loop: the scripted expert, or a saved policy, on each camera's lever source.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import numpy as np
 
 from mimir.sim_vision import HEIGHT, WIDTH, LeverCameraLever, VisionLever, place_in_view
 from models import lever, omx, scene
+from models.errors import InvalidValue
 from sim.arm import SimArm
 from vision.estimator import LeverEstimator
 from vision.lever_camera import LeverCameraEstimator
@@ -118,29 +119,27 @@ def _camera_and_grip_counts(sensor) -> tuple[int, int]:
     return sensor.tracker.seen_frames, sensor.tracker.held_frames
 
 
-def in_loop(episodes: int, seed: int = 0, source: str = "vision") -> dict:
-    """The scripted expert on LeverPull with a camera's lever source (`vision`: the lever camera,
+def in_loop(episodes: int, seed: int = 0, source: str = "vision", policy=None) -> dict:
+    """The scripted expert, or a saved `policy` in the env it was trained in (through the safety
+    filter if it was), on LeverPull with a camera's lever source (`vision`: the lever camera,
     `ee_vision`: the end-effector camera alone): what the agent's lever angle is worth step by
     step, by where it came from (the camera this step, the held handle's kinematics, or an older
-    reading), how often the expert still succeeds, and what an env step costs."""
-    from sim.expert import ScriptedExpert
-    from sim.lever_pull import LeverPullEnv
-
-    sensor = _sensor(source)
-    env = LeverPullEnv(lever_source=source, sensor=sensor)
+    reading), how often the agent still succeeds, and what an env step costs. A policy goes where
+    the expert does not (a palm low by the hinge), so it finds what hides a marker there."""
+    env, actor = _agent_on(source, policy)
+    sensor = env.unwrapped.sensor
     errors: dict[str, list[float]] = {"camera": [], "grip": [], "stale": []}
     successes = unseen = 0
     step_seconds = 0.0
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
         unseen += _camera_and_grip_counts(sensor)[0] == 0
-        expert = ScriptedExpert(env)
-        expert.reset(obs)
+        act = actor(obs)
         done = False
         while not done:
             seen, held = _camera_and_grip_counts(sensor)
             began = time.perf_counter()
-            obs, _, _, done, info = env.step(expert.act(obs))
+            obs, _, _, done, info = env.step(act(obs))
             step_seconds += time.perf_counter() - began
             now_seen, now_held = _camera_and_grip_counts(sensor)
             source_of = "camera" if now_seen > seen else "grip" if now_held > held else "stale"
@@ -153,11 +152,35 @@ def in_loop(episodes: int, seed: int = 0, source: str = "vision") -> dict:
                         "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(e), 95))) if e else None}
                  for name, e in errors.items()}
     every = np.concatenate([np.asarray(e) for e in errors.values()]) if steps else np.zeros(1)
-    return {"source": source, "episodes": episodes, "expert_success_rate": successes / episodes,
+    return {"source": source, "episodes": episodes, "agent": "scripted expert" if policy is None else str(policy),
+            "success_rate": successes / episodes,
             "started_unseen": unseen / episodes, "by_source": by_source,
             "angle_err_deg_median": float(np.degrees(np.median(np.abs(every)))),
             "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(every), 95))),
             "ms_per_env_step": 1e3 * step_seconds / max(steps, 1), "ms_per_env_step_measured": _measured_step_ms(seed)}
+
+
+def _agent_on(source: str, policy):
+    """(env, actor): `actor(obs)` after each reset gives that episode's `act(obs)`."""
+    if policy is None:
+        from sim.expert import ScriptedExpert
+        from sim.lever_pull import LeverPullEnv
+
+        env = LeverPullEnv(lever_source=source, sensor=_sensor(source))
+
+        def expert_for(obs):
+            expert = ScriptedExpert(env)
+            expert.reset(obs)
+            return expert.act
+        return env, expert_for
+    from agent.policy import Policy
+    from agent.train import make_env
+    from mimir.envs import ENV_ID  # registers LeverPull
+
+    loaded = Policy.load(policy)
+    if loaded.env_id != ENV_ID:
+        raise InvalidValue(f"{policy} was trained on {loaded.env_id}; the in-loop bench runs {ENV_ID} policies")
+    return make_env(loaded.env_id, {**loaded.meta.get("env_kwargs", {}), "lever_source": source}), lambda obs: loaded.act
 
 
 def _measured_step_ms(seed: int, steps: int = 200) -> float:
@@ -175,8 +198,8 @@ def _measured_step_ms(seed: int, steps: int = 200) -> float:
 
 
 def format_in_loop(figures: dict) -> str:
-    lines = [f"in the loop on `{figures['source']}`, {figures['episodes']} expert episodes: success "
-             f"{figures['expert_success_rate']:.0%}, {figures['started_unseen']:.0%} started with the markers unseen; "
+    lines = [f"in the loop on `{figures['source']}`, {figures['episodes']} episodes of {figures['agent']}: success "
+             f"{figures['success_rate']:.0%}, {figures['started_unseen']:.0%} started with the markers unseen; "
              f"an env step {figures['ms_per_env_step']:.1f} ms "
              f"({figures['ms_per_env_step'] / figures['ms_per_env_step_measured']:.1f}x "
              f"one on the potentiometer, {figures['ms_per_env_step_measured']:.2f} ms)",

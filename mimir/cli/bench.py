@@ -85,7 +85,7 @@ def _vision(args: argparse.Namespace) -> int:
         figures["in_loop"] = {}
         for camera in cameras:
             source = "vision" if camera == "lever" else "ee_vision"
-            figures["in_loop"][source] = in_loop(args.in_loop, seed=args.seed, source=source)
+            figures["in_loop"][source] = in_loop(args.in_loop, seed=args.seed, source=source, policy=args.policy)
             print(format_in_loop(figures["in_loop"][source]))
     fitted = figures[f"{cameras[0]}_camera"]
     if args.png:
@@ -205,6 +205,8 @@ def add_commands(commands) -> None:
     vision.add_argument("--write-config", type=path, help="write the fitted [lever_pull.estimate] table here")
     vision.add_argument("--in-loop", type=int, default=0, metavar="EPISODES",
                         help="also run the scripted expert on each camera's lever source this many episodes")
+    vision.add_argument("--policy", type=path,
+                        help="with --in-loop: this saved policy instead of the expert, in the env it was trained in")
     vision.set_defaults(run=_vision)
 
     rig = benches.add_parser("rig", help="the bus cycle through dynamixel-sdk against the bus emulator")

@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 from mimir.sim_vision import place_in_view, rendered_views
-from models import scene
+from models import omx, scene
+from models.errors import InvalidValue
 from sim.arm import SimArm
+from vision import lever_camera
 from vision.calibration import calibrate_intrinsics, calibrate_mount
 from vision.estimator import Intrinsics, LeverEstimator, column_angle, model_mount, rotation_between
 
@@ -203,8 +205,70 @@ def test_the_in_loop_benchmark_splits_the_steps_by_where_the_angle_came_from():
     shares = {name: f["share"] for name, f in figures["by_source"].items()}
     assert figures["started_unseen"] == 0.0 and sum(shares.values()) == pytest.approx(1.0)
     assert shares["grip"] > 0.1 and shares["stale"] > 0.1  # followed in hand, then kept after letting go
-    assert figures["expert_success_rate"] == 1.0
+    assert figures["success_rate"] == 1.0
     assert "from the grip" in format_in_loop(figures)
     lever_camera = in_loop(1, seed=0, source="vision")
-    assert lever_camera["by_source"]["camera"]["share"] == 1.0 and lever_camera["expert_success_rate"] == 1.0
+    assert lever_camera["by_source"]["camera"]["share"] == 1.0 and lever_camera["success_rate"] == 1.0
     assert lever_camera["ms_per_env_step"] > 0 and lever_camera["ms_per_env_step_measured"] > 0
+
+
+def test_the_in_loop_benchmark_runs_a_policy_in_the_env_it_was_trained_in(untrained_policy):
+    from mimir.bench.vision import format_in_loop, in_loop
+
+    policy = untrained_policy("short", {"safety_filter": True, "max_episode_steps": 5})
+    figures = in_loop(2, seed=0, source="vision", policy=policy)
+    assert figures["agent"] == str(policy) and str(policy) in format_in_loop(figures)
+    assert sum(f["share"] for f in figures["by_source"].values()) == pytest.approx(1.0)
+    assert figures["by_source"]["camera"]["share"] == 1.0
+
+
+def test_the_in_loop_benchmark_refuses_a_policy_of_another_environment(untrained_policy):
+    import json
+
+    from mimir.bench.vision import in_loop
+
+    path = untrained_policy("other", {})
+    meta = json.loads(path.with_suffix(".json").read_text())
+    path.with_suffix(".json").write_text(json.dumps({**meta, "env_id": "mimir/Other-v0"}))
+    with pytest.raises(InvalidValue, match="LeverPull-v0 policies"):
+        in_loop(1, source="vision", policy=path)
+
+
+def test_no_part_of_the_arm_facing_the_lever_can_come_between_the_lever_camera_and_marker_5():
+    """The camera looks along the hinge axis from -Y at a dial beyond the housing: whatever the arm
+    does with joint 1 facing the lever (as AI control holds it), all of it stays behind the dial."""
+    import mujoco
+
+    arm = SimArm()
+    model, data = arm.model, arm.data
+    corners_y = lever_camera.marker_corners_in_world(0.0, arm.lever_base)[:, 1]
+    camera_y = float(data.cam_xpos[model.camera(scene.LEVER_CAMERA).id][1])
+    toward = math.copysign(1.0, camera_y - corners_y.mean())  # the camera's side of the marker along Y
+    face = float(np.max(toward * corners_y))
+    arm_bodies = {model.body(name).id for name in scene.ARM_BODIES}
+    geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] in arm_bodies]
+    rng = np.random.default_rng(0)
+    nearest = -np.inf  # how far toward the camera any part of the arm came
+    for _ in range(200):
+        q = rng.uniform(omx.LOWER, omx.UPPER)
+        q[0] = 0.0
+        arm.reset(q, omx.GRIPPER_RANGE[1], 0.0)
+        mujoco.mj_kinematics(model, data)
+        for g in geoms:
+            rotation, centre = data.geom_xmat[g].reshape(3, 3), data.geom_xpos[g]
+            reach = toward * centre[1] + np.abs(rotation[1]) @ _box_half(model, g, model.geom_size[g])
+            nearest = max(nearest, reach)
+    arm.close()
+    assert nearest < face - 0.01  # a centimetre to spare, more than the alignment tolerance
+
+
+def _box_half(model, g, size):
+    """A bound on a geom's half extents along its own axes (boxes exactly, others by their size)."""
+    import mujoco
+
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+        return size
+    if model.geom_type[g] in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
+        radius, half_length = size[0], size[1] + (size[0] if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else 0)
+        return np.array([radius, radius, half_length])
+    return np.full(3, model.geom_rbound[g])
