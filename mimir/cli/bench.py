@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from mimir.cli.common import path, positive_int, seed, write_json
+from mimir.cli.common import count, path, positive_int, seed, write_json
 from mimir.cli.learn import add_training_options, her_config
 from mimir.session import AGENTS
 from models import AGENT_LEVER_SOURCES
@@ -203,7 +203,7 @@ def add_commands(commands) -> None:
                         help="frames per camera (the lever camera: as many again gripped)")
     vision.add_argument("--png", type=path, help="errors against lever angle and camera distance")
     vision.add_argument("--write-config", type=path, help="write the fitted [lever_pull.estimate] table here")
-    vision.add_argument("--in-loop", type=int, default=0, metavar="EPISODES",
+    vision.add_argument("--in-loop", type=count, default=0, metavar="EPISODES",
                         help="also run the scripted expert on each camera's lever source this many episodes")
     vision.add_argument("--policy", type=path,
                         help="with --in-loop: this saved policy instead of the expert, in the env it was trained in")
@@ -224,7 +224,7 @@ def add_commands(commands) -> None:
 
     safety = benches.add_parser("safety", help="raw against filtered on the expert and adversarial streams")
     safety.add_argument("--episodes", type=positive_int, default=5, help="episodes per scenario and mode")
-    safety.add_argument("--reference-samples", type=int, default=10,
+    safety.add_argument("--reference-samples", type=count, default=10,
                         help="states on which the CasADi reference measures the linearisation gap (0: skip)")
     safety.add_argument("--policy", type=path, help="the policy for the policy scenarios (default: the shipped one)")
     safety.add_argument("--solver", help="the filter's QP solver: daqp (dual active set, the default) or osqp")

@@ -22,6 +22,11 @@ def positive_int(text: str) -> int:
     return _whole_number(text, 1)
 
 
+def count(text: str) -> int:
+    """How many of something, none allowed."""
+    return _whole_number(text, 0)
+
+
 def path(text: str) -> Path:
     """A file or folder name: the operating system takes any but one with a null byte."""
     if "\x00" in text:

@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from mimir.cli import main
 
 
@@ -26,3 +28,12 @@ def test_bench_sim_writes_its_figures(tmp_path, capsys):
     assert "env / raw" in capsys.readouterr().out
 
 
+
+
+def test_a_negative_count_is_refused_naming_its_flag(capsys):
+    for argv, flag in ((["bench", "vision", "--in-loop", "-1"], "--in-loop"),
+                       (["bench", "safety", "--reference-samples", "-2"], "--reference-samples")):
+        with pytest.raises(SystemExit) as stopped:
+            main(argv)
+        assert stopped.value.code == 2
+        assert flag in capsys.readouterr().err
