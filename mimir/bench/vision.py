@@ -127,6 +127,27 @@ def in_loop(episodes: int, seed: int = 0, source: str = "vision", policy=None) -
     reading), how often the agent still succeeds, and what an env step costs. A policy goes where
     the expert does not (a palm low by the hinge), so it finds what hides a marker there."""
     env, actor = _agent_on(source, policy)
+    try:
+        errors, successes, unseen, step_seconds = _episodes_in_loop(env, actor, episodes, seed)
+    finally:
+        env.close()
+    steps = sum(len(e) for e in errors.values())
+    by_source = {name: {"share": len(e) / max(steps, 1),
+                        "angle_err_deg_median": float(np.degrees(np.median(np.abs(e)))) if e else None,
+                        "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(e), 95))) if e else None}
+                 for name, e in errors.items()}
+    every = np.concatenate([np.asarray(e) for e in errors.values()]) if steps else np.zeros(1)
+    return {"source": source, "episodes": episodes, "agent": "scripted expert" if policy is None else str(policy),
+            "success_rate": successes / episodes,
+            "started_unseen": unseen / episodes, "by_source": by_source,
+            "angle_err_deg_median": float(np.degrees(np.median(np.abs(every)))),
+            "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(every), 95))),
+            "ms_per_env_step": 1e3 * step_seconds / max(steps, 1), "ms_per_env_step_measured": _measured_step_ms(seed)}
+
+
+def _episodes_in_loop(env, actor, episodes: int, seed: int) -> tuple[dict, int, int, float]:
+    """(each step's lever angle error by where the reading came from, successes, episodes that
+    started with no camera reading, seconds in env steps)."""
     sensor = env.unwrapped.sensor
     errors: dict[str, list[float]] = {"camera": [], "grip": [], "stale": []}
     successes = unseen = 0
@@ -145,19 +166,7 @@ def in_loop(episodes: int, seed: int = 0, source: str = "vision", policy=None) -
             source_of = "camera" if now_seen > seen else "grip" if now_held > held else "stale"
             errors[source_of].append(float(obs["achieved_goal"][0] - info["lever_angle"]))
         successes += info["is_success"]
-    env.close()
-    steps = sum(len(e) for e in errors.values())
-    by_source = {name: {"share": len(e) / max(steps, 1),
-                        "angle_err_deg_median": float(np.degrees(np.median(np.abs(e)))) if e else None,
-                        "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(e), 95))) if e else None}
-                 for name, e in errors.items()}
-    every = np.concatenate([np.asarray(e) for e in errors.values()]) if steps else np.zeros(1)
-    return {"source": source, "episodes": episodes, "agent": "scripted expert" if policy is None else str(policy),
-            "success_rate": successes / episodes,
-            "started_unseen": unseen / episodes, "by_source": by_source,
-            "angle_err_deg_median": float(np.degrees(np.median(np.abs(every)))),
-            "angle_err_deg_p95": float(np.degrees(np.percentile(np.abs(every), 95))),
-            "ms_per_env_step": 1e3 * step_seconds / max(steps, 1), "ms_per_env_step_measured": _measured_step_ms(seed)}
+    return errors, successes, unseen, step_seconds
 
 
 def _agent_on(source: str, policy):
