@@ -317,18 +317,34 @@ def evaluate(policy: Policy, episodes: int, seed: int = 0, env_kwargs: dict | No
     episode i from seed + i, in `workers` processes at once (the same figure however many). Only
     `env_module` is imported, never a module the policy's file names: a file is data."""
     import_env_module(env_module)
-    kwargs = {**policy.meta.get("env_kwargs", {}), **(env_kwargs or {})}
+    overrides = env_kwargs or {}
     parts = [range(seed + w, seed + episodes, workers) for w in range(min(workers, episodes))]
-    successes = sum(_in_processes(_successes, [(policy, kwargs, part) for part in parts]))
+    successes = sum(_in_processes(_successes, [(policy, overrides, part) for part in parts]))
     low, high = wilson_interval(successes, episodes)
-    return {"env_id": policy.env_id, "env_kwargs": kwargs, "episodes": episodes, "successes": successes,
-            "success_rate": successes / episodes, "ci95": [low, high], "seed": seed}
+    return {"env_id": policy.env_id, "env_kwargs": policy_env_kwargs(policy, overrides), "episodes": episodes,
+            "successes": successes, "success_rate": successes / episodes, "ci95": [low, high], "seed": seed}
 
 
-def _successes(policy: Policy, env_kwargs: dict, seeds: range) -> int:
+def policy_env_kwargs(policy: Policy, overrides: dict | None = None) -> dict:
+    """The options of the environment the policy was trained in, `overrides` over them."""
+    return {**policy.meta.get("env_kwargs", {}), **(overrides or {})}
+
+
+def policy_env(policy: Policy, overrides: dict | None = None):
+    """The environment the policy was trained in (options may be overridden; its module imported),
+    checked against the policy's observation layout."""
+    env = make_env(policy.env_id, policy_env_kwargs(policy, overrides))
+    try:
+        policy.check_env(env)
+    except InvalidValue:
+        env.close()
+        raise
+    return env
+
+
+def _successes(policy: Policy, overrides: dict, seeds: range) -> int:
     """How many of the episodes from these seeds the policy ends at its goal (its env module imported)."""
-    env = make_env(policy.env_id, env_kwargs)
-    policy.check_env(env)
+    env = policy_env(policy, overrides)
     successes = 0
     try:
         for seed in seeds:

@@ -13,6 +13,7 @@ loop: the scripted expert, or a saved policy, on each camera's lever source.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -119,7 +120,7 @@ def _camera_and_grip_counts(sensor) -> tuple[int, int]:
     return sensor.tracker.seen_frames, sensor.tracker.held_frames
 
 
-def in_loop(episodes: int, seed: int = 0, source: str = "vision", policy=None) -> dict:
+def in_loop(episodes: int, seed: int = 0, source: str = "vision", policy: Path | None = None) -> dict:
     """The scripted expert, or a saved `policy` in the env it was trained in (through the safety
     filter if it was), on LeverPull with a camera's lever source (`vision`: the lever camera,
     `ee_vision`: the end-effector camera alone): what the agent's lever angle is worth step by
@@ -183,13 +184,13 @@ def _agent_on(source: str, policy):
             return expert.act
         return env, expert_for
     from agent.policy import Policy
-    from agent.train import make_env
+    from agent.train import policy_env
     from mimir.envs import ENV_ID  # registers LeverPull
 
     loaded = Policy.load(policy)
     if loaded.env_id != ENV_ID:
         raise InvalidValue(f"{policy} was trained on {loaded.env_id}; the in-loop bench runs {ENV_ID} policies")
-    return make_env(loaded.env_id, {**loaded.meta.get("env_kwargs", {}), "lever_source": source}), lambda obs: loaded.act
+    return policy_env(loaded, {"lever_source": source}), lambda obs: loaded.act
 
 
 def _measured_step_ms(seed: int, steps: int = 200) -> float:
