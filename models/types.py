@@ -52,6 +52,7 @@ class LeverSource(str, enum.Enum):
 AGENT_LEVER_SOURCES = (LeverSource.MEASURED.value, LeverSource.ESTIMATED.value, LeverSource.VISION.value,
                        LeverSource.EE_VISION.value)
 
+
 @dataclass(frozen=True)
 class LeverReading:
     """The lever angle (rad, negative when pointing away from the arm), hinge position (m, world),

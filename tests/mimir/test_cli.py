@@ -28,8 +28,6 @@ def test_bench_sim_writes_its_figures(tmp_path, capsys):
     assert "env / raw" in capsys.readouterr().out
 
 
-
-
 def test_a_negative_count_is_refused_naming_its_flag(capsys):
     for argv, flag in ((["bench", "vision", "--in-loop", "-1"], "--in-loop"),
                        (["bench", "safety", "--reference-samples", "-2"], "--reference-samples")):

@@ -254,21 +254,11 @@ def test_no_part_of_the_arm_facing_the_lever_can_come_between_the_lever_camera_a
         q[0] = 0.0
         arm.reset(q, omx.GRIPPER_RANGE[1], 0.0)
         mujoco.mj_kinematics(model, data)
-        for g in geoms:
+        for g in geoms:  # each geom's box in its own frame (MuJoCo's geom_aabb: centre, half sizes) in the world
             rotation, centre = data.geom_xmat[g].reshape(3, 3), data.geom_xpos[g]
-            reach = toward * centre[1] + np.abs(rotation[1]) @ _box_half(model, g, model.geom_size[g])
+            box_centre, box_half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
+            reach = toward * (centre[1] + rotation[1] @ box_centre) + np.abs(rotation[1]) @ box_half
             nearest = max(nearest, reach)
     arm.close()
     assert nearest < face - 0.01  # a centimetre to spare, more than the alignment tolerance
 
-
-def _box_half(model, g, size):
-    """A bound on a geom's half extents along its own axes (boxes exactly, others by their size)."""
-    import mujoco
-
-    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
-        return size
-    if model.geom_type[g] in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
-        radius, half_length = size[0], size[1] + (size[0] if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else 0)
-        return np.array([radius, radius, half_length])
-    return np.full(3, model.geom_rbound[g])
