@@ -52,11 +52,11 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
-from models import ArmState, Command, LeverReading, lever, omx, scene, task
+from models import ArmState, Command, LeverReading, omx, scene, task
 from models.errors import InvalidValue, check_fields
 from safety import kernels
 from safety.commands import SERVO_SPEED
-from safety.model import SafetyModel
+from safety.model import Clearances, SafetyModel
 
 JOINTS = 4
 SOLVER_SLACK = 5e-4  # m or rad a solver's solution may miss a row by and still be trusted (d_safe covers it)
@@ -136,7 +136,7 @@ class SafetyFilter:
         self.active = np.flatnonzero(self.movable)  # the QP's variables are these joints only
         self._layout = _Layout(self.config, len(self.active))
         self._solver: osqp.OSQP | None = None
-        self._handle_slack = 0.0  # m more than d_safe kept from the lever handle: its angle's uncertainty
+        self._angle_uncertainty = 0.0  # rad the lever reading may be off by
         self.reset()
 
     # --- state ---------------------------------------------------------------------------
@@ -159,7 +159,7 @@ class SafetyFilter:
         if not (math.isfinite(reading.uncertainty) and reading.uncertainty >= 0):
             raise InvalidValue(f"a lever reading's uncertainty must be >= 0 rad, got {reading.uncertainty}")
         self.model.set_lever_angle(reading.angle)
-        self._handle_slack = min(reading.uncertainty, np.pi) * lever.HANDLE_LENGTH
+        self._angle_uncertainty = min(reading.uncertainty, np.pi)
 
     def set_lever_base_x(self, x: float) -> None:
         """The lever stands at `x` (m) on the rig's rail now (a new episode, a re-built rig)."""
@@ -257,7 +257,7 @@ class SafetyFilter:
         cfg = self.config
         max_lag = np.full(JOINTS, cfg.max_lag) if max_lag is None else max_lag
         clearances = self.model.clearances(nearest=cfg.max_pairs)
-        floor = cfg.d_safe + self._handle_slack * clearances.facing(HANDLE)
+        floor = cfg.d_safe + self._angle_uncertainty * _handle_radius(clearances)
         return _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
                         self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
                         clearances.gradient, _tool_constraints(q0, cfg), clearances.closest())
@@ -281,6 +281,14 @@ class SafetyFilter:
         solved = result.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,
                                             osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
         return (np.asarray(result.x) if solved else np.zeros(layout.n)), solved
+
+
+def _handle_radius(clearances: Clearances) -> np.ndarray:
+    """m from the hinge axis to each pair's closest point on the lever handle (0 for other pairs): how
+    far a turn of one radian moves that point, so an angle uncertain by u may bring the handle u times
+    this nearer, to first order. The handle's body frame has its origin on the hinge and Y along it."""
+    points = clearances.faced_points
+    return np.hypot(points[:, 0], points[:, 2]) * clearances.facing(HANDLE)
 
 
 def _solve_daqp(layout: "_Layout", problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -1,4 +1,5 @@
 import gc
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -235,29 +236,40 @@ def test_no_garbage_collection_runs_inside_a_filter_call(guard, monkeypatch):
     assert seen_mid_call[0] == before and gc.isenabled()
 
 
-def handle_clearance_after_driving_into_it(guard, uncertainty):
-    """The forearm 27 mm from the lever handle, driven straight at it: the handle clearance reached."""
-    q, angle = np.array([0.0, 0.549, -0.352, -1.168]), 0.747
+FOREARM_NEAR_THE_HANDLE_TIP = (np.array([0.0, 0.549, -0.352, -1.168]), 0.747, "link4_forearm")  # 27 mm off
+CAMERA_NEAR_THE_HANDLE_FOOT = (np.array([0.586, 0.031, 0.603, 0.63]), -0.485, "ee_camera_body")  # 29 mm off, 17 mm up
+
+
+def handle_clearance_after_driving_into_it(guard, uncertainty, start_pose=FOREARM_NEAR_THE_HANDLE_TIP):
+    """An arm geometry near the lever handle, driven straight at it: (the clearance at the start, the
+    least reached, and the distance from the hinge axis of the handle's point nearest the arm then)."""
+    q, angle, geometry = start_pose
     guard.reset()
     guard.set_lever(reading(angle, uncertainty))
     start = guard.model.clearances(q)
-    row = start.pairs.index(("link4_forearm", "lever_handle"))
+    row = start.pairs.index((geometry, "lever_handle"))
     toward = -start.gradient[row] / np.linalg.norm(start.gradient[row]) * 0.01
-    closest = start.distance[row]
+    closest, radius = start.distance[row], math.nan
     for _ in range(40):
         safe, _ = guard.filter(at(q), step(toward))
         q = q + safe.dq
         now = guard.model.clearances(q)
-        closest = min([closest] + [d for p, d in zip(now.pairs, now.distance) if p[1] == "lever_handle"])
-    return start.distance[row], closest
+        for pair, distance, point in zip(now.pairs, now.distance, now.faced_points):
+            if pair[1] == "lever_handle" and distance < closest:
+                closest, radius = distance, math.hypot(point[0], point[2])
+    return start.distance[row], closest, radius
 
 
-def test_an_uncertain_lever_reading_keeps_the_arm_farther_from_the_handle(guard):
-    start, certain = handle_clearance_after_driving_into_it(guard, 0.0)
+def test_an_uncertain_lever_reading_keeps_the_arm_farther_from_the_handle_by_how_far_its_nearest_point_may_turn(guard):
+    start, certain, _ = handle_clearance_after_driving_into_it(guard, 0.0)
     assert certain < start - 0.005  # it did drive in
     assert certain >= guard.config.d_safe - 1e-3
-    _, uncertain = handle_clearance_after_driving_into_it(guard, 0.25)  # 0.25 rad x 0.09 m: 22 mm more
-    assert uncertain >= min(start, guard.config.d_safe + 0.25 * lever.HANDLE_LENGTH) - 1e-3
+    _, uncertain, radius = handle_clearance_after_driving_into_it(guard, 0.15)
+    assert radius > 0.8 * lever.HANDLE_LENGTH  # the forearm meets the handle near its tip, which turns farthest
+    assert uncertain >= guard.config.d_safe + 0.15 * radius - 1e-3
+    start, near_foot, radius = handle_clearance_after_driving_into_it(guard, 0.15, CAMERA_NEAR_THE_HANDLE_FOOT)
+    assert radius < 0.5 * lever.HANDLE_LENGTH  # a point low on the handle turns less than its tip
+    assert guard.config.d_safe + 0.15 * radius - 1e-3 <= near_foot < guard.config.d_safe + 0.15 * lever.HANDLE_LENGTH - 5e-3
     with pytest.raises(ValueError, match="uncertainty"):
         guard.set_lever(reading(0.0, -0.1))
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from models import omx
+from models import omx, scene
 from safety.model import SafetyModel
 
 STEP = 1e-6  # rad, for central differences
@@ -73,3 +73,33 @@ def test_the_arm_bodies_are_where_drake_puts_them(model):
         every = model.plant.get_body_poses_output_port().Eval(model._context())
         drake = np.array([every[int(body.index())].GetAsMatrix4() for body in model._arm_bodies])
         assert np.abs(model._body_poses() - drake).max() < 1e-12
+
+
+def test_the_closest_point_on_the_handle_is_on_its_surface_and_turning_the_lever_moves_it_by_its_radius(model):
+    """Each arm pair's closest point on the lever handle, in the handle's frame (the hinge at its
+    origin, the hinge axis its Y): on the handle box's surface, and turning the lever changes the
+    pair's distance by no more than that point's distance from the hinge axis per radian."""
+    _, centre, _ = scene.frame_of("geom", "lever_handle")
+    half = scene.geom_half_size("lever_handle")
+    rng = np.random.default_rng(3)
+    radii, rates = [], []
+    while len(radii) < 40:
+        q = np.clip(omx.HOME + rng.normal(0.0, 0.6, 4), omx.LOWER + 0.1, omx.UPPER - 0.1)
+        angle = rng.uniform(-1.2, 1.2)
+        model.set_configuration(q, omx.GRIPPER_RANGE[1], angle)
+        found = model.clearances(q)
+        for pair, distance, point in zip(found.pairs, found.distance, found.faced_points):
+            if pair[1] != "lever_handle" or distance < 1e-3:
+                continue
+            offset = np.abs(point - centre)
+            assert np.all(offset <= half + 1e-6) and np.any(np.abs(offset - half) < 1e-6)  # on the box's surface
+            turned = []
+            for sign in (1.0, -1.0):
+                model.set_lever_angle(angle + sign * STEP)
+                turned.append(_distances(model, q)[pair])
+            model.set_lever_angle(angle)
+            radii.append(np.hypot(point[0], point[2]))
+            rates.append(abs(turned[0] - turned[1]) / (2 * STEP))
+    radii, rates = np.array(radii), np.array(rates)
+    assert np.all(rates <= radii + 1e-4)
+    assert radii.min() < 0.8 * radii.max()  # points up and down the handle, not its tip alone
