@@ -5,7 +5,8 @@ noise, gripper open), move them there first, so the arm leaves the floor or the 
 turns. Align: turn joint 1 until the tool is in the lever's plane (|y_EF - y_lever| < 5 mm; slow
 within 5 cm). Run: the policy on the live lever reading, every action
 through the safety filter; a reading older than 0.5 s pauses it. Success (the lever within the
-threshold, held for `settle_time`): the bulb lights for 3 s while the arm lets go and retracts.
+threshold, held for `settle_time`, and the lever at rest): the bulb lights for 3 s while the arm lets
+go and retracts.
 Leaving FLIP_HAND suspends all of this at once; flipping again resumes where it stopped.
 An arm handed over with its tool behind joint 1's axis is refused: no motion through the safety
 filter's inner cylinder leads from there to the front (turning joint 1 keeps the tool behind the
@@ -14,6 +15,7 @@ axis; bringing it ahead moves it through the axis), so AI control holds and says
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 from dataclasses import dataclass
@@ -27,6 +29,7 @@ ALIGNED = 0.005  # m of |y_EF - y_lever| that counts as aligned
 PRECISION_RANGE = 0.05  # m: within this, align at the slow rate
 SLOW_SHARE = 0.2
 STALE_READING = 0.5  # s: an older lever reading pauses the agent
+RATE_WINDOW = 0.2  # s of lever readings its turning rate is taken over
 BULB_TIME = 3.0  # s the success bulb stays lit
 START_SPREAD = 1.0  # the trained starts: home plus this many sigmas of the training noise
 START_SPEED = 1.0  # rad/s of each joint on the way to a trained start
@@ -91,6 +94,7 @@ class AiControl:
         self._gripper = omx.GRIPPER_RANGE[1]
         self._started = 0.0
         self._settled_since: float | None = None
+        self._lever_seen: collections.deque[LeverReading] = collections.deque()  # the readings of the last RATE_WINDOW
         self._phase_since = 0.0
         self._last_action: np.ndarray | None = None
         self._reference = omx.HOME.copy()
@@ -173,6 +177,7 @@ class AiControl:
             self._enter(Phase.RUN, now)
             self._started = now
             self._settled_since = None
+            self._lever_seen.clear()
             if hasattr(self.agent, "reset"):
                 self.agent.reset(self._observe(state, reading, goal))
             return self._run(state, reading, goal, now)
@@ -204,10 +209,23 @@ class AiControl:
         tool = omx.forward_kinematics(state.q)[:3, 3]
         return task.observe(state, reading.angle, reading.position, tool, goal, self._reference)
 
+    def _lever_at_rest(self, reading: LeverReading) -> bool:
+        """The lever turned slower than task.SETTLED_RATE over the last RATE_WINDOW of readings (a window,
+        not one step, so that a sensor's count of jitter does not read as motion)."""
+        seen = self._lever_seen
+        if not seen or reading.timestamp > seen[-1].timestamp:
+            seen.append(reading)
+        while len(seen) > 1 and seen[1].timestamp <= reading.timestamp - RATE_WINDOW:
+            seen.popleft()
+        span = seen[-1].timestamp - seen[0].timestamp
+        return span >= RATE_WINDOW - 1e-9 and abs(seen[-1].angle - seen[0].angle) <= task.SETTLED_RATE * span
+
     def _run(self, state: ArmState, reading: LeverReading, goal: float, now: float) -> Command:
+        at_rest = self._lever_at_rest(reading)
         if task.is_success(reading.angle, goal):
             self._settled_since = now if self._settled_since is None else self._settled_since
-            if now - self._settled_since >= self.config.settle_time - 1e-9:
+            held = now - self._settled_since >= self.config.settle_time - 1e-9
+            if held and at_rest:
                 self.success = True
                 self.bulb_until = now + BULB_TIME
                 self._enter(Phase.RELEASE, now)

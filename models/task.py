@@ -28,6 +28,7 @@ TIME_LIMIT = CONTROL_PERIOD * EPISODE_STEPS  # s an agent gets for one pull
 ACTION_SCALE = 0.2  # rad of joint target per step at |action| = 1
 GRIPPER_ACTION_SCALE = 0.2  # share of the finger stroke per step at |action| = 1
 SUCCESS_THRESHOLD = 0.025  # rad: the lever is at its goal within this (thesis eq. 3.3)
+SETTLED_RATE = 0.04  # rad/s: a lever turning slower has come to rest; let go of faster, it runs on past its goal
 # rad, sigma of the noise on joints 2-4 about home where episodes not begun on the lever start: AI
 # control brings the arm within it before the policy takes over
 HOME_NOISE = 0.2

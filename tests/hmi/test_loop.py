@@ -88,6 +88,26 @@ def test_a_stale_lever_reading_pauses_the_agent():
     assert control.phase is Phase.RUN and agent.acted == acted + 1
 
 
+def test_a_lever_still_turning_through_its_goal_is_not_yet_a_success():
+    """Within the threshold for longer than settle_time but turning (let go now, it would run on past
+    the goal): the agent keeps control; once the lever rests there, success."""
+    control, goal = AiControl(Recorder()), -0.5
+    position = np.array([0.245, 0.0, 0.04])
+    rate = 1.2 * task.SETTLED_RATE
+    now, angle = 0.0, goal - 0.9 * task.SUCCESS_THRESHOLD
+    while angle < goal + 0.9 * task.SUCCESS_THRESHOLD:  # across the threshold's band, a little too fast to count
+        state = ArmState(q=omx.HOME.copy(), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=now)
+        control.command(state, LeverReading(angle, position, LeverSource.MEASURED, timestamp=now), goal, now)
+        now, angle = now + control.period, angle + rate * control.period
+    assert now > 1.5 * control.config.settle_time
+    assert control.phase is Phase.RUN and not control.success
+    for _ in range(20):  # 1 s at rest, near the threshold's edge
+        state = ArmState(q=omx.HOME.copy(), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=now)
+        control.command(state, LeverReading(angle, position, LeverSource.MEASURED, timestamp=now), goal, now)
+        now += control.period
+    assert control.success
+
+
 def test_no_lever_reading_holds_ai_control_before_it_starts():
     control = AiControl(Recorder())
     state = ArmState(q=np.array([0.3, 0.2, -0.5, 1.2]), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=1.0)
