@@ -279,7 +279,7 @@ def test_the_shipped_recipe_reads():
 
     parser = argparse.ArgumentParser()
     add_training_options(parser)
-    shipped = Path(__file__).resolve().parents[2] / "models" / "policies" / "lever_pull_filtered.toml"
+    shipped = Path(__file__).resolve().parents[2] / "models" / "policies" / "lever_pull.toml"
     args = resolve(parser.parse_args(["--config", str(shipped)]))
     assert args.env_kwargs == {"safety_filter": True, "max_episode_steps": 200} and args.her.seed == 1
     assert args.her.epochs == 300
