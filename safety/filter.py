@@ -257,7 +257,9 @@ class SafetyFilter:
         cfg = self.config
         max_lag = np.full(JOINTS, cfg.max_lag) if max_lag is None else max_lag
         clearances = self.model.clearances(nearest=cfg.max_pairs)
-        floor = cfg.d_safe + self._angle_uncertainty * _handle_radius(clearances)
+        floor = np.full(len(clearances.distance), cfg.d_safe)
+        if self._angle_uncertainty:  # most calls: no closest points on the handle needed
+            floor += self._angle_uncertainty * _handle_radius(clearances)
         return _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
                         self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
                         clearances.gradient, _tool_constraints(q0, cfg), clearances.closest())

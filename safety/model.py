@@ -40,7 +40,20 @@ class Clearances:
     distance: np.ndarray  # (P,)
     gradient: np.ndarray  # (P, 4): d distance / d q
     names: list[str]
-    faced_points: np.ndarray  # (P, 3): each pair's closest point on what the arm faces, in that body's frame
+    # Drake's closest points (2P, 3): the P of each pair's first geometry, then the P of its second, each
+    # in its own geometry's frame; which of the two is the arm's; the geometries' poses in their bodies
+    witnesses: np.ndarray
+    arm_first: np.ndarray
+    geometry_in_body: np.ndarray
+
+    @functools.cached_property
+    def faced_points(self) -> np.ndarray:
+        """(P, 3) each pair's closest point on what the arm faces, in that geometry's body's frame (made
+        only when asked for: most filter calls need none)."""
+        count = len(self.distance)
+        on_faced = np.where(self.arm_first[:, None], self.witnesses[count:], self.witnesses[:count])
+        pose = self.geometry_in_body[self.faced_rows]
+        return np.einsum("pij,pj->pi", pose[:, :3, :3], on_faced) + pose[:, :3, 3]
 
     @functools.cached_property
     def pairs(self) -> list[tuple[str, str]]:
@@ -219,7 +232,7 @@ class SafetyModel:
         found = query.ComputeSignedDistancePairwiseClosestPoints(self.influence)
         if not found:
             return Clearances(np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0), np.zeros((0, 4)), self._names,
-                              np.zeros((0, 3)))
+                              np.zeros((0, 3)), np.zeros(0, dtype=bool), self._in_body)
         if nearest is not None:  # the rest need no closest points or gradients
             found = sorted(found, key=_DISTANCE)[:nearest]
         distance = np.array([pair.distance for pair in found])
@@ -235,11 +248,8 @@ class SafetyModel:
             for row in np.flatnonzero(~np.isfinite(gradient).all(axis=1)):
                 gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
         flip = self._slot[a] < 0  # name the arm geometry first
-        faced = np.where(flip, a, b)
-        on_faced = np.where(flip[:, None], points[:len(found)], points[len(found):])  # in the faced geometry's frame
-        pose = self._in_body[faced]
-        faced_points = np.einsum("pij,pj->pi", pose[:, :3, :3], on_faced) + pose[:, :3, 3]
-        return Clearances(np.where(flip, b, a), faced, distance, gradient, self._names, faced_points)
+        return Clearances(np.where(flip, b, a), np.where(flip, a, b), distance, gradient, self._names, points, ~flip,
+                          self._in_body)
 
     def _body_poses(self) -> np.ndarray:
         """World poses (bodies, 4, 4) of the arm bodies, from the arm's joints (Drake's own cost 40 us a
