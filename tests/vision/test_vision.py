@@ -261,4 +261,3 @@ def test_no_part_of_the_arm_facing_the_lever_can_come_between_the_lever_camera_a
             nearest = max(nearest, reach)
     arm.close()
     assert nearest < face - 0.01  # a centimetre to spare, more than the alignment tolerance
-
