@@ -7,7 +7,8 @@ signed distance of every arm geometry pair within the influence distance and its
 respect to the four arm joints, d' = n_BA . (J_A - J_B), from Drake's closest points and the
 arm's joint axes (a revolute joint's Jacobian column at p is w x (p - o)). Pairs Drake filters by
 default (adjacent bodies, bodies welded together), the gripper on the lever handle (that is the
-task) and pairs with no arm geometry in them are left out.
+task), pairs with no arm geometry in them, and pairs the joint limits keep far apart
+(KEPT_APART_BY_LIMITS) are left out.
 """
 
 from __future__ import annotations
@@ -72,6 +73,12 @@ class Clearances:
 
 
 _DISTANCE = attrgetter("distance")
+# arm pairs whose relative pose only the joints of a short chain set, and which those joints' limits
+# keep at least KEPT_APART_BY (m) apart (tests/safety/test_model.py checks it over the limits): Drake
+# need not measure them on every call (they were a third of the pairs within the influence distance)
+KEPT_APART_BY_LIMITS = (("link1_base", "link3_upper_arm"), ("link3_upper_arm", "platform"),
+                        ("finger_left", "link4_forearm"), ("finger_right", "link4_forearm"))
+KEPT_APART_BY = 0.025
 LEVER_BASE_JOINT = "lever_base_x"  # the prismatic joint the lever base stands on here
 
 
@@ -145,6 +152,7 @@ class SafetyModel:
                    ([by_name["link2_servo"]], [by_name["floor"], by_name["platform"]]),
                    ([by_name["finger_left"]], [by_name["finger_right"]]),
                    ([by_name["link1_base"]], base_geometry)]
+        filters += [([by_name[a]], [by_name[b]]) for a, b in KEPT_APART_BY_LIMITS]
         context = self.scene_graph.GetMyMutableContextFromRoot(self.context)
         declaration = CollisionFilterDeclaration()
         for group_a, group_b in filters:

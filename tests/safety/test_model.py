@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from models import omx, scene
-from safety.model import SafetyModel
+from safety.model import KEPT_APART_BY, KEPT_APART_BY_LIMITS, SafetyModel
 
 STEP = 1e-6  # rad, for central differences
 
@@ -103,3 +103,70 @@ def test_the_closest_point_on_the_handle_is_on_its_surface_and_turning_the_lever
     radii, rates = np.array(radii), np.array(rates)
     assert np.all(rates <= radii + 1e-4)
     assert radii.min() < 0.8 * radii.max()  # points up and down the handle, not its tip alone
+
+
+# m of distance a radian of a revolute joint (or a metre of a finger) may change any pair's distance by:
+# no arm point is farther than this from any arm joint's axis
+ARM_REACH = 0.5
+
+
+def test_the_pairs_left_to_the_joint_limits_stay_apart_over_all_of_them(model):
+    """KEPT_APART_BY_LIMITS: for each pair, the joints that move one geometry and not the other, over
+    their whole limits (finger openings too), by branch and bound: a box of joint values whose centre
+    is d away cannot come closer than d - ARM_REACH x its half-widths summed."""
+    ids = dict(zip(model._names, model._ids))
+    context = model.diagram.CreateDefaultContext()  # Drake's own filters only: the pair is measured
+    plant_context = model.plant.GetMyContextFromRoot(context)
+    positions = model._positions.copy()
+
+    def distance(pair, joints, values):
+        positions[joints] = values
+        model.plant.SetPositions(plant_context, positions)
+        query = model.plant.get_geometry_query_input_port().Eval(plant_context)
+        return query.ComputeSignedDistancePairClosestPoints(ids[pair[0]], ids[pair[1]]).distance
+
+    for pair in KEPT_APART_BY_LIMITS:
+        joints = _joints_between(model, pair)
+        lower = np.array([model.plant.GetPositionLowerLimits()[j] for j in joints])
+        upper = np.array([model.plant.GetPositionUpperLimits()[j] for j in joints])
+        rng = np.random.default_rng(0)
+        for _ in range(5):  # the other joints do not change the distance
+            positions[:] = rng.uniform(np.maximum(model.plant.GetPositionLowerLimits(), -1), np.minimum(
+                model.plant.GetPositionUpperLimits(), 1))
+            values = rng.uniform(lower, upper)
+            held = distance(pair, joints, values)
+            positions[:] = 0.0
+            assert distance(pair, joints, values) == pytest.approx(held, abs=1e-6), pair  # GJK's tolerance
+        closest = _least_over_box(lambda values: distance(pair, joints, values), lower, upper, KEPT_APART_BY)
+        assert closest >= KEPT_APART_BY, pair
+
+
+def _joints_between(model: SafetyModel, pair: tuple[str, str]) -> np.ndarray:
+    """Position indices of the joints that move one geometry of `pair` and not the other."""
+    slots = [model._slot[model._names.index(name)] for name in pair]
+    moved = [model._moved_by[slot] if slot >= 0 else np.zeros(4) for slot in slots]
+    joints = [model._arm_index[j] for j in np.flatnonzero(moved[0] != moved[1])]
+    fingers = [model._finger_index[i] for i, name in enumerate(scene.ARM_BODIES[-2:]) if name in pair]
+    return np.array(joints + fingers)
+
+
+def _least_over_box(distance, lower: np.ndarray, upper: np.ndarray, claim: float) -> float:
+    """The least distance found at box centres while proving distance >= claim over [lower, upper]
+    (fails when a box below 1 mrad still cannot be proved)."""
+    least, boxes = np.inf, [(lower, upper)]
+    while boxes:
+        low, high = boxes.pop()
+        centre, half = (low + high) / 2, (high - low) / 2
+        found = distance(centre)
+        least = min(least, found)
+        if found - ARM_REACH * half.sum() >= claim:
+            continue
+        assert half.max() > 1e-3, f"cannot prove {claim} m near {centre}: {found} m there"
+        widest = int(np.argmax(half))
+        split = high.copy()
+        split[widest] = centre[widest]
+        boxes.append((low, split))
+        split = low.copy()
+        split[widest] = centre[widest]
+        boxes.append((split, high))
+    return least
