@@ -134,6 +134,7 @@ class SafetyFilter:
         self.model = SafetyModel(lever_base_x, influence=self.config.influence)
         self.movable = np.array(movable, dtype=bool)
         self.active = np.flatnonzero(self.movable)  # the QP's variables are these joints only
+        self._speed = np.where(self.movable, self.config.velocity_limit, 0.0)  # rad/s, held joints 0
         self._layout = _Layout(self.config, len(self.active))
         self._solver: osqp.OSQP | None = None
         self._angle_uncertainty = 0.0  # rad the lever reading may be off by
@@ -199,7 +200,7 @@ class SafetyFilter:
         report = SafetyReport(
             intervened=delta > 1e-6, delta_norm=delta, min_clearance=closest, closest_pair=pair,
             solve_time=time.perf_counter() - began, backup_used=backup, infeasible=infeasible)
-        return replace(command, dq=step, gripper=gripper, setpoint=self._setpoint.copy()), report
+        return Command(step, gripper, command.source, command.duration, self._setpoint.copy()), report
 
     def _back_inside(self, state: ArmState, command: Command, began: float) -> tuple[Command, SafetyReport]:
         """The arm is outside its joint limits (a load forced it, or a reading is wrong): send it
@@ -215,7 +216,7 @@ class SafetyFilter:
         return replace(command, dq=inside - q, duration=duration, setpoint=inside), report
 
     def _start(self, measured: np.ndarray) -> np.ndarray:
-        if self._setpoint is None or np.abs(self._setpoint - measured).max() > self.config.resync_tolerance:
+        if self._setpoint is None or kernels.outside_bounds(self._setpoint, measured, measured, self.config.resync_tolerance):
             self._setpoint = measured.copy()
             self._plan = None
         return self._setpoint
@@ -223,8 +224,7 @@ class SafetyFilter:
     def _certified_plan(self, problem: "_Problem", nominal: np.ndarray, dt: float
                         ) -> tuple[np.ndarray, bool, bool]:
         """(plan of increments, N x 4; backup used; QP infeasible)."""
-        speed = np.where(self.movable, self.config.velocity_limit * dt, 0.0)
-        quick, passes = kernels.quick_plan(nominal, self._last_step, speed, problem.change_bound, self.config.horizon,
+        quick, passes = kernels.quick_plan(nominal, self._last_step, self._speed * dt, problem.change_bound, self.config.horizon,
                                            self.active, *problem.rows, self.config.tolerance)
         if passes:
             return quick, False, False
@@ -248,7 +248,7 @@ class SafetyFilter:
     def _acceleration_bound(self, dt: float) -> float:
         """Per-step change of the increment; at least enough to stop from the present speed."""
         cfg = self.config
-        needed = np.abs(self._last_step).max() / (cfg.horizon - 1)
+        needed = max(-self._last_step.min(), self._last_step.max()) / (cfg.horizon - 1)
         return max(cfg.acceleration_limit * dt * dt, needed)
 
     # --- the QP ---------------------------------------------------------------------------------

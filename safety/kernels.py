@@ -16,13 +16,13 @@ WELD, REVOLUTE, PRISMATIC = 0, 1, 2  # joint kinds of body_poses
 
 
 @compiled
-def pair_gradients(normal, points, geometry, slot, in_body, body_poses, joint_child, joint_origin_axis, moved_by):
-    """n . (J_A(p_A) - J_B(p_B)) for P pairs, (P, joints). `normal` (P, 3) is n_BA in the world;
-    `points` (2P, 3) the closest points of A then of B in their geometries' frames, `geometry` (2P,)
-    their geometry rows, `slot` each geometry row's arm body (-1: the scene, moved by no joint).
-    The column of revolute joint j (axis w through o) at a world point p of a body it moves is
-    w x (p - o), so n . column = n . (w x (p - o))."""
-    count = normal.shape[0]
+def pair_gradients(witnesses, geometry, slot, in_body, body_poses, joint_child, joint_origin_axis, moved_by):
+    """n . (J_A(p_A) - J_B(p_B)) for P pairs, (P, joints). `witnesses` (P, 3, 3) is per pair the
+    closest point of A and of B, each in its geometry's frame, and n_BA in the world; `geometry` (2P,)
+    the rows of the pairs' A geometries, then of their B geometries, `slot` each geometry row's arm
+    body (-1: the scene, moved by no joint). The column of revolute joint j (axis w through o) at a
+    world point p of a body it moves is w x (p - o), so n . column = n . (w x (p - o))."""
+    count = witnesses.shape[0]
     joints = joint_child.shape[0]
     origins = np.empty((joints, 3))
     axes = np.empty((joints, 3))
@@ -39,15 +39,15 @@ def pair_gradients(normal, points, geometry, slot, in_body, body_poses, joint_ch
         body = slot[geometry[row]]
         if body < 0:
             continue
-        pair = row % count
-        sign = 1.0 if row < count else -1.0  # B's points move the distance the other way
-        n = normal[pair] * sign
+        pair, side = row % count, row // count
+        sign = 1.0 if side == 0 else -1.0  # B's points move the distance the other way
+        n = witnesses[pair, 2] * sign
         to_world = _product(body_poses[body], in_body[geometry[row]])
         p = np.empty(3)
         for i in range(3):
             p[i] = to_world[i, 3]
             for k in range(3):
-                p[i] += to_world[i, k] * points[row, k]
+                p[i] += to_world[i, k] * witnesses[pair, side, k]
         for j in range(joints):
             if moved_by[body, j] == 0.0:
                 continue

@@ -41,8 +41,8 @@ class Clearances:
     distance: np.ndarray  # (P,)
     gradient: np.ndarray  # (P, 4): d distance / d q
     names: list[str]
-    # Drake's closest points (2P, 3): the P of each pair's first geometry, then the P of its second, each
-    # in its own geometry's frame; which of the two is the arm's; the geometries' poses in their bodies
+    # per pair Drake's closest points on its first and on its second geometry, each in that geometry's
+    # frame, and the normal (P, 3, 3); which of the two is the arm's; the geometries' poses in their bodies
     witnesses: np.ndarray
     arm_first: np.ndarray
     geometry_in_body: np.ndarray
@@ -51,8 +51,7 @@ class Clearances:
     def faced_points(self) -> np.ndarray:
         """(P, 3) each pair's closest point on what the arm faces, in that geometry's body's frame (made
         only when asked for: most filter calls need none)."""
-        count = len(self.distance)
-        on_faced = np.where(self.arm_first[:, None], self.witnesses[count:], self.witnesses[:count])
+        on_faced = np.where(self.arm_first[:, None], self.witnesses[:, 1], self.witnesses[:, 0])
         pose = self.geometry_in_body[self.faced_rows]
         return np.einsum("pij,pj->pi", pose[:, :3, :3], on_faced) + pose[:, :3, 3]
 
@@ -240,24 +239,23 @@ class SafetyModel:
         found = query.ComputeSignedDistancePairwiseClosestPoints(self.influence)
         if not found:
             return Clearances(np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0), np.zeros((0, 4)), self._names,
-                              np.zeros((0, 3)), np.zeros(0, dtype=bool), self._in_body)
+                              np.zeros((0, 3, 3)), np.zeros(0, dtype=bool), self._in_body)
         if nearest is not None:  # the rest need no closest points or gradients
             found = sorted(found, key=_DISTANCE)[:nearest]
         distance = np.array([pair.distance for pair in found])
         row_of = self._row_of_id
         geometry = np.array([row_of[pair.id_A.get_value()] for pair in found]
                             + [row_of[pair.id_B.get_value()] for pair in found])
-        points = np.array([pair.p_ACa for pair in found] + [pair.p_BCb for pair in found])
-        normal = np.array([pair.nhat_BA_W for pair in found])
-        gradient = kernels.pair_gradients(normal, points, geometry, self._slot, self._in_body, self._body_poses(),
+        witnesses = np.array([(pair.p_ACa, pair.p_BCb, pair.nhat_BA_W) for pair in found])
+        gradient = kernels.pair_gradients(witnesses, geometry, self._slot, self._in_body, self._body_poses(),
                                           self._joint_child, self._joint_origin_axis, self._moved_by)
         a, b = geometry[:len(found)], geometry[len(found):]
         if not math.isfinite(gradient.sum()):
             for row in np.flatnonzero(~np.isfinite(gradient).all(axis=1)):
                 gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
         flip = self._slot[a] < 0  # name the arm geometry first
-        return Clearances(np.where(flip, b, a), np.where(flip, a, b), distance, gradient, self._names, points, ~flip,
-                          self._in_body)
+        return Clearances(np.where(flip, b, a), np.where(flip, a, b), distance, gradient, self._names, witnesses,
+                          ~flip, self._in_body)
 
     def _body_poses(self) -> np.ndarray:
         """World poses (bodies, 4, 4) of the arm bodies, from the arm's joints (Drake's own cost 40 us a
