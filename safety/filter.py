@@ -135,6 +135,8 @@ class SafetyFilter:
         self.movable = np.array(movable, dtype=bool)
         self.active = np.flatnonzero(self.movable)  # the QP's variables are these joints only
         self._speed = np.where(self.movable, self.config.velocity_limit, 0.0)  # rad/s, held joints 0
+        self._d_safe_floor = np.full(self.config.max_pairs, self.config.d_safe)  # m each pair keeps
+        self._d_safe_floor.flags.writeable = False
         self._layout = _Layout(self.config, len(self.active))
         self._solver: osqp.OSQP | None = None
         self._angle_uncertainty = 0.0  # rad the lever reading may be off by
@@ -248,7 +250,7 @@ class SafetyFilter:
     def _acceleration_bound(self, dt: float) -> float:
         """Per-step change of the increment; at least enough to stop from the present speed."""
         cfg = self.config
-        needed = max(-self._last_step.min(), self._last_step.max()) / (cfg.horizon - 1)
+        needed = max(map(abs, self._last_step.tolist())) / (cfg.horizon - 1)
         return max(cfg.acceleration_limit * dt * dt, needed)
 
     # --- the QP ---------------------------------------------------------------------------------
@@ -257,9 +259,9 @@ class SafetyFilter:
         cfg = self.config
         max_lag = np.full(JOINTS, cfg.max_lag) if max_lag is None else max_lag
         clearances = self.model.clearances(nearest=cfg.max_pairs)
-        floor = np.full(len(clearances.distance), cfg.d_safe)
+        floor = self._d_safe_floor[:len(clearances.distance)]
         if self._angle_uncertainty:  # most calls: no closest points on the handle needed
-            floor += self._angle_uncertainty * _handle_radius(clearances)
+            floor = floor + self._angle_uncertainty * _handle_radius(clearances)
         return _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
                         self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
                         clearances.gradient, _tool_constraints(q0, cfg), clearances.closest())
@@ -299,8 +301,8 @@ def _solve_daqp(layout: "_Layout", problem: "_Problem", nominal: np.ndarray) -> 
     factor R of the Hessian, then A R^-1) is trivial on the identity: 13 us a call here, against 44 us
     on H. Rows that no plan within the increment limits can bring to their bound are left out (they
     cannot bind, and DAQP's time grows with its rows; rows of empty pair slots go with them)."""
-    A, upper, lower = kernels.daqp_problem(problem.A, problem.lower, problem.upper, layout.C, layout.increment_scale,
-                                           layout.cfg.horizon, UNREACHABLE_MARGIN, DAQP_INFINITY)
+    A, upper, lower = kernels.daqp_problem(*problem.rows, layout.increment_scale, layout.cfg.horizon,
+                                           UNREACHABLE_MARGIN, DAQP_INFINITY)
     z, _, exitflag, _ = daqp.solve(layout.identity, layout.scaled_cost_of_nominal @ nominal, A, upper, lower)
     solved = exitflag == DAQP_OPTIMAL
     return (layout.C @ z if solved else np.zeros(layout.n)), solved
@@ -353,7 +355,9 @@ def _plainly_valid(state: ArmState, command: Command) -> bool:
     if not (all(type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (JOINTS,) for a in arrays)
             and all(type(x) is float for x in numbers)):
         return False
-    return math.isfinite(state.q.sum() + state.dq.sum() + command.dq.sum() + sum(numbers)) and command.duration > 0
+    # in plain Python: a NumPy call on four numbers costs more than the arithmetic
+    return math.isfinite(sum(state.q.tolist() + state.dq.tolist() + command.dq.tolist()) + sum(numbers)) \
+        and command.duration > 0
 
 
 def required_clearance(distance: np.ndarray, floor: np.ndarray | float, recovery: float) -> np.ndarray:

@@ -114,6 +114,14 @@ def plan_bounds(steps, active, q0, measured, lower, upper, margin, max_lag, step
 
 
 @compiled
+def all_finite(values):
+    for value in values.flat:
+        if not np.isfinite(value):
+            return False
+    return True
+
+
+@compiled
 def outside_bounds(values, lower, upper, tolerance):
     """Whether a value lies outside its [lower, upper] by more than `tolerance` (a joint past its
     limit, a plan's row past its bound)."""
@@ -203,36 +211,68 @@ def offsets_of(plan, active):
 
 
 @compiled
-def daqp_problem(A, lower, upper, C, increment_scale, steps, unreachable_margin, infinity):
-    """The plan's QP as DAQP takes it, in the scaled increments z (e = C z): (A' = rows of A C, upper,
-    lower), the increment rows as DAQP's simple bounds first (scaled), then only the rows some plan within
-    the increment bounds can bring to their bound (the others cannot bind, and DAQP's time grows with
-    its rows); the change rows are always kept."""
-    n = C.shape[0]
-    m = n // steps
+def daqp_problem(pairs, tool_gradient, lower, upper, increment_scale, steps, unreachable_margin, infinity):
+    """The plan's QP as DAQP takes it, in the scaled increments z (e = C z, e_k = sum over i <= k of
+    z_i / s_i): (the rows of A C, upper, lower), the increment rows as DAQP's simple bounds first
+    (scaled), then only the rows some plan within the increment bounds can bring to their bound (the
+    others cannot bind, and DAQP's time grows with its rows), in the rows' order (plan_bounds); the
+    change rows are always kept. Built from the rows' structure, as plan_values reads them."""
+    m = pairs.shape[1]
+    n = steps * m
+    max_pairs, tool_rows = pairs.shape[0], tool_gradient.shape[0]
     reach = np.empty(n)  # |e_r| <= reach[r]: the increments' bounds summed up
     for r in range(n):
         reach[r] = upper[n + r] + (reach[r - m] if r >= m else 0.0)
-    rows = []
-    for r in range(A.shape[0]):
-        if n <= r < 2 * n:
-            continue  # the simple bounds
-        span = 0.0
-        for c in range(n):
-            span += abs(A[r, c]) * reach[c]
-        if 2 * n <= r < 3 * n or lower[r] > -span - unreachable_margin or upper[r] < span + unreachable_margin:
-            rows.append(r)
-    kept = np.array(rows, dtype=np.int64)
-    product = np.ascontiguousarray(A[kept]) @ C
-    count = n + kept.shape[0]
-    bound_upper, bound_lower = np.empty(count), np.empty(count)
+    rows = 3 * n + steps * (max_pairs + tool_rows)
+    product = np.empty((rows - n, n))  # each row zeroed as it is kept
+    bound_upper, bound_lower = np.empty(rows), np.empty(rows)
     for r in range(n):
         bound_upper[r] = min(upper[n + r] * increment_scale[r], infinity)
         bound_lower[r] = max(lower[n + r] * increment_scale[r], -infinity)
-    for j in range(kept.shape[0]):
-        bound_upper[n + j] = min(upper[kept[j]], infinity)
-        bound_lower[n + j] = max(lower[kept[j]], -infinity)
-    return product, bound_upper, bound_lower
+    kept = 0
+    for r in range(n):  # positions: e_r
+        if _may_bind(lower[r], upper[r], reach[r], unreachable_margin):
+            product[kept] = 0.0
+            for before in range(r % m, r + 1, m):
+                product[kept, before] = 1.0 / increment_scale[before]
+            kept = _keep_bounds(bound_lower, bound_upper, n, kept, lower[r], upper[r], infinity)
+    for r in range(n):  # changes of increment: z_r / s_r - z_(r-m) / s_(r-m)
+        product[kept] = 0.0
+        product[kept, r] = 1.0 / increment_scale[r]
+        if r >= m:
+            product[kept, r - m] = -1.0 / increment_scale[r - m]
+        kept = _keep_bounds(bound_lower, bound_upper, n, kept, lower[2 * n + r], upper[2 * n + r], infinity)
+    for block, gradient, start in ((0, pairs, 3 * n), (1, tool_gradient, 3 * n + steps * max_pairs)):
+        count = gradient.shape[0]
+        for k in range(steps):
+            for p in range(count):
+                r = start + k * count + p
+                span = 0.0
+                for i in range(m):
+                    span += abs(gradient[p, i]) * reach[k * m + i]
+                if not _may_bind(lower[r], upper[r], span, unreachable_margin):
+                    continue
+                product[kept] = 0.0
+                for i in range(m):
+                    for before in range(i, k * m + i + 1, m):
+                        product[kept, before] = gradient[p, i] / increment_scale[before]
+                kept = _keep_bounds(bound_lower, bound_upper, n, kept, lower[r], upper[r], infinity)
+    return product[:kept], bound_upper[:n + kept], bound_lower[:n + kept]
+
+
+@compiled
+def _may_bind(low, high, span, margin):
+    """Whether a row whose value lies within +-span can reach its bound [low, high]."""
+    return low > -span - margin or high < span + margin
+
+
+@compiled
+def _keep_bounds(bound_lower, bound_upper, n, kept, low, high, infinity):
+    """The bounds of the kept row after `kept` others (and the n simple bounds), clipped to DAQP's
+    infinity: the count of kept rows with it."""
+    bound_upper[n + kept] = min(high, infinity)
+    bound_lower[n + kept] = max(low, -infinity)
+    return kept + 1
 
 
 @compiled

@@ -14,7 +14,6 @@ task), pairs with no arm geometry in them, and pairs the joint limits keep far a
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass
 from functools import lru_cache
 from operator import attrgetter
@@ -250,7 +249,7 @@ class SafetyModel:
         gradient = kernels.pair_gradients(witnesses, geometry, self._slot, self._in_body, self._body_poses(),
                                           self._joint_child, self._joint_origin_axis, self._moved_by)
         a, b = geometry[:len(found)], geometry[len(found):]
-        if not math.isfinite(gradient.sum()):
+        if not kernels.all_finite(gradient):
             for row in np.flatnonzero(~np.isfinite(gradient).all(axis=1)):
                 gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
         flip = self._slot[a] < 0  # name the arm geometry first
