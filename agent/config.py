@@ -11,7 +11,7 @@ from models.errors import InvalidValue, check_fields
 class HerConfig:
     epochs: int = 50
     cycles: int = 50
-    episodes_per_cycle: int = 2  # "rollouts per mpi": one batch of the vector env when num_envs = 2
+    episodes_per_cycle: int = 2  # "rollouts per mpi": one episode on each rollout worker when num_envs = 2
     batches: int = 40
     batch_size: int = 128
     buffer_episodes: int = 1_000_000 // 400  # 1e6 transitions of 400-step episodes
@@ -30,7 +30,7 @@ class HerConfig:
     noise_eps: float = 0.2  # divided by the epoch number (thesis eq. 3.1)
     replay_k: int = 4  # "future" relabelling: k / (k + 1) of the goals are replaced
     test_episodes: int = 30
-    num_envs: int = 2
+    num_envs: int = 2  # rollout worker processes, an env each (agent.episodes); 1: the env in the learner's process
     seed: int = 0
     # demonstrations (Nair et al. 2018, not in the thesis): episodes of an expert kept in their own
     # buffer; each update adds demo_batch_size of them to the batch, and the actor is pulled toward

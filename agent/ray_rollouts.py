@@ -15,8 +15,8 @@ import os
 import numpy as np
 import ray
 
+from agent.episodes import import_env_module, make_vector_env, run_episodes
 from agent.policy import Policy
-from agent.train import explore, import_env_module, make_envs, rollout
 from models.errors import InvalidValue
 
 
@@ -39,15 +39,13 @@ class RolloutWorker:
 
         torch.set_num_threads(1)
         import_env_module(env_module)
-        self.envs = make_envs(env_id, env_kwargs, 1)
+        self.envs = make_vector_env(env_id, env_kwargs)
 
     def pid(self) -> int:
         return os.getpid()
 
     def episodes(self, policy: Policy, count: int, noise: float, random_eps: float, seed: int) -> list[dict]:
-        rng = np.random.default_rng(seed)
-        act = explore(policy, rng, noise, random_eps)
-        return [rollout(self.envs, act, seed=int(rng.integers(2 ** 31))) for _ in range(count)]
+        return run_episodes(self.envs, policy, count, noise, random_eps, seed)
 
 
 class RayRollouts:

@@ -1,4 +1,4 @@
-"""Training and evaluation: rollouts from a gymnasium vector env (both cores), updates, test epochs."""
+"""Training and evaluation: rollouts in worker processes (both cores, agent.episodes), updates, test epochs."""
 
 from __future__ import annotations
 
@@ -16,85 +16,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from agent.episodes import ProcessRollouts, explore, import_env_module, make_env, make_vector_env, rollout
 from agent.her import DDPG, EpisodeBuffer, HerConfig
 from agent.policy import Policy, observation_layout, wilson_interval
 from models.errors import InvalidValue
-
-
-def import_env_module(module: str | None) -> None:
-    """Import the module that registers the environment (e.g. `sim` for mimir/LeverPull-v0)."""
-    if module:
-        try:
-            importlib.import_module(module)
-        except ImportError as error:
-            raise InvalidValue(f"cannot import the environment module {module!r} ({error})") from None
-
-
-def make_env(env_id: str, env_kwargs: dict):
-    """The environment `env_id`, registered by a module imported before (an id naming a module of
-    its own, gymnasium's "module:Name-v0", is refused: it would import whatever it names)."""
-    if ":" in env_id:
-        raise InvalidValue(f"environment id {env_id!r} names a module; give the id alone and the module that "
-                           f"registers it with --env-module")
-    steps = env_kwargs.get("max_episode_steps")
-    if steps is not None and not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
-        raise InvalidValue(f"max_episode_steps must be a whole number >= 1, got {steps!r}")
-    try:
-        return gym.make(env_id, **env_kwargs)
-    except gym.error.Error as error:
-        raise InvalidValue(f"cannot make environment {env_id!r} ({error}); give the module that registers it "
-                         f"with --env-module") from None
-
-
-def make_envs(env_id: str, env_kwargs: dict, count: int):
-    factories = [lambda: make_env(env_id, env_kwargs) for _ in range(count)]
-    return gym.vector.AsyncVectorEnv(factories) if count > 1 else gym.vector.SyncVectorEnv(factories)
-
-
-def explore(agent: DDPG | Policy, rng: np.random.Generator, noise: float = 0.0, random_eps: float = 0.0):
-    """The agent's (or a policy's) actions for a vector env's observations, with Gaussian noise and
-    random actions."""
-    def act(obs: dict) -> np.ndarray:
-        if isinstance(agent, Policy):
-            action = np.asarray(agent.act(obs), dtype=np.float64)
-        else:
-            action = agent.act(obs["observation"], obs["desired_goal"])
-        if noise or random_eps:
-            action = np.clip(action + noise * rng.standard_normal(action.shape), -1.0, 1.0)
-            random = rng.random(len(action)) < random_eps
-            action[random] = rng.uniform(-1.0, 1.0, (random.sum(), action.shape[1]))
-        return action
-    return act
-
-
-def rollout(envs, act: Callable[[dict], np.ndarray], seed: int | None = None,
-            start: Callable[[dict], None] | None = None, on_step: Callable[[dict], None] | None = None) -> dict:
-    """One episode in every env of the vector env, actions from `act(observations)` (`start` sees
-    the first observations, `on_step` each step's infos); arrays shaped (envs, steps, ...)."""
-    obs, _ = envs.reset(seed=seed)
-    if start:
-        start(obs)
-    observations, achieved, goals, actions, infos, success = [obs["observation"]], [obs["achieved_goal"]], [], [], [], None
-    while True:
-        action = np.asarray(act(obs), dtype=np.float64)
-        goals.append(obs["desired_goal"])
-        obs, _, terminated, truncated, info = envs.step(action.astype(np.float32))
-        if on_step:
-            on_step(info)
-        observations.append(obs["observation"])
-        achieved.append(obs["achieved_goal"])
-        actions.append(action)
-        infos.append({k: np.asarray(v, dtype=float) for k, v in info.items()
-                      if not k.startswith("_") and np.asarray(v).dtype.kind in "biuf" and np.ndim(v) == 1})
-        if np.any(terminated | truncated):
-            if not np.all(terminated | truncated):
-                raise InvalidValue("HER needs episodes of one length: the envs did not all end together")
-            success = np.asarray(info.get("is_success", np.zeros(len(action))), dtype=float)
-            break
-    keys = set.intersection(*(set(i) for i in infos))
-    stack = lambda xs: np.stack(xs, axis=1)  # noqa: E731
-    return {"obs": stack(observations), "achieved": stack(achieved), "goal": stack(goals), "action": stack(actions),
-            "info": {k: np.stack([i[k] for i in infos], axis=1) for k in sorted(keys)}, "success": success}
 
 
 def load_expert(spec: str) -> Callable:
@@ -130,7 +55,7 @@ def _in_processes(function: Callable, jobs: list[tuple]) -> list:
     """function(*job) for each job, each in a process of its own (here when there is one job)."""
     if len(jobs) == 1:
         return [function(*jobs[0])]
-    # fork: the workers inherit the imported env module, as the vector env's workers do
+    # fork: the workers inherit the imported env module, as the rollout workers do
     with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("fork")) as pool:
         return list(pool.map(function, *zip(*jobs)))
 
@@ -205,8 +130,10 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
         from agent.ray_rollouts import RayRollouts  # the optional extra: only this mode needs Ray
 
         envs = RayRollouts(env_id, env_kwargs, env_module, ray_workers, ray_address)
+    elif config.num_envs > 1:
+        envs = ProcessRollouts(env_id, env_kwargs, env_module, config.num_envs)
     else:
-        envs = make_envs(env_id, env_kwargs, config.num_envs)
+        envs = make_vector_env(env_id, env_kwargs)
     snapshot = lambda: _policy(agent, env_id, env_module, env_kwargs, layout, history, expert)  # noqa: E731
     buffer = None
     history: list[dict] = []
@@ -292,8 +219,8 @@ def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: Her
 
 def _cycle_episodes(envs, agent: DDPG, snapshot: Callable[[], Policy], config: HerConfig, noise: float,
                     rng: np.random.Generator):
-    """A cycle's exploring episodes: from the local vector env one batch at a time, or all at once
-    from the Ray workers (with the policy as it stands)."""
+    """A cycle's exploring episodes: from the env in this process one at a time, or all at once from
+    the rollout workers, local or on Ray (with the policy as it stands)."""
     if not isinstance(envs, gym.vector.VectorEnv):
         yield from envs.episodes(snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng)
         return

@@ -18,8 +18,9 @@ from typing import Callable
 
 import numpy as np
 
+from agent.episodes import import_env_module, make_env
 from agent.her import HerConfig
-from agent.train import import_env_module, make_env, train
+from agent.train import train
 from models.errors import InvalidValue
 
 LEARNERS = ("mimir", "sb3")

@@ -1,7 +1,7 @@
 """`mimir bench ray`: training throughput with the episodes on Ray workers against the local trainer.
 
 The same short training run (the thesis's cycle: 2 episodes, 40 updates of 128) three ways: the
-local trainer (a vector env of two processes), and 1 and 2 Ray rollout workers on a local cluster
+local trainer (two rollout worker processes), and 1 and 2 Ray rollout workers on a local cluster
 (the learner in this process). Reported: training env steps per second of each, and the parts
 that bound scaling out: one cycle's updates (the learner, serial with the rollouts), the policy's
 size and the time to put it in the object store (the broadcast), one worker's episode rate.
@@ -82,7 +82,7 @@ def benchmark(cycles: int = 10, episode_steps: int = 100, seed: int = 0) -> dict
 def format_table(figures: dict) -> str:
     local = figures["local"]
     lines = [f"{figures['cycles']} cycles of {figures['episode_steps']}-step episodes (2 a cycle, 40 updates of 128)",
-             f"  local trainer (vector env of 2)   {local['env_steps_per_s']:7.0f} env steps/s"]
+             f"  local trainer (2 workers)        {local['env_steps_per_s']:7.0f} env steps/s"]
     for run in figures["ray"]:
         name = f"Ray, {run['workers']} worker{'s' if run['workers'] > 1 else ''}"
         lines.append(f"  {name:<34}{run['env_steps_per_s']:7.0f} "

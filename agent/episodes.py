@@ -1,0 +1,184 @@
+"""Episodes: the environment by id, an agent's exploring actions, one episode in every env of a
+vector env, and rollout workers: processes of this machine that each run whole episodes with the
+cycle's policy.
+
+Workers run whole episodes rather than stepping in lockstep with the learner: on this machine kind
+a process that waits between steps finds its core cold, and an env step in a worker of gymnasium's
+AsyncVectorEnv cost twice what it costs in a loop (2.4 against 1.2 ms; sleeping 1 ms before each
+step does the same in one process).
+"""
+
+from __future__ import annotations
+
+import importlib
+import multiprocessing
+import traceback
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from agent.her import DDPG
+from agent.policy import Policy
+from models.errors import InvalidValue
+
+
+def import_env_module(module: str | None) -> None:
+    """Import the module that registers the environment (e.g. `sim` for mimir/LeverPull-v0)."""
+    if module:
+        try:
+            importlib.import_module(module)
+        except ImportError as error:
+            raise InvalidValue(f"cannot import the environment module {module!r} ({error})") from None
+
+
+def make_env(env_id: str, env_kwargs: dict):
+    """The environment `env_id`, registered by a module imported before (an id naming a module of
+    its own, gymnasium's "module:Name-v0", is refused: it would import whatever it names)."""
+    if ":" in env_id:
+        raise InvalidValue(f"environment id {env_id!r} names a module; give the id alone and the module that "
+                           f"registers it with --env-module")
+    steps = env_kwargs.get("max_episode_steps")
+    if steps is not None and not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
+        raise InvalidValue(f"max_episode_steps must be a whole number >= 1, got {steps!r}")
+    try:
+        return gym.make(env_id, **env_kwargs)
+    except gym.error.Error as error:
+        raise InvalidValue(f"cannot make environment {env_id!r} ({error}); give the module that registers it "
+                         f"with --env-module") from None
+
+
+def make_vector_env(env_id: str, env_kwargs: dict):
+    """A vector env of one environment, in this process (rollout gives its arrays that leading axis)."""
+    return gym.vector.SyncVectorEnv([lambda: make_env(env_id, env_kwargs)])
+
+
+def explore(agent: DDPG | Policy, rng: np.random.Generator, noise: float = 0.0, random_eps: float = 0.0):
+    """The agent's (or a policy's) actions for a vector env's observations, with Gaussian noise and
+    random actions."""
+    def act(obs: dict) -> np.ndarray:
+        if isinstance(agent, Policy):
+            action = np.asarray(agent.act(obs), dtype=np.float64)
+        else:
+            action = agent.act(obs["observation"], obs["desired_goal"])
+        if noise or random_eps:
+            action = np.clip(action + noise * rng.standard_normal(action.shape), -1.0, 1.0)
+            random = rng.random(len(action)) < random_eps
+            action[random] = rng.uniform(-1.0, 1.0, (random.sum(), action.shape[1]))
+        return action
+    return act
+
+
+def rollout(envs, act: Callable[[dict], np.ndarray], seed: int | None = None,
+            start: Callable[[dict], None] | None = None, on_step: Callable[[dict], None] | None = None) -> dict:
+    """One episode in every env of the vector env, actions from `act(observations)` (`start` sees
+    the first observations, `on_step` each step's infos); arrays shaped (envs, steps, ...)."""
+    obs, _ = envs.reset(seed=seed)
+    if start:
+        start(obs)
+    observations, achieved, goals, actions, infos, success = [obs["observation"]], [obs["achieved_goal"]], [], [], [], None
+    while True:
+        action = np.asarray(act(obs), dtype=np.float64)
+        goals.append(obs["desired_goal"])
+        obs, _, terminated, truncated, info = envs.step(action.astype(np.float32))
+        if on_step:
+            on_step(info)
+        observations.append(obs["observation"])
+        achieved.append(obs["achieved_goal"])
+        actions.append(action)
+        infos.append({k: np.asarray(v, dtype=float) for k, v in info.items()
+                      if not k.startswith("_") and np.asarray(v).dtype.kind in "biuf" and np.ndim(v) == 1})
+        if np.any(terminated | truncated):
+            if not np.all(terminated | truncated):
+                raise InvalidValue("HER needs episodes of one length: the envs did not all end together")
+            success = np.asarray(info.get("is_success", np.zeros(len(action))), dtype=float)
+            break
+    keys = set.intersection(*(set(i) for i in infos))
+    stack = lambda xs: np.stack(xs, axis=1)  # noqa: E731
+    return {"obs": stack(observations), "achieved": stack(achieved), "goal": stack(goals), "action": stack(actions),
+            "info": {k: np.stack([i[k] for i in infos], axis=1) for k in sorted(keys)}, "success": success}
+
+
+def run_episodes(envs, policy: Policy, count: int, noise: float, random_eps: float, seed: int) -> list[dict]:
+    """`count` episodes of `policy` in `envs`, exploring with `noise` and `random_eps`, all drawn from `seed`."""
+    rng = np.random.default_rng(seed)
+    act = explore(policy, rng, noise, random_eps)
+    return [rollout(envs, act, seed=int(rng.integers(2 ** 31))) for _ in range(count)]
+
+
+class ProcessRollouts:
+    """`workers` processes of this machine, each with its own environment: a cycle's episodes are
+    shared out among them (in the workers' order), each run with the policy as the learner has it
+    then, and the learner updates while no rollout runs, as with a vector env stepping in lockstep."""
+
+    def __init__(self, env_id: str, env_kwargs: dict, env_module: str | None, workers: int):
+        if workers < 1:
+            raise InvalidValue(f"rollout workers must be at least 1, got {workers}")
+        context = multiprocessing.get_context("fork")  # the workers inherit the imported env module
+        self._connections, self._processes = [], []
+        for _ in range(workers):
+            mine, theirs = context.Pipe()
+            process = context.Process(target=_serve, args=(theirs, env_id, env_kwargs, env_module), daemon=True)
+            process.start()
+            theirs.close()
+            self._connections.append(mine)
+            self._processes.append(process)
+        try:
+            for connection in self._connections:  # every env made (or its error raised) before the first cycle
+                _answer(connection)
+        except Exception:
+            self.close()
+            raise
+
+    def episodes(self, policy: Policy, count: int, noise: float, random_eps: float,
+                 rng: np.random.Generator) -> list[dict]:
+        workers = len(self._connections)
+        shares = [count // workers + (i < count % workers) for i in range(workers)]
+        for connection, share in zip(self._connections, shares):
+            connection.send((policy, share, noise, random_eps, int(rng.integers(2 ** 31))))
+        return [episode for connection in self._connections for episode in _answer(connection)]
+
+    def close(self) -> None:
+        for connection in self._connections:
+            try:
+                connection.send(None)
+            except OSError:  # that worker has gone already (it could not make its env)
+                pass
+            connection.close()
+        for process in self._processes:
+            process.join(timeout=10)
+            if process.is_alive():
+                process.kill()
+        self._connections, self._processes = [], []
+
+
+def _serve(connection, env_id: str, env_kwargs: dict, env_module: str | None) -> None:
+    """A worker: make the env, then run each batch of episodes asked for until told to stop (None);
+    an error goes back to the learner, which raises it."""
+    torch.set_num_threads(1)
+    try:
+        import_env_module(env_module)
+        envs = make_vector_env(env_id, env_kwargs)
+    except Exception as error:  # noqa: BLE001 - raised again in the learner, with its own type
+        connection.send(("error", (error, traceback.format_exc())))
+        return
+    connection.send(("ready", None))
+    try:
+        while (job := connection.recv()) is not None:
+            try:
+                connection.send(("episodes", run_episodes(envs, *job)))
+            except Exception as error:  # noqa: BLE001 - as above
+                connection.send(("error", (error, traceback.format_exc())))
+    finally:
+        envs.close()
+
+
+def _answer(connection):
+    """A worker's answer; its error raised here, with the worker's traceback as a note."""
+    kind, value = connection.recv()
+    if kind == "error":
+        error, where = value
+        error.add_note(f"in a rollout worker:\n{where}")
+        raise error
+    return value

@@ -1,0 +1,49 @@
+"""Rollout workers: processes that each run whole episodes with the cycle's policy."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))  # point_env, the tests' own goal environment
+
+import point_env  # noqa: E402, F401 - registers test/PointReach-v0
+
+from agent.episodes import ProcessRollouts, make_vector_env, run_episodes  # noqa: E402
+from agent.her import HerConfig  # noqa: E402
+from agent.train import train  # noqa: E402
+from models.errors import InvalidValue  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def point_policy():
+    config = HerConfig(epochs=1, cycles=1, batches=1, num_envs=1, test_episodes=1, buffer_episodes=10, seed=2)
+    policy, _ = train("test/PointReach-v0", config, env_module="point_env")
+    return policy
+
+
+def test_the_workers_run_the_episodes_the_learner_would_have_run_itself(point_policy):
+    """Three episodes on two workers: two on the first, one on the second, each worker's drawn from
+    a seed of the learner's generator, the same as run in this process."""
+    workers = ProcessRollouts("test/PointReach-v0", {}, "point_env", 2)
+    try:
+        episodes = workers.episodes(point_policy, 3, 0.3, 0.2, np.random.default_rng(5))
+    finally:
+        workers.close()
+    seeds = np.random.default_rng(5).integers(2 ** 31, size=2)
+    envs = make_vector_env("test/PointReach-v0", {})
+    expected = (run_episodes(envs, point_policy, 2, 0.3, 0.2, int(seeds[0]))
+                + run_episodes(envs, point_policy, 1, 0.3, 0.2, int(seeds[1])))
+    envs.close()
+    assert len(episodes) == 3
+    for got, wanted in zip(episodes, expected):
+        for key in ("obs", "goal", "action"):
+            np.testing.assert_array_equal(got[key], wanted[key])
+    assert not np.array_equal(episodes[0]["action"], episodes[1]["action"])  # two episodes, not one twice
+
+
+def test_a_worker_that_cannot_make_its_env_is_one_clear_error_in_the_learner():
+    with pytest.raises(InvalidValue, match="max_episode_steps must be a whole number") as raised:
+        ProcessRollouts("test/PointReach-v0", {"max_episode_steps": 0}, "point_env", 2)
+    assert any("in a rollout worker" in note for note in raised.value.__notes__)
