@@ -218,6 +218,7 @@ class SafetyFilter:
         return replace(command, dq=inside - q, duration=duration, setpoint=inside), report
 
     def _start(self, measured: np.ndarray) -> np.ndarray:
+        # outside [measured, measured] by more than the tolerance: the set point is that far off the arm
         if self._setpoint is None or kernels.outside_bounds(self._setpoint, measured, measured, self.config.resync_tolerance):
             self._setpoint = measured.copy()
             self._plan = None

@@ -242,7 +242,7 @@ def daqp_problem(pairs, tool_gradient, lower, upper, increment_scale, steps, unr
         if r >= m:
             product[kept, r - m] = -1.0 / increment_scale[r - m]
         kept = _keep_bounds(bound_lower, bound_upper, n, kept, lower[2 * n + r], upper[2 * n + r], infinity)
-    for block, gradient, start in ((0, pairs, 3 * n), (1, tool_gradient, 3 * n + steps * max_pairs)):
+    for gradient, start in ((pairs, 3 * n), (tool_gradient, 3 * n + steps * max_pairs)):
         count = gradient.shape[0]
         for k in range(steps):
             for p in range(count):

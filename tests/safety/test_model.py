@@ -127,8 +127,7 @@ def test_the_pairs_left_to_the_joint_limits_stay_apart_over_all_of_them(model):
 
     for pair in KEPT_APART_BY_LIMITS:
         joints = _joints_between(model, pair)
-        lower = np.array([model.plant.GetPositionLowerLimits()[j] for j in joints])
-        upper = np.array([model.plant.GetPositionUpperLimits()[j] for j in joints])
+        lower, upper = model.plant.GetPositionLowerLimits()[joints], model.plant.GetPositionUpperLimits()[joints]
         rng = np.random.default_rng(0)
         for _ in range(5):  # the other joints do not change the distance
             positions[:] = rng.uniform(np.maximum(model.plant.GetPositionLowerLimits(), -1), np.minimum(
