@@ -3,10 +3,10 @@
 To start: if joints 2-4 are not in a pose the policy was trained from (home within the training
 noise, gripper open), move them there first, so the arm leaves the floor or the housing before it
 turns. Align: turn joint 1 until the tool is in the lever's plane (|y_EF - y_lever| < 5 mm; slow
-within 5 cm). Run: the policy on the live lever reading, every action
-through the safety filter; a reading older than 0.5 s pauses it. Success (the lever within the
-threshold, held for `settle_time`, and the lever at rest): the bulb lights for 3 s while the arm lets
-go and retracts.
+within 5 cm) and joint 1 is on the lever's bearing, as every LeverPull episode starts. Run: the
+policy on the live lever reading, every action through the safety filter; a reading older than 0.5 s
+pauses it. Success (the lever within the threshold, held for `settle_time`, and the lever at rest): the
+bulb lights for 3 s while the arm lets go and retracts.
 Leaving FLIP_HAND suspends all of this at once; flipping again resumes where it stopped.
 An arm handed over with its tool behind joint 1's axis is refused: no motion through the safety
 filter's inner cylinder leads from there to the front (turning joint 1 keeps the tool behind the
@@ -38,7 +38,9 @@ RETRACT_DISTANCE = 0.05  # m the tool backs away from the handle before going ho
 OPEN_TIME = 0.4  # s to open the gripper (Table 4.2's gripper path time)
 
 
-ALIGNED_BEARING = 0.05  # rad of joint 1 from the lever's bearing that counts as aligned
+# rad of joint 1 from the lever's bearing that counts as aligned: 1 mm at the lever. The policy sees the
+# lever only in the arm's plane; 0.04 rad off, its fingers met the handle 9 mm to one side and flung it past -60 deg.
+ALIGNED_BEARING = 0.005
 
 
 def _bearing(position: np.ndarray) -> float:

@@ -134,6 +134,27 @@ def test_a_hand_over_from_an_untrained_pose_first_moves_to_a_trained_start():
     assert np.all(np.sign(command.dq[1:]) == np.sign(start[1:] - far[1:]))
 
 
+def test_the_policy_takes_over_only_with_joint_1_on_the_levers_bearing_as_in_training():
+    """The tool 4 mm off the lever's plane (inside the thesis's 5 mm) but joint 1 0.03 rad off the
+    bearing would put the fingers 7 mm beside the handle at the lever; LeverPull always starts the
+    policy with joint 1 exactly on it."""
+    control = AiControl(Recorder())
+    lever = np.array([0.245, 0.0, 0.04])
+    q = omx.HOME.copy()
+    q[0] = -0.03
+    assert abs(omx.forward_kinematics(q)[1, 3]) < 0.005
+    control.phase = Phase.ALIGN
+    for tick in range(100):
+        state = ArmState(q=q.copy(), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=tick * control.period)
+        command = control.command(state, LeverReading(0.0, lever, LeverSource.MEASURED, timestamp=state.timestamp),
+                                  -0.5, state.timestamp)
+        if control.phase is Phase.RUN:
+            break
+        q[0] += command.dq[0]
+    assert control.phase is Phase.RUN and tick > 0
+    assert abs(q[0]) * lever[0] < 0.002  # the fingers within 2 mm of the handle's plane at the lever
+
+
 def test_a_trained_start_keeps_the_tool_in_the_workspace_as_the_envs_starts_do():
     control = AiControl(Recorder())
     lever = np.array([0.245, 0.0, 0.04])
