@@ -31,6 +31,9 @@ class HerConfig:
     replay_k: int = 4  # "future" relabelling: k / (k + 1) of the goals are replaced
     test_episodes: int = 30
     num_envs: int = 2  # rollout worker processes, an env each (agent.episodes); 1: the env in the learner's process
+    # the workers run the next cycle's episodes while the learner updates on this cycle's, with the
+    # policy from before those updates (one cycle stale; not in the thesis)
+    overlap_rollouts: bool = False
     seed: int = 0
     # demonstrations (Nair et al. 2018, not in the thesis): episodes of an expert kept in their own
     # buffer; each update adds demo_batch_size of them to the batch, and the actor is pulled toward
@@ -51,6 +54,8 @@ class HerConfig:
             raise InvalidValue("demo_episodes and bc_weight must not be negative")
         if not 0 < self.gamma < 1 or not 0 <= self.polyak < 1:
             raise InvalidValue("gamma must be in (0, 1) and polyak in [0, 1)")
+        if self.overlap_rollouts and self.num_envs < 2:
+            raise InvalidValue("overlap_rollouts needs rollout workers: set num_envs to 2 or more")
         if self.episodes_per_cycle % self.num_envs:
             raise InvalidValue(f"episodes_per_cycle ({self.episodes_per_cycle}) must be a multiple of "
                              f"num_envs ({self.num_envs})")

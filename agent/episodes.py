@@ -110,7 +110,8 @@ def run_episodes(envs, policy: Policy, count: int, noise: float, random_eps: flo
 class ProcessRollouts:
     """`workers` processes of this machine, each with its own environment: a cycle's episodes are
     shared out among them (in the workers' order), each run with the policy as the learner has it
-    then, and the learner updates while no rollout runs, as with a vector env stepping in lockstep."""
+    then. `episodes` waits for them, so the learner updates while no rollout runs, as with a vector
+    env stepping in lockstep; `send` then `receive` lets it update meanwhile."""
 
     def __init__(self, env_id: str, env_kwargs: dict, env_module: str | None, workers: int):
         if workers < 1:
@@ -133,10 +134,17 @@ class ProcessRollouts:
 
     def episodes(self, policy: Policy, count: int, noise: float, random_eps: float,
                  rng: np.random.Generator) -> list[dict]:
+        self.send(policy, count, noise, random_eps, rng)
+        return self.receive()
+
+    def send(self, policy: Policy, count: int, noise: float, random_eps: float, rng: np.random.Generator) -> None:
+        """Start `count` episodes on the workers; `receive` returns them (the learner may work meanwhile)."""
         workers = len(self._connections)
         shares = [count // workers + (i < count % workers) for i in range(workers)]
         for connection, share in zip(self._connections, shares):
             connection.send((policy, share, noise, random_eps, int(rng.integers(2 ** 31))))
+
+    def receive(self) -> list[dict]:
         return [episode for connection in self._connections for episode in _answer(connection)]
 
     def close(self) -> None:

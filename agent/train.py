@@ -124,6 +124,9 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
             agent.obs_norm.update(episode["obs"])
     recording = time.perf_counter() - recording_began  # counted in the training time
     if ray_workers:
+        if config.overlap_rollouts:
+            raise InvalidValue("overlap_rollouts runs on this machine's rollout workers, not on Ray's: leave it off "
+                               "with --ray")
         if config.episodes_per_cycle % ray_workers or config.test_episodes % ray_workers:
             raise InvalidValue(f"episodes_per_cycle ({config.episodes_per_cycle}) and test_episodes "
                                f"({config.test_episodes}) must be multiples of --workers ({ray_workers})")
@@ -147,8 +150,13 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
         for epoch in range(first_epoch, config.epochs):
             noise = config.noise_eps / (epoch + 1)
             stats = []
+            ahead = False  # the workers are running this cycle's episodes already
             for cycle in range(config.cycles):
-                for episode in _cycle_episodes(envs, agent, snapshot, config, noise, rng):
+                episodes = envs.receive() if ahead else list(_cycle_episodes(envs, agent, snapshot, config, noise, rng))
+                ahead = config.overlap_rollouts and cycle + 1 < config.cycles  # none across a test
+                if ahead:
+                    envs.send(snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng)
+                for episode in episodes:
                     if buffer is None:
                         horizon = episode["action"].shape[1]
                         buffer = EpisodeBuffer(config.buffer_episodes, horizon, dims, list(episode["info"]))

@@ -47,3 +47,39 @@ def test_a_worker_that_cannot_make_its_env_is_one_clear_error_in_the_learner():
     with pytest.raises(InvalidValue, match="max_episode_steps must be a whole number") as raised:
         ProcessRollouts("test/PointReach-v0", {"max_episode_steps": 0}, "point_env", 2)
     assert any("in a rollout worker" in note for note in raised.value.__notes__)
+
+
+def _training_events(monkeypatch, overlap: bool) -> list[str]:
+    """What the learner does, in order, over one epoch of three cycles on two workers: 'send' and
+    'receive' of episodes, and 'update' (each cycle's updates once)."""
+    from agent.her import DDPG
+
+    events = []
+    for owner, attribute, event in ((ProcessRollouts, "send", "send"), (ProcessRollouts, "receive", "receive"),
+                                    (DDPG, "update_targets", "update")):
+        def logged(*args, event=event, method=getattr(owner, attribute), **kwargs):
+            events.append(event)
+            return method(*args, **kwargs)
+        monkeypatch.setattr(owner, attribute, logged)
+    config = HerConfig(epochs=1, cycles=3, batches=2, batch_size=16, num_envs=2, episodes_per_cycle=2,
+                       test_episodes=2, buffer_episodes=20, seed=1, overlap_rollouts=overlap)
+    train("test/PointReach-v0", config, env_module="point_env")
+    return events
+
+
+def test_overlapped_rollouts_run_the_next_cycle_while_the_learner_updates(monkeypatch):
+    assert _training_events(monkeypatch, overlap=False) == ["send", "receive", "update"] * 3 + ["send", "receive"]
+    assert _training_events(monkeypatch, overlap=True) == [
+        "send", "receive", "send", "update",  # the first cycle's episodes, then the second's start
+        "receive", "send", "update",
+        "receive", "update",  # the epoch's last cycle: nothing runs on into the test episodes
+        "send", "receive"]
+    with pytest.raises(InvalidValue, match="overlap_rollouts needs rollout workers"):
+        HerConfig(num_envs=1, overlap_rollouts=True)
+
+
+def test_training_with_overlapped_rollouts_still_learns():
+    config = HerConfig(epochs=5, cycles=10, batches=30, batch_size=64, num_envs=2, episodes_per_cycle=2,
+                       test_episodes=20, buffer_episodes=500, seed=4, overlap_rollouts=True)
+    _, history = train("test/PointReach-v0", config, env_module="point_env")
+    assert history[-1]["test_success"] >= 0.7
