@@ -152,9 +152,10 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
             stats = []
             ahead = False  # the workers are running this cycle's episodes already
             for cycle in range(config.cycles):
-                episodes = envs.receive() if ahead else list(_cycle_episodes(envs, agent, snapshot, config, noise, rng))
+                episodes = envs.receive() if ahead else _cycle_episodes(envs, agent, snapshot, config, noise, rng)
                 ahead = config.overlap_rollouts and cycle + 1 < config.cycles  # none across a test
                 if ahead:
+                    episodes = list(episodes)  # this cycle's all run before the next cycle's start
                     envs.send(snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng)
                 for episode in episodes:
                     if buffer is None:
