@@ -41,6 +41,10 @@ OPEN_TIME = 0.4  # s to open the gripper (Table 4.2's gripper path time)
 # rad of joint 1 from the lever's bearing that counts as aligned: 1 mm at the lever. The policy sees the
 # lever only in the arm's plane; 0.04 rad off, its fingers met the handle 9 mm to one side and flung it past -60 deg.
 ALIGNED_BEARING = 0.005
+# s joint 1 gets to settle there once its set point is on the bearing; a servo that stops short of it (a
+# following error of a few 0.0015 rad ticks) then hands over as it stands, if within LOOSE_BEARING
+ALIGN_SETTLE = 1.0
+LOOSE_BEARING = 0.05
 
 
 def _bearing(position: np.ndarray) -> float:
@@ -98,6 +102,7 @@ class AiControl:
         self._settled_since: float | None = None
         self._lever_seen: collections.deque[LeverReading] = collections.deque()  # the readings of the last RATE_WINDOW
         self._phase_since = 0.0
+        self._on_bearing_since: float | None = None  # when joint 1's set point reached the lever's bearing
         self._last_action: np.ndarray | None = None
         self._reference = omx.HOME.copy()
         self._resume = Phase.TO_START  # the phase a stale lever reading interrupted
@@ -175,7 +180,7 @@ class AiControl:
         tool = omx.forward_kinematics(state.q)[:3, 3]
         error = abs(float(tool[1] - reading.position[1]))
         bearing = _bearing(reading.position)
-        if error < ALIGNED and abs(state.q[0] - bearing) < ALIGNED_BEARING:
+        if error < ALIGNED and self._on_bearing(state, bearing, now):
             self._enter(Phase.RUN, now)
             self._started = now
             self._settled_since = None
@@ -187,6 +192,16 @@ class AiControl:
         step = float(np.clip(bearing - self._reference[0], -rate * self.period, rate * self.period))
         return Command(dq=np.array([step, 0.0, 0.0, 0.0]), gripper=self._gripper, source=CommandSource.AGENT,
                        duration=self.period)
+
+    def _on_bearing(self, state: ArmState, bearing: float, now: float) -> bool:
+        """Joint 1 on the lever's bearing, or as near it as its servo settles within ALIGN_SETTLE."""
+        off = abs(float(state.q[0]) - bearing)
+        if abs(float(self._reference[0]) - bearing) > 1e-6:
+            self._on_bearing_since = None
+        elif self._on_bearing_since is None:
+            self._on_bearing_since = now
+        settled = self._on_bearing_since is not None and now - self._on_bearing_since >= ALIGN_SETTLE
+        return off < ALIGNED_BEARING or (settled and off < LOOSE_BEARING)
 
     def trained_start(self, q: np.ndarray, lever_position: np.ndarray) -> np.ndarray:
         """The nearest pose the policy was trained to start from: joint 1 facing the lever exactly

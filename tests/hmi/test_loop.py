@@ -155,6 +155,32 @@ def test_the_policy_takes_over_only_with_joint_1_on_the_levers_bearing_as_in_tra
     assert abs(q[0]) * lever[0] < 0.002  # the fingers within 2 mm of the handle's plane at the lever
 
 
+def test_a_joint_1_servo_that_stops_short_of_the_bearing_hands_over_once_it_has_settled():
+    """A following error of 5 ticks (0.0077 rad) never closes: AI control waits ALIGN_SETTLE for it,
+    then hands over as the arm stands, rather than aligning for ever."""
+    from hmi.ai import ALIGN_SETTLE
+
+    control = AiControl(Recorder())
+    lever = np.array([0.245, 0.0, 0.04])
+    short = 5 * 0.0015339808
+    setpoint = omx.HOME.copy()
+    setpoint[0] = -0.03
+    control.phase, now = Phase.ALIGN, 0.0
+    reached = None
+    while control.phase is Phase.ALIGN and now < 10.0:
+        q = setpoint.copy()
+        q[0] = min(setpoint[0], -short)  # the servo follows the set point but never gets nearer than `short`
+        state = ArmState(q=q, dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=now)
+        command = control.command(state, LeverReading(0.0, lever, LeverSource.MEASURED, timestamp=now), -0.5, now,
+                                  setpoint=setpoint.copy())
+        setpoint = setpoint + command.dq
+        if reached is None and abs(setpoint[0]) < 1e-9:
+            reached = now
+        now += control.period
+    assert control.phase is Phase.RUN
+    assert reached is not None and now - reached >= ALIGN_SETTLE
+
+
 def test_a_trained_start_keeps_the_tool_in_the_workspace_as_the_envs_starts_do():
     control = AiControl(Recorder())
     lever = np.array([0.245, 0.0, 0.04])
