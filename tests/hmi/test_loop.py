@@ -159,10 +159,11 @@ def test_a_joint_1_servo_that_stops_short_of_the_bearing_hands_over_once_it_has_
     """A following error of 5 ticks (0.0077 rad) never closes: AI control waits ALIGN_SETTLE for it,
     then hands over as the arm stands, rather than aligning for ever."""
     from hmi.ai import ALIGN_SETTLE
+    from rig.dynamixel import RAD_PER_TICK
 
     control = AiControl(Recorder())
     lever = np.array([0.245, 0.0, 0.04])
-    short = 5 * 0.0015339808
+    short = 5 * RAD_PER_TICK
     setpoint = omx.HOME.copy()
     setpoint[0] = -0.03
     control.phase, now = Phase.ALIGN, 0.0
