@@ -29,6 +29,9 @@ class HerConfig:
     random_eps: float = 0.18
     noise_eps: float = 0.2  # divided by the epoch number (thesis eq. 3.1)
     replay_k: int = 4  # "future" relabelling: k / (k + 1) of the goals are replaced
+    # the critic's target sums this many rewards before it bootstraps (n-step returns, not in the
+    # thesis; 1 is its one-step target)
+    n_step: int = 1
     test_episodes: int = 30
     num_envs: int = 2  # rollout worker processes, an env each (agent.episodes); 1: the env in the learner's process
     # the workers run the next cycle's episodes while the learner updates on this cycle's, with the
@@ -45,7 +48,7 @@ class HerConfig:
     def __post_init__(self) -> None:
         check_fields(self, "HER setting")
         for name in ("epochs", "cycles", "episodes_per_cycle", "batches", "batch_size", "buffer_episodes",
-                     "hidden", "layers", "test_episodes", "num_envs", "demo_batch_size"):
+                     "hidden", "layers", "test_episodes", "n_step", "num_envs", "demo_batch_size"):
             if getattr(self, name) < 1:
                 raise InvalidValue(f"HER setting {name} must be at least 1, got {getattr(self, name)}")
         if self.seed < 0:

@@ -121,17 +121,37 @@ class EpisodeBuffer:
             buffer.size, buffer.next = size, int(saved["next"])
         return buffer
 
-    def sample(self, count: int, replay_k: int, compute_reward, rng: np.random.Generator) -> dict:
+    def sample(self, count: int, replay_k: int, compute_reward, rng: np.random.Generator, steps: int = 1,
+               gamma: float = 1.0) -> dict:
+        """`count` transitions, their goals relabelled; each with the first reward ("reward") and, for
+        `steps`-step targets, the discounted sum of the rewards of up to `steps` transitions from there
+        ("return"), the observation it bootstraps from ("next_obs") and the discount that takes
+        (gamma ** steps taken: fewer at the episode's end, where the time limit, not the task, stops it)."""
         episode = rng.integers(0, self.size, count)
         t = rng.integers(0, self.horizon, count)
         goal = self.goal[episode, t].copy()
         relabel = rng.random(count) < 1.0 - 1.0 / (1.0 + replay_k)
         future = t + 1 + (rng.random(count) * (self.horizon - t)).astype(int)  # in (t, T]
         goal[relabel] = self.achieved[episode[relabel], future[relabel]]
-        info = {key: values[episode, t] for key, values in self.info.items()}
-        reward = compute_reward(self.achieved[episode, t + 1], goal, info)
-        return {"obs": self.obs[episode, t], "next_obs": self.obs[episode, t + 1], "goal": goal,
-                "action": self.action[episode, t], "reward": np.asarray(reward, dtype=float).reshape(count)}
+        taken = np.minimum(steps, self.horizon - t)
+        ahead = np.arange(steps)
+        at = np.minimum(t[:, None] + ahead, self.horizon - 1)  # (count, steps); past the end masked below
+        rows = episode[:, None]
+        info = {key: values[rows, at].reshape(-1) for key, values in self.info.items()}
+        rewards = np.asarray(compute_reward(self.achieved[rows, at + 1].reshape(count * steps, -1),
+                                            np.repeat(goal, steps, axis=0), info), dtype=float).reshape(count, steps)
+        discounted = np.where(ahead < taken[:, None], rewards * gamma ** ahead, 0.0).sum(axis=1)
+        return {"obs": self.obs[episode, t], "next_obs": self.obs[episode, t + taken], "goal": goal,
+                "action": self.action[episode, t], "reward": rewards[:, 0], "return": discounted,
+                "discount": gamma ** taken}
+
+
+BATCH_KEYS = ("obs", "next_obs", "goal", "action", "reward", "return", "discount")
+
+
+def _column(values) -> torch.Tensor:
+    """A batch's per-transition numbers as a column, as the critic gives its values."""
+    return torch.as_tensor(values, dtype=torch.float32).unsqueeze(-1)
 
 
 class DDPG:
@@ -163,13 +183,13 @@ class DDPG:
         any); (critic loss, actor loss, mean Q, share of demo actions the Q-filter kept)."""
         cfg = self.config
         if demo is not None:
-            batch = {key: np.concatenate([batch[key], demo[key]]) for key in ("obs", "next_obs", "goal", "action", "reward")}
+            batch = {key: np.concatenate([batch[key], demo[key]]) for key in BATCH_KEYS}
         x = self.inputs(batch["obs"], batch["goal"])
         x_next = self.inputs(batch["next_obs"], batch["goal"])
         action = torch.as_tensor(batch["action"], dtype=torch.float32)
-        reward = torch.as_tensor(batch["reward"], dtype=torch.float32).unsqueeze(-1)
+        returns, discount = _column(batch["return"]), _column(batch["discount"])
         with torch.no_grad():
-            target = reward + cfg.gamma * self.critic_target(x_next, self.actor_target(x_next))
+            target = returns + discount * self.critic_target(x_next, self.actor_target(x_next))
             target = target.clamp(-cfg.clip_return, 0.0)  # rewards are <= 0, so returns lie in [-1/(1-g), 0]
         q = self.critic(x, action)
         critic_loss = (q - target).pow(2).mean()

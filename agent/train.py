@@ -166,9 +166,10 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                     agent.goal_norm.update(np.concatenate([episode["goal"].reshape(-1, dims["goal"]),
                                                            episode["achieved"].reshape(-1, dims["goal"])]))
                 for _ in range(config.batches):
-                    batch = buffer.sample(config.batch_size, config.replay_k, compute_reward, rng)
+                    batch = buffer.sample(config.batch_size, config.replay_k, compute_reward, rng, config.n_step,
+                                          config.gamma)
                     demo = None if demo_buffer is None else demo_buffer.sample(
-                        config.demo_batch_size, config.replay_k, compute_reward, rng)
+                        config.demo_batch_size, config.replay_k, compute_reward, rng, config.n_step, config.gamma)
                     stats.append(agent.update(batch, demo) + (float(batch["reward"].mean()),))
                 agent.update_targets()
                 if progress:

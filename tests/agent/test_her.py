@@ -24,12 +24,13 @@ def test_normalizer_statistics_clip_and_std_floor():
     assert norm.mean[0] < 3.1  # an outlier enters clipped to clip_obs
 
 
-def test_relabelled_rewards_match_compute_reward():
-    env = LeverPullEnv(reward="dense", max_episode_steps=6)
+def _dense_episode_in_buffer(steps: int) -> tuple[LeverPullEnv, EpisodeBuffer]:
+    """One LeverPull episode of random actions (dense reward, which reads the step infos), stored."""
+    env = LeverPullEnv(reward="dense", max_episode_steps=steps)
     obs, _ = env.reset(seed=0)
     episode = {"obs": [obs["observation"]], "achieved": [obs["achieved_goal"]], "goal": [], "action": [],
                "info": {"ee_lever_distance": []}}
-    for _ in range(6):
+    for _ in range(steps):
         episode["goal"].append(obs["desired_goal"])
         action = env.action_space.sample()
         obs, _, _, _, info = env.step(action)
@@ -40,15 +41,29 @@ def test_relabelled_rewards_match_compute_reward():
     batch_episode = {k: np.asarray(v)[None] for k, v in episode.items() if k != "info"}
     batch_episode["info"] = {k: np.asarray(v)[None] for k, v in episode["info"].items()}
     dims = {"observation": len(LeverPullEnv.observation_names), "goal": 1, "action": 4}
-    buffer = EpisodeBuffer(4, 6, dims, ["ee_lever_distance"])
+    buffer = EpisodeBuffer(4, steps, dims, ["ee_lever_distance"])
     buffer.store(batch_episode)
+    return env, buffer
+
+
+def _reward(env: LeverPullEnv, buffer: EpisodeBuffer, t: int, goal: np.ndarray) -> float:
+    """The reward of the buffer's transition t toward `goal`, as the env computes it."""
+    return env.compute_reward(buffer.achieved[0, t + 1], goal, {"ee_lever_distance": buffer.info["ee_lever_distance"][0, t]})
+
+
+def _step_of(buffer: EpisodeBuffer, obs: np.ndarray) -> int:
+    return int(np.flatnonzero(np.all(buffer.obs[0, :-1] == obs, axis=1))[0])
+
+
+def test_relabelled_rewards_match_compute_reward():
+    env, buffer = _dense_episode_in_buffer(6)
     batch = buffer.sample(500, replay_k=4, compute_reward=env.compute_reward, rng=np.random.default_rng(1))
     relabelled = 0
     for i in range(500):
-        t = int(np.flatnonzero(np.all(buffer.obs[0, :-1] == batch["obs"][i], axis=1))[0])
-        achieved_next = buffer.achieved[0, t + 1]
-        info = {"ee_lever_distance": buffer.info["ee_lever_distance"][0, t]}
-        assert batch["reward"][i] == pytest.approx(env.compute_reward(achieved_next, batch["goal"][i], info))
+        t = _step_of(buffer, batch["obs"][i])
+        assert batch["reward"][i] == pytest.approx(_reward(env, buffer, t, batch["goal"][i]))
+        assert batch["return"][i] == batch["reward"][i] and batch["discount"][i] == 1.0  # one step, gamma 1
+        np.testing.assert_array_equal(batch["next_obs"][i], buffer.obs[0, t + 1])
         relabelled += not np.array_equal(batch["goal"][i], buffer.goal[0, t])
         future = buffer.achieved[0, t + 1:]
         assert np.array_equal(batch["goal"][i], buffer.goal[0, t]) or any(np.array_equal(batch["goal"][i], f)
@@ -56,10 +71,29 @@ def test_relabelled_rewards_match_compute_reward():
     assert 0.7 < relabelled / 500 < 0.9  # k = 4: 80 % of the goals come from later in the episode
 
 
+def test_n_step_returns_sum_the_discounted_rewards_up_to_the_episodes_end():
+    env, buffer = _dense_episode_in_buffer(6)
+    gamma = 0.9
+    batch = buffer.sample(300, replay_k=4, compute_reward=env.compute_reward, rng=np.random.default_rng(2),
+                          steps=3, gamma=gamma)
+    cut_short = 0
+    for i in range(300):
+        t = _step_of(buffer, batch["obs"][i])
+        taken = min(3, 6 - t)
+        expected = sum(gamma ** k * _reward(env, buffer, t + k, batch["goal"][i]) for k in range(taken))
+        assert batch["return"][i] == pytest.approx(expected)
+        assert batch["reward"][i] == pytest.approx(_reward(env, buffer, t, batch["goal"][i]))
+        assert batch["discount"][i] == pytest.approx(gamma ** taken)
+        np.testing.assert_array_equal(batch["next_obs"][i], buffer.obs[0, t + taken])
+        cut_short += taken < 3
+    assert 0 < cut_short < 300  # both kinds were drawn: steps 4 and 5 reach the end before three rewards
+
+
 def test_targets_are_clipped_to_the_return_range():
     agent = DDPG({"observation": 2, "goal": 2, "action": 2}, HerConfig(clip_return=3.0))
     batch = {"obs": np.zeros((8, 2)), "next_obs": np.zeros((8, 2)), "goal": np.zeros((8, 2)),
-             "action": np.zeros((8, 2)), "reward": np.full(8, -10.0)}
+             "action": np.zeros((8, 2)), "reward": np.full(8, -10.0), "return": np.full(8, -10.0),
+             "discount": np.full(8, 0.98)}
     critic_loss, _, _, _ = agent.update(batch)
     # with the critic near 0 and targets clipped to -3, the loss is about 9, not 100
     assert 4.0 < critic_loss < 16.0
