@@ -38,6 +38,10 @@ class HerConfig:
     # policy from before those updates (one cycle stale; not in the thesis)
     overlap_rollouts: bool = False
     seed: int = 0
+    # the policy tested each epoch and saved: the actor's mean weights over the ends of the last this
+    # many epochs (stochastic weight averaging, as `mimir average` after a run; not in the thesis);
+    # 0: the actor as it stands
+    average_epochs: int = 0
     # demonstrations (Nair et al. 2018, not in the thesis): episodes of an expert kept in their own
     # buffer; each update adds demo_batch_size of them to the batch, and the actor is pulled toward
     # the expert's action where the critic rates it above the actor's own (the Q-filter)
@@ -53,6 +57,8 @@ class HerConfig:
                 raise InvalidValue(f"HER setting {name} must be at least 1, got {getattr(self, name)}")
         if self.seed < 0:
             raise InvalidValue(f"HER setting seed must be a whole number >= 0, got {self.seed}")
+        if self.average_epochs < 0:
+            raise InvalidValue(f"HER setting average_epochs must be a whole number >= 0, got {self.average_epochs}")
         if self.demo_episodes < 0 or self.bc_weight < 0:
             raise InvalidValue("demo_episodes and bc_weight must not be negative")
         if not 0 < self.gamma < 1 or not 0 <= self.polyak < 1:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import copy
 import importlib
 import json
 import math
 import multiprocessing
 import time
+from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
@@ -18,7 +20,7 @@ import torch
 
 from agent.episodes import ProcessRollouts, explore, import_env_module, make_env, make_vector_env, rollout
 from agent.her import DDPG, EpisodeBuffer, HerConfig
-from agent.policy import Policy, observation_layout, wilson_interval
+from agent.policy import Policy, average, observation_layout, wilson_interval
 from models.errors import InvalidValue
 
 
@@ -137,14 +139,15 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
         envs = ProcessRollouts(env_id, env_kwargs, env_module, config.num_envs)
     else:
         envs = make_vector_env(env_id, env_kwargs)
-    snapshot = lambda: _policy(agent, env_id, env_module, env_kwargs, layout, history, expert)  # noqa: E731
+    snapshot = lambda actor=None: _policy(agent, env_id, env_module, env_kwargs, layout, history, expert, actor)  # noqa: E731
+    kept = EpochActors(config.average_epochs)
     buffer = None
     history: list[dict] = []
     first_epoch = 0
     if resume:
         if state_dir is None or not (Path(state_dir) / "progress.json").exists():
             raise InvalidValue(f"nothing to resume in {state_dir}: train with a state folder first")
-        buffer, history, first_epoch = _load_state(Path(state_dir), agent, rng, config, dims)
+        buffer, history, first_epoch = _load_state(Path(state_dir), agent, rng, config, dims, kept)
     began = time.perf_counter() - (history[-1]["elapsed"] if history else recording)
     try:
         for epoch in range(first_epoch, config.epochs):
@@ -175,7 +178,9 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                 if progress:
                     progress({**(history[-1] if history else {}), "epoch": epoch + 1, "cycle": cycle + 1,
                               "elapsed": time.perf_counter() - began})
-            success = evaluate_agent(envs, agent, config.test_episodes, rng, snapshot)
+            kept.keep(agent.actor)
+            tested = kept.policy(snapshot)
+            success = evaluate_agent(envs, tested, config.test_episodes, rng)
             history.append({"epoch": epoch + 1, "test_success": success,
                             "mean_reward": float(np.mean([s[4] for s in stats])),
                             "mean_q": float(np.mean([s[2] for s in stats])),
@@ -185,18 +190,38 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
             if progress:
                 progress(history[-1])
             if state_dir is not None:
-                _save_state(Path(state_dir), agent, buffer, rng, history)
+                _save_state(Path(state_dir), agent, buffer, rng, history, kept)
             if on_epoch:
-                on_epoch(_policy(agent, env_id, env_module, env_kwargs, layout, history, expert), history)
+                on_epoch(kept.policy(snapshot), history)
             if (until is not None and success >= until) or history[-1]["elapsed"] > budget_s:
                 break
     finally:
         envs.close()
-    return _policy(agent, env_id, env_module, env_kwargs, layout, history, expert), history
+    return kept.policy(snapshot), history
+
+
+class EpochActors:
+    """The actor as it stood at the end of each of the last `epochs` epochs: the policy tested and
+    saved has their mean weights (as `mimir average` makes after a run), or, with epochs = 0, the
+    actor as it stands."""
+
+    def __init__(self, epochs: int):
+        self.epochs = epochs
+        self.actors: deque = deque(maxlen=max(epochs, 1))
+
+    def keep(self, actor: torch.nn.Module) -> None:
+        if self.epochs:
+            self.actors.append(copy.deepcopy(actor))
+
+    def policy(self, snapshot: Callable[..., Policy]) -> Policy:
+        """`snapshot(actor)` makes a policy of an actor (None: the agent's own)."""
+        if not self.actors:
+            return snapshot()
+        return average([snapshot(actor) for actor in self.actors])
 
 
 def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, layout: dict,
-            history: list[dict], expert: str | None) -> Policy:
+            history: list[dict], expert: str | None, actor: torch.nn.Module | None = None) -> Policy:
     config = agent.config
     meta = {"env_id": env_id, "env_module": env_module, "env_kwargs": env_kwargs, "layout": layout,
             "hidden": config.hidden, "layers": config.layers, "clip_obs": config.clip_obs,
@@ -204,13 +229,14 @@ def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, 
             "expert": expert if config.demo_episodes else None, "history": list(history)}
     normalizers = {"obs_mean": agent.obs_norm.mean, "obs_std": agent.obs_norm.std,
                    "goal_mean": agent.goal_norm.mean, "goal_std": agent.goal_norm.std}
-    return Policy(agent.actor, normalizers, meta)
+    return Policy(agent.actor if actor is None else actor, normalizers, meta)
 
 
 def _save_state(folder: Path, agent: DDPG, buffer: EpisodeBuffer, rng: np.random.Generator,
-                history: list[dict]) -> None:
+                history: list[dict], kept: EpochActors) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    torch.save(agent.training_state(), folder / "agent.pt.tmp")
+    torch.save({**agent.training_state(), "epoch_actors": [actor.state_dict() for actor in kept.actors]},
+               folder / "agent.pt.tmp")
     buffer.save(folder / "buffer.tmp.npz")
     progress = {"epoch": history[-1]["epoch"], "history": history, "rng": rng.bit_generator.state}
     (folder / "progress.json.tmp").write_text(json.dumps(progress))
@@ -219,9 +245,15 @@ def _save_state(folder: Path, agent: DDPG, buffer: EpisodeBuffer, rng: np.random
         tmp.replace(folder / name)
 
 
-def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: HerConfig, dims: dict):
+def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: HerConfig, dims: dict,
+                kept: EpochActors):
     progress = json.loads((folder / "progress.json").read_text())
-    agent.load_training_state(torch.load(folder / "agent.pt", weights_only=True))
+    state = torch.load(folder / "agent.pt", weights_only=True)
+    agent.load_training_state(state)
+    for weights in state.get("epoch_actors", []):  # a state saved before actors were averaged has none
+        actor = copy.deepcopy(agent.actor)
+        actor.load_state_dict(weights)
+        kept.keep(actor)
     rng.bit_generator.state = progress["rng"]
     buffer = EpisodeBuffer.load(folder / "buffer.npz", config.buffer_episodes, dims)
     return buffer, progress["history"], int(progress["epoch"])
@@ -238,13 +270,13 @@ def _cycle_episodes(envs, agent: DDPG, snapshot: Callable[[], Policy], config: H
         yield rollout(envs, explore(agent, rng, noise, config.random_eps), seed=int(rng.integers(2 ** 31)))
 
 
-def evaluate_agent(envs, agent: DDPG, episodes: int, rng: np.random.Generator,
-                   snapshot: Callable[[], Policy] | None = None) -> float:
-    if not isinstance(envs, gym.vector.VectorEnv):  # the Ray workers, without exploration
-        return float(np.mean([e["success"] for e in envs.episodes(snapshot(), episodes, 0.0, 0.0, rng)]))
+def evaluate_agent(envs, policy: Policy, episodes: int, rng: np.random.Generator) -> float:
+    """The policy's test success, without exploration, in the training's envs or rollout workers."""
+    if not isinstance(envs, gym.vector.VectorEnv):
+        return float(np.mean([e["success"] for e in envs.episodes(policy, episodes, 0.0, 0.0, rng)]))
     outcomes = []
     while len(outcomes) < episodes:
-        outcomes.extend(rollout(envs, explore(agent, rng), seed=int(rng.integers(2 ** 31)))["success"])
+        outcomes.extend(rollout(envs, explore(policy, rng), seed=int(rng.integers(2 ** 31)))["success"])
     return float(np.mean(outcomes[:episodes]))
 
 
