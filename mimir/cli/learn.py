@@ -15,7 +15,9 @@ from models.errors import InvalidValue
 ENV_MODULE = "mimir.envs"  # registers mimir/LeverPull-v0
 HER_HELP = {"epochs": "training epochs", "cycles": "cycles an epoch", "seed": "the run's seed",
             "demo_episodes": "record N successful episodes of --expert first and learn from them too (DDPG + "
-                             "HER + demonstrations, Nair et al. 2018; 0: the thesis's method)"}
+                             "HER + demonstrations, Nair et al. 2018; 0: the thesis's method)",
+            "n_step": "rewards the critic's target sums before it bootstraps (1: the thesis's one-step target)",
+            "average_epochs": "test and save the actor averaged over the last N epochs' ends (0: as it stands)"}
 
 
 TRAINING_DEFAULTS = {"env": "mimir/LeverPull-v0", "env_module": ENV_MODULE, "expert": "sim.expert:ScriptedExpert"}
