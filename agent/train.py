@@ -250,10 +250,10 @@ def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: Her
     progress = json.loads((folder / "progress.json").read_text())
     state = torch.load(folder / "agent.pt", weights_only=True)
     agent.load_training_state(state)
+    loaded = copy.deepcopy(agent.actor)  # each kept epoch's weights pass through it (keep copies them)
     for weights in state.get("epoch_actors", []):  # a state saved before actors were averaged has none
-        actor = copy.deepcopy(agent.actor)
-        actor.load_state_dict(weights)
-        kept.keep(actor)
+        loaded.load_state_dict(weights)
+        kept.keep(loaded)
     rng.bit_generator.state = progress["rng"]
     buffer = EpisodeBuffer.load(folder / "buffer.npz", config.buffer_episodes, dims)
     return buffer, progress["history"], int(progress["epoch"])
