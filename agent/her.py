@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from agent.config import HerConfig
 
@@ -78,6 +79,14 @@ class Critic(nn.Module):
 
     def forward(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([x, action], dim=-1))
+
+    def held(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The value with the weights held fixed: its gradients reach the inputs, not the weights."""
+        values = torch.cat([x, action], dim=-1)
+        for layer in self.net:
+            values = F.linear(values, layer.weight.detach(), layer.bias.detach()) if isinstance(layer, nn.Linear) \
+                else layer(values)
+        return values
 
 
 class EpisodeBuffer:
@@ -193,24 +202,21 @@ class DDPG:
             target = target.clamp(-cfg.clip_return, 0.0)  # rewards are <= 0, so returns lie in [-1/(1-g), 0]
         q = self.critic(x, action)
         critic_loss = (q - target).pow(2).mean()
-        self.critic_optimiser.zero_grad()
-        critic_loss.backward()
-        self.critic_optimiser.step()
+        # both losses from the same critic, in one backward pass: the actor's goes through held weights
         chosen = self.actor(x)
-        self.critic.requires_grad_(False)  # the actor's loss needs no gradients of the critic's weights
-        q_chosen = self.critic(x, chosen)
+        q_chosen = self.critic.held(x, chosen)
         actor_loss = -q_chosen.mean() + cfg.action_l2 * chosen.pow(2).mean()
         kept = 0.0
         if demo is not None:
             n = len(demo["obs"])
-            with torch.no_grad():
-                better = (self.critic(x[-n:], action[-n:]) > q_chosen[-n:]).float()
+            better = (q.detach()[-n:] > q_chosen.detach()[-n:]).float()
             imitation = (better * (chosen[-n:] - action[-n:]).pow(2).sum(-1, keepdim=True)).mean()
             actor_loss = actor_loss + cfg.bc_weight * imitation
             kept = float(better.mean())
+        self.critic_optimiser.zero_grad()
         self.actor_optimiser.zero_grad()
-        actor_loss.backward()
-        self.critic.requires_grad_(True)
+        (critic_loss + actor_loss).backward()
+        self.critic_optimiser.step()
         self.actor_optimiser.step()
         return float(critic_loss.detach()), float(actor_loss.detach()), float(q.detach().mean()), kept
 

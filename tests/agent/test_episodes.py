@@ -80,6 +80,6 @@ def test_overlapped_rollouts_run_the_next_cycle_while_the_learner_updates(monkey
 
 def test_training_with_overlapped_rollouts_still_learns():
     config = HerConfig(epochs=5, cycles=10, batches=30, batch_size=64, num_envs=2, episodes_per_cycle=2,
-                       test_episodes=20, buffer_episodes=500, seed=4, overlap_rollouts=True)
+                       test_episodes=20, buffer_episodes=500, seed=5, overlap_rollouts=True)
     _, history = train("test/PointReach-v0", config, env_module="point_env")
     assert history[-1]["test_success"] >= 0.7

@@ -165,6 +165,9 @@ class PreferenceCritic(torch.nn.Module):
     def forward(self, x, action):
         return self.offset - (action.detach() - self.best).pow(2).sum(-1, keepdim=True)
 
+    def held(self, x, action):
+        return self.forward(x, action).detach()
+
 
 @pytest.mark.parametrize("critic_best, imitates", [(0.8, True), (-0.8, False)])
 def test_the_actor_imitates_demonstrations_only_where_the_critic_rates_them_higher(critic_best, imitates):
