@@ -17,6 +17,9 @@ class HerConfig:
     buffer_episodes: int = 1_000_000 // 400  # 1e6 transitions of 400-step episodes
     gamma: float = 0.98
     polyak: float = 0.95
+    # the target networks' polyak updates a cycle, spread evenly over its batches (the thesis: 1,
+    # after the last; with more batches a cycle than its 40, more keep the targets as close behind)
+    target_updates: int = 1
     lr_actor: float = 1e-3
     lr_critic: float = 1e-3
     hidden: int = 256
@@ -52,9 +55,12 @@ class HerConfig:
     def __post_init__(self) -> None:
         check_fields(self, "HER setting")
         for name in ("epochs", "cycles", "episodes_per_cycle", "batches", "batch_size", "buffer_episodes",
-                     "hidden", "layers", "test_episodes", "n_step", "num_envs", "demo_batch_size"):
+                     "hidden", "layers", "test_episodes", "n_step", "num_envs", "demo_batch_size", "target_updates"):
             if getattr(self, name) < 1:
                 raise InvalidValue(f"HER setting {name} must be at least 1, got {getattr(self, name)}")
+        if self.target_updates > self.batches:
+            raise InvalidValue(f"HER setting target_updates ({self.target_updates}) must not exceed batches "
+                               f"({self.batches}): the targets move after an update")
         if self.seed < 0:
             raise InvalidValue(f"HER setting seed must be a whole number >= 0, got {self.seed}")
         if self.average_epochs < 0:

@@ -168,13 +168,14 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                     agent.obs_norm.update(episode["obs"])
                     agent.goal_norm.update(np.concatenate([episode["goal"].reshape(-1, dims["goal"]),
                                                            episode["achieved"].reshape(-1, dims["goal"])]))
-                for _ in range(config.batches):
+                for update in range(config.batches):
                     batch = buffer.sample(config.batch_size, config.replay_k, compute_reward, rng, config.n_step,
                                           config.gamma)
                     demo = None if demo_buffer is None else demo_buffer.sample(
                         config.demo_batch_size, config.replay_k, compute_reward, rng, config.n_step, config.gamma)
                     stats.append(agent.update(batch, demo) + (float(batch["reward"].mean()),))
-                agent.update_targets()
+                    if _targets_due(update, config):
+                        agent.update_targets()
                 if progress:
                     progress({**(history[-1] if history else {}), "epoch": epoch + 1, "cycle": cycle + 1,
                               "elapsed": time.perf_counter() - began})
@@ -198,6 +199,12 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     finally:
         envs.close()
     return kept.policy(snapshot), history
+
+
+def _targets_due(update: int, config: HerConfig) -> bool:
+    """Whether the target networks move after this cycle's update number `update` (from 0): the
+    cycle's `target_updates` spread evenly, the last after its last update."""
+    return (update + 1) * config.target_updates // config.batches > update * config.target_updates // config.batches
 
 
 class EpochActors:

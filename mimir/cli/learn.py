@@ -17,6 +17,7 @@ HER_HELP = {"epochs": "training epochs", "cycles": "cycles an epoch", "seed": "t
             "demo_episodes": "record N successful episodes of --expert first and learn from them too (DDPG + "
                              "HER + demonstrations, Nair et al. 2018; 0: the thesis's method)",
             "n_step": "rewards the critic's target sums before it bootstraps (1: the thesis's one-step target)",
+            "target_updates": "the target networks' updates a cycle, spread over its batches (1: the thesis's, after the last)",
             "average_epochs": "test and save the actor averaged over the last N epochs' ends (0: as it stands)"}
 
 

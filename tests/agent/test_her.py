@@ -353,3 +353,19 @@ def test_the_shipped_recipe_reads():
     args = resolve(parser.parse_args(["--config", str(shipped)]))
     assert args.env_kwargs == {"safety_filter": True, "max_episode_steps": 200} and args.her.seed == 1
     assert args.her.epochs == 300
+
+
+@pytest.mark.parametrize("batches, target_updates", [(40, 1), (200, 5), (7, 3), (5, 5)])
+def test_the_target_networks_move_evenly_through_a_cycle_and_after_its_last_update(batches, target_updates):
+    from agent.train import _targets_due
+
+    config = HerConfig(batches=batches, target_updates=target_updates)
+    due = [update for update in range(batches) if _targets_due(update, config)]
+    assert len(due) == target_updates and due[-1] == batches - 1
+    gaps = np.diff([-1] + due)
+    assert gaps.max() - gaps.min() <= 1
+
+
+def test_more_target_updates_than_updates_is_refused():
+    with pytest.raises(ValueError, match="target_updates \\(41\\) must not exceed batches \\(40\\)"):
+        HerConfig(target_updates=41)
