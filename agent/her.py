@@ -53,14 +53,32 @@ class Normalizer:
         self.std = np.sqrt(np.maximum(self.std_floor ** 2, self.total_sq / max(self.count, 1) - self.mean ** 2))
 
 
-def mlp(inputs: int, outputs: int, hidden: int, layers: int) -> nn.Sequential:
+class MLP(nn.Sequential):
+    """Linear layers with ReLUs between, run as plain function calls: for nets this small each
+    layer's module call costs about as much as its arithmetic."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.run(x)
+
+    def run(self, x: torch.Tensor, held: bool = False) -> torch.Tensor:
+        """With `held`, the weights are held fixed: gradients reach the inputs, not the weights."""
+        for layer in self:
+            if isinstance(layer, nn.Linear):
+                weight, bias = (layer.weight.detach(), layer.bias.detach()) if held else (layer.weight, layer.bias)
+                x = F.linear(x, weight, bias)
+            else:
+                x = torch.relu(x)
+        return x
+
+
+def mlp(inputs: int, outputs: int, hidden: int, layers: int) -> MLP:
     modules: list[nn.Module] = []
     width = inputs
     for _ in range(layers):
         modules += [nn.Linear(width, hidden), nn.ReLU()]
         width = hidden
     modules.append(nn.Linear(width, outputs))
-    return nn.Sequential(*modules)
+    return MLP(*modules)
 
 
 class Actor(nn.Module):
@@ -82,11 +100,7 @@ class Critic(nn.Module):
 
     def held(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The value with the weights held fixed: its gradients reach the inputs, not the weights."""
-        values = torch.cat([x, action], dim=-1)
-        for layer in self.net:
-            values = F.linear(values, layer.weight.detach(), layer.bias.detach()) if isinstance(layer, nn.Linear) \
-                else layer(values)
-        return values
+        return self.net.run(torch.cat([x, action], dim=-1), held=True)
 
 
 class EpisodeBuffer:
@@ -173,8 +187,8 @@ class DDPG:
         self.actor_target, self.critic_target = make(Actor), make(Critic)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.critic_target.load_state_dict(self.critic.state_dict())
-        self.actor_optimiser = torch.optim.Adam(self.actor.parameters(), lr=config.lr_actor, foreach=True)
-        self.critic_optimiser = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic, foreach=True)
+        self.actor_optimiser = torch.optim.Adam(self.actor.parameters(), lr=config.lr_actor, fused=True)
+        self.critic_optimiser = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic, fused=True)
         norm = (config.clip_obs, config.clip_range, config.std_floor)
         self.obs_norm = Normalizer(dims["observation"], *norm)
         self.goal_norm = Normalizer(dims["goal"], *norm)
