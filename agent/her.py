@@ -201,16 +201,25 @@ class DDPG:
     def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         return self.actor(self.inputs(obs, goal)).numpy()
 
+    def tensors(self, batch: dict) -> dict[str, torch.Tensor]:
+        """A sampled batch as `step` takes it: the inputs normalised, all as tensors. The normalisers
+        stand still through a cycle's updates, so a cycle's batches can be made in one go."""
+        return {"x": self.inputs(batch["obs"], batch["goal"]), "x_next": self.inputs(batch["next_obs"], batch["goal"]),
+                "action": torch.as_tensor(batch["action"], dtype=torch.float32),
+                "return": _column(batch["return"]), "discount": _column(batch["discount"])}
+
     def update(self, batch: dict, demo: dict | None = None) -> tuple[float, float, float, float]:
-        """One gradient step of critic and actor on `batch` (and the demonstration batch `demo`, if
-        any); (critic loss, actor loss, mean Q, share of demo actions the Q-filter kept)."""
-        cfg = self.config
+        """One gradient step of critic and actor on the sampled `batch` (and the demonstration batch
+        `demo`, if any); (critic loss, actor loss, mean Q, share of demo actions the Q-filter kept)."""
         if demo is not None:
             batch = {key: np.concatenate([batch[key], demo[key]]) for key in BATCH_KEYS}
-        x = self.inputs(batch["obs"], batch["goal"])
-        x_next = self.inputs(batch["next_obs"], batch["goal"])
-        action = torch.as_tensor(batch["action"], dtype=torch.float32)
-        returns, discount = _column(batch["return"]), _column(batch["discount"])
+        return self.step(self.tensors(batch), 0 if demo is None else len(demo["obs"]))
+
+    def step(self, batch: dict[str, torch.Tensor], demos: int = 0) -> tuple[float, float, float, float]:
+        """`update` on a batch already made into tensors, its last `demos` rows demonstrations."""
+        cfg = self.config
+        x, x_next, action = batch["x"], batch["x_next"], batch["action"]
+        returns, discount = batch["return"], batch["discount"]
         with torch.no_grad():
             target = returns + discount * self.critic_target(x_next, self.actor_target(x_next))
             target = target.clamp(-cfg.clip_return, 0.0)  # rewards are <= 0, so returns lie in [-1/(1-g), 0]
@@ -221,8 +230,8 @@ class DDPG:
         q_chosen = self.critic.held(x, chosen)
         actor_loss = -q_chosen.mean() + cfg.action_l2 * chosen.pow(2).mean()
         kept = 0.0
-        if demo is not None:
-            n = len(demo["obs"])
+        if demos:
+            n = demos
             better = (q.detach()[-n:] > q_chosen.detach()[-n:]).float()
             imitation = (better * (chosen[-n:] - action[-n:]).pow(2).sum(-1, keepdim=True)).mean()
             actor_loss = actor_loss + cfg.bc_weight * imitation

@@ -168,12 +168,9 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                     agent.obs_norm.update(episode["obs"])
                     agent.goal_norm.update(np.concatenate([episode["goal"].reshape(-1, dims["goal"]),
                                                            episode["achieved"].reshape(-1, dims["goal"])]))
-                for update in range(config.batches):
-                    batch = buffer.sample(config.batch_size, config.replay_k, compute_reward, rng, config.n_step,
-                                          config.gamma)
-                    demo = None if demo_buffer is None else demo_buffer.sample(
-                        config.demo_batch_size, config.replay_k, compute_reward, rng, config.n_step, config.gamma)
-                    stats.append(agent.update(batch, demo) + (float(batch["reward"].mean()),))
+                batches, reward = _cycle_batches(agent, buffer, demo_buffer, config, compute_reward, rng)
+                for update, batch in enumerate(batches):
+                    stats.append(agent.step(batch, config.demo_batch_size if demo_buffer else 0) + (reward,))
                     if _targets_due(update, config):
                         agent.update_targets()
                 if progress:
@@ -199,6 +196,23 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     finally:
         envs.close()
     return kept.policy(snapshot), history
+
+
+def _cycle_batches(agent: DDPG, buffer: EpisodeBuffer, demo_buffer: EpisodeBuffer | None, config: HerConfig,
+                   compute_reward, rng: np.random.Generator) -> tuple[list[dict], float]:
+    """The cycle's batches, drawn at once (neither the buffers nor the normalisers change through
+    its updates), each with its demonstrations last; and the drawn transitions' mean reward."""
+    def drawn(source: EpisodeBuffer, size: int) -> tuple[dict, float]:
+        sample = source.sample(size * config.batches, config.replay_k, compute_reward, rng, config.n_step,
+                               config.gamma)
+        return {key: column.split(size) for key, column in agent.tensors(sample).items()}, float(sample["reward"].mean())
+
+    parts, reward = drawn(buffer, config.batch_size)
+    batches = [{key: parts[key][i] for key in parts} for i in range(config.batches)]
+    if demo_buffer is not None:
+        demo_parts, _ = drawn(demo_buffer, config.demo_batch_size)
+        batches = [{key: torch.cat([batch[key], demo_parts[key][i]]) for key in batch} for i, batch in enumerate(batches)]
+    return batches, reward
 
 
 def _targets_due(update: int, config: HerConfig) -> bool:

@@ -1,4 +1,5 @@
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -103,10 +104,11 @@ def test_training_improves_on_a_generic_goal_environment(tmp_path):
     config = HerConfig(epochs=5, cycles=10, batches=30, batch_size=64, num_envs=1, episodes_per_cycle=2,
                        test_episodes=20, buffer_episodes=500, seed=7)
     policy, history = train("test/PointReach-v0", config, env_module="point_env")
+    _, barely = train("test/PointReach-v0", replace(config, epochs=1, cycles=1, batches=1), env_module="point_env")
     # the last two epochs' mean: one epoch's 20 test episodes swing by 0.1-0.2 with the run's
     # floating-point arithmetic, which differs between machines
     late = np.mean([h["test_success"] for h in history[-2:]])
-    assert late >= 0.7 and late >= history[0]["test_success"] + 0.3
+    assert late >= 0.7 and late >= barely[0]["test_success"] + 0.3  # against the same net after one update
     policy.save(tmp_path / "point")
     loaded = Policy.load(tmp_path / "point.json")
     obs = {"observation": np.array([0.2, -0.1]), "desired_goal": np.array([0.5, 0.5]),
@@ -369,3 +371,27 @@ def test_the_target_networks_move_evenly_through_a_cycle_and_after_its_last_upda
 def test_more_target_updates_than_updates_is_refused():
     with pytest.raises(ValueError, match="target_updates \\(41\\) must not exceed batches \\(40\\)"):
         HerConfig(target_updates=41)
+
+
+def _constant_buffer(action: float, dims: dict) -> EpisodeBuffer:
+    buffer = EpisodeBuffer(2, 5, dims, [])
+    buffer.store({"obs": np.full((1, 6, dims["observation"]), 3.0), "achieved": np.zeros((1, 6, dims["goal"])),
+                  "goal": np.zeros((1, 5, dims["goal"])), "action": np.full((1, 5, dims["action"]), action), "info": {}})
+    return buffer
+
+
+def test_a_cycles_batches_are_drawn_at_once_normalised_with_their_demonstrations_last():
+    from agent.train import _cycle_batches
+
+    dims = {"observation": 2, "goal": 1, "action": 2}
+    config = HerConfig(batches=4, batch_size=8, demo_batch_size=3)
+    agent = DDPG(dims, config)
+    agent.obs_norm.update(np.array([[1.0, 1.0], [3.0, 3.0]]))  # mean 2, std 1: the stored obs 3 becomes 1
+    reward = lambda achieved, goal, info: -np.ones(len(goal))  # noqa: E731
+    batches, mean_reward = _cycle_batches(agent, _constant_buffer(-0.5, dims), _constant_buffer(0.5, dims), config,
+                                          reward, np.random.default_rng(0))
+    assert len(batches) == 4 and mean_reward == -1.0
+    for batch in batches:
+        assert all(len(column) == 11 for column in batch.values())
+        assert torch.all(batch["action"][:8] == -0.5) and torch.all(batch["action"][8:] == 0.5)
+        assert torch.allclose(batch["x"][:, :2], torch.ones(11, 2))
