@@ -231,9 +231,8 @@ class DDPG:
         actor_loss = -q_chosen.mean() + cfg.action_l2 * chosen.pow(2).mean()
         kept = 0.0
         if demos:
-            n = demos
-            better = (q.detach()[-n:] > q_chosen.detach()[-n:]).float()
-            imitation = (better * (chosen[-n:] - action[-n:]).pow(2).sum(-1, keepdim=True)).mean()
+            better = (q.detach()[-demos:] > q_chosen.detach()[-demos:]).float()
+            imitation = (better * (chosen[-demos:] - action[-demos:]).pow(2).sum(-1, keepdim=True)).mean()
             actor_loss = actor_loss + cfg.bc_weight * imitation
             kept = float(better.mean())
         self.critic_optimiser.zero_grad()

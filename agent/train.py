@@ -170,7 +170,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                                                            episode["achieved"].reshape(-1, dims["goal"])]))
                 batches, reward = _cycle_batches(agent, buffer, demo_buffer, config, compute_reward, rng)
                 for update, batch in enumerate(batches):
-                    stats.append(agent.step(batch, config.demo_batch_size if demo_buffer else 0) + (reward,))
+                    stats.append(agent.step(batch, 0 if demo_buffer is None else config.demo_batch_size) + (reward,))
                     if _targets_due(update, config):
                         agent.update_targets()
                 if progress:
