@@ -128,7 +128,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     if ray_workers:
         if config.overlap_rollouts:
             raise InvalidValue("overlap_rollouts runs on this machine's rollout workers, not on Ray's: leave it off "
-                               "with --ray")
+                               "with --ray (--no-overlap-rollouts)")
         if config.episodes_per_cycle % ray_workers or config.test_episodes % ray_workers:
             raise InvalidValue(f"episodes_per_cycle ({config.episodes_per_cycle}) and test_episodes "
                                f"({config.test_episodes}) must be multiples of --workers ({ray_workers})")

@@ -78,8 +78,8 @@ def add_fields(parser: argparse.ArgumentParser, config_class, helps: dict[str, s
             continue
         default = field.default if field.default is not dataclasses.MISSING else None
         flag, hint, text = f"--{field.name.replace('_', '-')}", hints[field.name], helps.get(field.name, "")
-        if hint is bool:
-            parser.add_argument(flag, dest=field.name, action="store_true", default=None, help=text)
+        if hint is bool:  # --no-field-name too: a flag can turn off what a recipe turns on
+            parser.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction, default=None, help=text)
         elif typing.get_origin(hint) is tuple:  # tuple[str, ...]: the flag repeated
             parser.add_argument(flag, dest=field.name, action="append", default=None, help=f"{text} (repeat)")
         else:
