@@ -354,7 +354,9 @@ def test_the_shipped_recipe_reads():
     shipped = Path(__file__).resolve().parents[2] / "models" / "policies" / "lever_pull.toml"
     args = resolve(parser.parse_args(["--config", str(shipped)]))
     assert args.env_kwargs == {"safety_filter": True, "max_episode_steps": 200} and args.her.seed == 1
-    assert args.her.epochs == 300
+    assert args.her.epochs == 300 and args.her.overlap_rollouts
+    # a flag turns off what the recipe turns on (Ray's workers cannot overlap the updates)
+    assert not resolve(parser.parse_args(["--config", str(shipped), "--no-overlap-rollouts"])).her.overlap_rollouts
 
 
 @pytest.mark.parametrize("batches, target_updates", [(40, 1), (200, 5), (7, 3), (5, 5)])
