@@ -125,6 +125,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
             demo_buffer.store(episode)
             agent.obs_norm.update(episode["obs"])
     recording = time.perf_counter() - recording_began  # counted in the training time
+    demo_rows = 0 if demo_buffer is None else config.demo_batch_size  # the last rows of each batch
     if ray_workers:
         if config.overlap_rollouts:
             raise InvalidValue("overlap_rollouts runs on this machine's rollout workers, not on Ray's: leave it off "
@@ -170,7 +171,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
                                                            episode["achieved"].reshape(-1, dims["goal"])]))
                 batches, reward = _cycle_batches(agent, buffer, demo_buffer, config, compute_reward, rng)
                 for update, batch in enumerate(batches):
-                    stats.append(agent.step(batch, 0 if demo_buffer is None else config.demo_batch_size) + (reward,))
+                    stats.append(agent.step(batch, demo_rows) + (reward,))
                     if _targets_due(update, config):
                         agent.update_targets()
                 if progress:
