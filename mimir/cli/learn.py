@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -95,13 +94,12 @@ def _train(args: argparse.Namespace) -> int:
 
     config = resolve(args).her
     budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
-    began = time.perf_counter()
 
     def progress(state: dict) -> None:
         success = state.get("test_success")
         print(f"\repoch {state['epoch']:>3}/{config.epochs} cycle {state.get('cycle', config.cycles):>3}/{config.cycles}"
               f"  test success {_figure(success, '.2f')}  reward {_figure(state.get('mean_reward'), '7.3f')}"
-              f"  Q {_figure(state.get('mean_q'), '7.2f')}  {time.perf_counter() - began:6.0f} s",
+              f"  Q {_figure(state.get('mean_q'), '7.2f')}  {state['elapsed']:6.0f} s",
               end="", file=sys.stderr, flush=True)
 
     def checkpoint(policy, history: list[dict]) -> None:
@@ -122,7 +120,7 @@ def _train(args: argparse.Namespace) -> int:
     weights, meta = policy.save(args.out)
     plot = weights.with_suffix(".png")
     plot_history(history, plot)
-    print(f"trained {len(history)} epochs in {time.perf_counter() - began:.0f} s; final test success "
+    print(f"trained {len(history)} epochs in {history[-1]['elapsed']:.0f} s; final test success "
           f"{history[-1]['test_success']:.2f}; wrote {weights}, {meta}, {plot}")
     return 0
 
