@@ -169,9 +169,6 @@ class EpisodeBuffer:
                 "discount": gamma ** taken}
 
 
-BATCH_KEYS = ("obs", "next_obs", "goal", "action", "reward", "return", "discount")
-
-
 def _column(values) -> torch.Tensor:
     """A batch's per-transition numbers as a column, as the critic gives its values."""
     return torch.as_tensor(values, dtype=torch.float32).unsqueeze(-1)
@@ -212,7 +209,7 @@ class DDPG:
         """One gradient step of critic and actor on the sampled `batch` (and the demonstration batch
         `demo`, if any); (critic loss, actor loss, mean Q, share of demo actions the Q-filter kept)."""
         if demo is not None:
-            batch = {key: np.concatenate([batch[key], demo[key]]) for key in BATCH_KEYS}
+            batch = {key: np.concatenate([batch[key], demo[key]]) for key in batch}
         return self.step(self.tensors(batch), 0 if demo is None else len(demo["obs"]))
 
     def step(self, batch: dict[str, torch.Tensor], demos: int = 0) -> tuple[float, float, float, float]:
