@@ -35,10 +35,6 @@ class HerConfig:
     # the critic's target sums this many rewards before it bootstraps (n-step returns, not in the
     # thesis; 1 is its one-step target)
     n_step: int = 1
-    # target policy smoothing (Fujimoto et al. 2018, not in the thesis): the critic's target takes the
-    # target actor's action plus Gaussian noise of this standard deviation, clipped at 2.5 of it as
-    # there (0.2 and 0.5); 0 leaves the target action as it is
-    target_noise: float = 0.0
     test_episodes: int = 30
     num_envs: int = 2  # rollout worker processes, an env each (agent.episodes); 1: the env in the learner's process
     # the workers run the next cycle's episodes while the learner updates on this cycle's, with the
@@ -69,8 +65,6 @@ class HerConfig:
             raise InvalidValue(f"HER setting seed must be a whole number >= 0, got {self.seed}")
         if self.average_epochs < 0:
             raise InvalidValue(f"HER setting average_epochs must be a whole number >= 0, got {self.average_epochs}")
-        if not 0 <= self.target_noise <= 1:
-            raise InvalidValue(f"HER setting target_noise must be in [0, 1] (actions lie in [-1, 1]), got {self.target_noise}")
         if self.demo_episodes < 0 or self.bc_weight < 0:
             raise InvalidValue("demo_episodes and bc_weight must not be negative")
         if not 0 < self.gamma < 1 or not 0 <= self.polyak < 1:

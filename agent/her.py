@@ -218,7 +218,7 @@ class DDPG:
         x, x_next, action = batch["x"], batch["x_next"], batch["action"]
         returns, discount = batch["return"], batch["discount"]
         with torch.no_grad():
-            target = returns + discount * self.critic_target(x_next, self.target_action(x_next))
+            target = returns + discount * self.critic_target(x_next, self.actor_target(x_next))
             target = target.clamp(-cfg.clip_return, 0.0)  # rewards are <= 0, so returns lie in [-1/(1-g), 0]
         q = self.critic(x, action)
         critic_loss = (q - target).pow(2).mean()
@@ -239,23 +239,13 @@ class DDPG:
         self.actor_optimiser.step()
         return float(critic_loss.detach()), float(actor_loss.detach()), float(q.detach().mean()), kept
 
-    def target_action(self, x_next: torch.Tensor) -> torch.Tensor:
-        """The target actor's action, smoothed by clipped noise if the config asks for it."""
-        action = self.actor_target(x_next)
-        sigma = self.config.target_noise
-        if not sigma:
-            return action
-        noise = (torch.randn_like(action) * sigma).clamp(-2.5 * sigma, 2.5 * sigma)
-        return (action + noise).clamp(-1.0, 1.0)
-
     def training_state(self) -> dict:
-        """Everything a resumed run needs: the four networks, both optimisers, the normalizers' sums,
-        and torch's random state (the target smoothing's noise draws on it)."""
+        """Everything a resumed run needs: the four networks, both optimisers, the normalizers' sums."""
         nets = {name: getattr(self, name).state_dict() for name in
                 ("actor", "critic", "actor_target", "critic_target", "actor_optimiser", "critic_optimiser")}
         sums = {f"{norm}.{k}": torch.as_tensor(v) for norm in ("obs_norm", "goal_norm")
                 for k, v in getattr(self, norm).sums().items()}
-        return {**nets, "normalizers": sums, "torch_rng": torch.get_rng_state()}
+        return {**nets, "normalizers": sums}
 
     def load_training_state(self, state: dict) -> None:
         for name in ("actor", "critic", "actor_target", "critic_target", "actor_optimiser", "critic_optimiser"):
@@ -263,8 +253,6 @@ class DDPG:
         for norm in ("obs_norm", "goal_norm"):
             getattr(self, norm).load_sums({k: state["normalizers"][f"{norm}.{k}"].numpy()
                                            for k in ("total", "total_sq", "count")})
-        if "torch_rng" in state:  # a state saved before there was target smoothing has none
-            torch.set_rng_state(state["torch_rng"])
 
     @torch.no_grad()
     def update_targets(self) -> None:

@@ -137,10 +137,10 @@ def test_wilson_interval():
     assert wilson_interval(0, 10)[0] == 0.0
 
 
-@pytest.mark.parametrize("average_epochs, target_noise", [(0, 0.0), (2, 0.0), (0, 0.2)])
-def test_a_resumed_run_continues_exactly_where_it_stopped(tmp_path, average_epochs, target_noise):
+@pytest.mark.parametrize("average_epochs", [0, 2])
+def test_a_resumed_run_continues_exactly_where_it_stopped(tmp_path, average_epochs):
     config = HerConfig(epochs=4, cycles=3, batches=5, num_envs=1, episodes_per_cycle=1, test_episodes=3,
-                       buffer_episodes=50, seed=3, average_epochs=average_epochs, target_noise=target_noise)
+                       buffer_episodes=50, seed=3, average_epochs=average_epochs)
     straight, straight_history = train("test/PointReach-v0", config, env_module="point_env")
     from dataclasses import replace
 
@@ -397,16 +397,3 @@ def test_a_cycles_batches_are_drawn_at_once_normalised_with_their_demonstrations
         assert all(len(column) == 11 for column in batch.values())
         assert torch.all(batch["action"][:8] == -0.5) and torch.all(batch["action"][8:] == 0.5)
         assert torch.allclose(batch["x"][:, :2], torch.ones(11, 2))
-
-
-def test_target_smoothing_adds_clipped_noise_to_the_target_action_only_when_asked():
-    dims = {"observation": 2, "goal": 1, "action": 2}
-    x = torch.zeros(4000, 3)
-    plain = DDPG(dims, HerConfig(seed=1))
-    assert torch.equal(plain.target_action(x), plain.actor_target(x))
-    smoothed = DDPG(dims, HerConfig(seed=1, target_noise=0.1))
-    noise = smoothed.target_action(x) - smoothed.actor_target(x)
-    assert 0.09 < float(noise.std()) < 0.105  # a Gaussian of 0.1 clipped at 2.5 of it: 0.0986
-    assert float(noise.abs().max()) <= 0.25 + 1e-6
-    with pytest.raises(ValueError, match="target_noise must be in \\[0, 1\\]"):
-        HerConfig(target_noise=1.5)
