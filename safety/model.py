@@ -4,11 +4,15 @@ The plant is built once per process (Drake's way: one diagram, a context per use
 base, welded to the world in the MJCF file, stands on a prismatic joint along X here, so moving the
 lever to another position on the rig sets a position in the context, not a new plant. `clearances(q)` gives the
 signed distance of every arm geometry pair within the influence distance and its gradient with
-respect to the four arm joints, d' = n_BA . (J_A - J_B), from Drake's closest points and the
+respect to the four arm joints, d' = n_BA . (J_A - J_B), from the closest points and the
 arm's joint axes (a revolute joint's Jacobian column at p is w x (p - o)). Pairs Drake filters by
 default (adjacent bodies, bodies welded together), the gripper on the lever handle (that is the
 task), pairs with no arm geometry in them, and pairs the joint limits keep far apart
 (KEPT_APART_BY_LIMITS) are left out.
+
+Drake's collision filter picks the pairs once; each call then places the geometries from the
+joints and measures the pairs itself (safety.distance), asking Drake only for pairs whose shapes'
+cores overlap.
 """
 
 from __future__ import annotations
@@ -16,10 +20,9 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from functools import lru_cache
-from operator import attrgetter
 
 import numpy as np
-from pydrake.geometry import CollisionFilterDeclaration, GeometrySet, Role
+from pydrake.geometry import Box, Capsule, CollisionFilterDeclaration, GeometrySet, Role
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
@@ -27,7 +30,7 @@ from pydrake.multibody.tree import FixedOffsetFrame, JacobianWrtVariable, Prisma
 from pydrake.systems.framework import DiagramBuilder
 
 from models import omx, scene
-from safety import kernels
+from safety import distance, kernels
 
 
 @dataclass(frozen=True)
@@ -40,7 +43,7 @@ class Clearances:
     distance: np.ndarray  # (P,)
     gradient: np.ndarray  # (P, 4): d distance / d q
     names: list[str]
-    # per pair Drake's closest points on its first and on its second geometry, each in that geometry's
+    # per pair the closest points on its first and on its second geometry, each in that geometry's
     # frame, and the normal (P, 3, 3); which of the two is the arm's; the geometries' poses in their bodies
     witnesses: np.ndarray
     arm_first: np.ndarray
@@ -70,7 +73,6 @@ class Clearances:
         return float(self.distance[i]), (self.names[self.arm_rows[i]], self.names[self.faced_rows[i]])
 
 
-_DISTANCE = attrgetter("distance")
 # arm pairs whose relative pose only the joints of a short chain set, and which those joints' limits
 # keep at least KEPT_APART_BY (m) apart (tests/safety/test_model.py checks it over the limits): Drake
 # need not measure them on every call (they were a third of the pairs within the influence distance)
@@ -121,14 +123,13 @@ class SafetyModel:
         self._classify_geometry()
         self.set_lever_base_x(scene.lever_base_position()[0] if lever_base_x is None else lever_base_x)
         self.set_configuration(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
-        self.clearances()  # Drake's first query sets up its geometry engine (~1 ms): not in a control step
+        self.clearances()  # the first call loads the compiled kernels: not in a control step
 
     def _classify_geometry(self) -> None:
         inspector = self.scene_graph.model_inspector()
         self._arm_bodies = [self.plant.GetBodyByName(n) for n in scene.ARM_BODIES]
         slot_of_body = {body.index(): slot for slot, body in enumerate(self._arm_bodies)}
         self._locate_joints(slot_of_body)
-        self._chain = self._arm_chain(slot_of_body)
         ids = inspector.GetAllGeometryIds(Role.kProximity)
         # the proximity geometries as rows: by Drake id, their id, name, arm body slot (-1 for the
         # scene) and pose in that body's frame
@@ -139,6 +140,8 @@ class SafetyModel:
         self._slot = np.array([slot_of_body.get(body.index(), -1) for body in bodies])
         poses = [inspector.GetPoseInFrame(geometry) for geometry in ids]
         self._in_body = np.array([pose.GetAsMatrix4() for pose in poses])  # (geometries, 4, 4)
+        self._half, self._radius = _shapes([inspector.GetShape(geometry) for geometry in ids], self._names)
+        self._place_bodies(bodies, slot_of_body)
         by_name = dict(zip(self._names, ids))
         gripper = [by_name[n] for n in scene.GRIPPER_GEOMS]
         # link2 only turns about the vertical, so its distance to the ground never changes; the two
@@ -158,6 +161,20 @@ class SafetyModel:
         # the lever against its housing is none of the filter's business: only arm pairs are queried
         declaration.ExcludeWithin(GeometrySet([ids[row] for row in np.flatnonzero(self._slot < 0)]))
         self.scene_graph.collision_filter_manager(context).Apply(declaration)
+        # the pairs the filters leave, each as Drake orders it, found once (all of them, however far)
+        every = self._query_port.Eval(self._context()).ComputeSignedDistancePairwiseClosestPoints()
+        self._first = np.array([self._row_of_id[pair.id_A.get_value()] for pair in every])
+        self._second = np.array([self._row_of_id[pair.id_B.get_value()] for pair in every])
+
+    def _place_bodies(self, bodies: list, slot_of_body: dict) -> None:
+        """The bodies placed from the joints on each call, the arm's and then those of the scene that
+        move (the lever's, its base before its handle), and each geometry's among them (-1: the world's)."""
+        world = self.plant.world_body().index()
+        others = {int(body.index()): body for body in bodies if body.index() not in slot_of_body and body.index() != world}
+        self._posed_bodies = self._arm_bodies + [others[index] for index in sorted(others)]
+        posed_slot = {body.index(): slot for slot, body in enumerate(self._posed_bodies)}
+        self._chain = self._chain_of(posed_slot)
+        self._posed_by = np.array([posed_slot.get(body.index(), -1) for body in bodies])
 
     def _locate_joints(self, slot_of_body: dict) -> None:
         """Each arm joint's child body, origin and axis in that body's frame (a revolute axis is the same
@@ -174,16 +191,16 @@ class SafetyModel:
         )[:3, self._arm_index]).sum(axis=0) > 0.5 for body in self._arm_bodies]
         self._moved_by = np.array(moved, dtype=float)  # (bodies, 4)
 
-    def _arm_chain(self, slot_of_body: dict) -> tuple:
-        """Each arm body's inboard joint, for kernels.body_poses: (parent slot, -1 the world; kind;
+    def _chain_of(self, slot_of_body: dict) -> tuple:
+        """Each posed body's inboard joint, for kernels.body_poses: (parent slot, -1 the world; kind;
         position index; parent-to-joint pose; child-to-joint pose; axis in the joint's frame)."""
         parents, kinds, indices, on_parent, on_child, axes = [], [], [], [], [], []
-        for slot, body in enumerate(self._arm_bodies):
+        for slot, body in enumerate(self._posed_bodies):
             joint = next(self.plant.get_joint(i) for i in self.plant.GetJointIndices()
                          if self.plant.get_joint(i).child_body().index() == body.index())
             parent = slot_of_body.get(joint.parent_body().index(), -1)
             if parent >= slot:
-                raise AssertionError(f"arm body {body.name()} comes before its parent in scene.ARM_BODIES")
+                raise AssertionError(f"body {body.name()} comes before its parent (scene.ARM_BODIES, body indices)")
             kind = {"weld": kernels.WELD, "revolute": kernels.REVOLUTE, "prismatic": kernels.PRISMATIC}[joint.type_name()]
             pose = joint.frame_on_parent().GetFixedPoseInBodyFrame()
             if kind == kernels.WELD:
@@ -234,31 +251,36 @@ class SafetyModel:
         only the `nearest` closest of them, closest first."""
         if q is not None:
             self.set_arm(q)
-        query = self._query_port.Eval(self._context())
-        found = query.ComputeSignedDistancePairwiseClosestPoints(self.influence)
-        if not found:
-            return Clearances(np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0), np.zeros((0, 4)), self._names,
-                              np.zeros((0, 3, 3)), np.zeros(0, dtype=bool), self._in_body)
-        if nearest is not None:  # the rest need no closest points or gradients
-            found = sorted(found, key=_DISTANCE)[:nearest]
-        distance = np.array([pair.distance for pair in found])
-        row_of = self._row_of_id
-        geometry = np.array([row_of[pair.id_A.get_value()] for pair in found]
-                            + [row_of[pair.id_B.get_value()] for pair in found])
-        witnesses = np.array([(pair.p_ACa, pair.p_BCb, pair.nhat_BA_W) for pair in found])
-        gradient = kernels.pair_gradients(witnesses, geometry, self._slot, self._in_body, self._body_poses(),
+        body_poses = self._body_poses()
+        poses = distance.geometry_poses(body_poses, self._posed_by, self._in_body)
+        kept, distances, witnesses, overlap = distance.pair_distances(poses, self._half, self._radius, self._first,
+                                                                      self._second, self.influence)
+        a, b = self._first[kept], self._second[kept]
+        for row in np.flatnonzero(overlap):
+            distances[row], witnesses[row] = self._drake_pair(a[row], b[row])
+        if nearest is not None:
+            order = np.argsort(distances, kind="stable")[:nearest]
+            a, b, distances, witnesses = a[order], b[order], distances[order], witnesses[order]
+        gradient = kernels.pair_gradients(witnesses, np.concatenate((a, b)), self._slot, self._in_body, body_poses,
                                           self._joint_child, self._joint_origin_axis, self._moved_by)
-        a, b = geometry[:len(found)], geometry[len(found):]
         if not kernels.all_finite(gradient):
             for row in np.flatnonzero(~np.isfinite(gradient).all(axis=1)):
                 gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
         flip = self._slot[a] < 0  # name the arm geometry first
-        return Clearances(np.where(flip, b, a), np.where(flip, a, b), distance, gradient, self._names, witnesses,
+        return Clearances(np.where(flip, b, a), np.where(flip, a, b), distances, gradient, self._names, witnesses,
                           ~flip, self._in_body)
 
+    def _drake_pair(self, a: int, b: int) -> tuple[float, np.ndarray]:
+        """Drake's signed distance and witnesses (as pair_distances gives them) of geometry rows a, b."""
+        query = self._query_port.Eval(self._context())
+        pair = query.ComputeSignedDistancePairClosestPoints(self._ids[a], self._ids[b])
+        if pair.id_A == self._ids[a]:
+            return pair.distance, np.array([pair.p_ACa, pair.p_BCb, pair.nhat_BA_W])
+        return pair.distance, np.array([pair.p_BCb, pair.p_ACa, -pair.nhat_BA_W])
+
     def _body_poses(self) -> np.ndarray:
-        """World poses (bodies, 4, 4) of the arm bodies, from the arm's joints (Drake's own cost 40 us a
-        call in conversions to Python)."""
+        """World poses (bodies, 4, 4) of the arm's bodies and then the lever's, from the joints (Drake's
+        own cost 40 us a call in conversions to Python)."""
         return kernels.body_poses(self._positions, *self._chain)
 
     def _numeric_gradient(self, a, b, step: float = 1e-5) -> np.ndarray:
@@ -277,3 +299,18 @@ class SafetyModel:
         self._positions[:] = base
         self.plant.SetPositions(self.plant_context, self._positions)
         return np.nan_to_num(gradient)
+
+
+def _shapes(shapes: list, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Half sizes (G, 3) and radii (G,) of the geometries for safety.distance: a box's half width,
+    depth and height; a capsule's (0, 0, half its length) about its Z axis, and its radius."""
+    half, radius = np.zeros((len(shapes), 3)), np.zeros(len(shapes))
+    for row, (shape, name) in enumerate(zip(shapes, names)):
+        if isinstance(shape, Box):
+            half[row] = np.array([shape.width(), shape.depth(), shape.height()]) / 2
+        elif isinstance(shape, Capsule):
+            half[row, 2], radius[row] = shape.length() / 2, shape.radius()
+        else:
+            raise ValueError(f"collision geometry {name} in {scene.RIG_XML.name} is a {type(shape).__name__}: "
+                             f"the safety model measures boxes and capsules; make it one of those")
+    return half, radius

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from models import omx, scene
+from safety import distance
 from safety.model import KEPT_APART_BY, KEPT_APART_BY_LIMITS, SafetyModel
 
 STEP = 1e-6  # rad, for central differences
@@ -40,6 +41,96 @@ def test_distance_gradients_match_central_differences_of_the_distances(model):
     assert np.median(errors) < 1e-6 and np.mean(errors < 1e-4) > 0.9 and errors.max() < 2e-3
 
 
+def _random_states(model: SafetyModel, count: int, seed: int):
+    """The model set to `count` random states over the joint limits, the finger and lever ranges and the
+    lever base's rail: each state's geometry poses."""
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        model.set_lever_base_x(rng.uniform(*scene.LEVER_BASE_X_RANGE))
+        model.set_configuration(rng.uniform(omx.LOWER, omx.UPPER), rng.uniform(*omx.GRIPPER_RANGE),
+                                rng.uniform(-1.2, 1.2))
+        yield distance.geometry_poses(model._body_poses(), model._posed_by, model._in_body)
+    model.set_lever_base_x(scene.lever_base_position()[0])
+
+
+def _project(poses: np.ndarray, half: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Each point's nearest point of its core (a box; a segment is a box with no width)."""
+    local = np.einsum("pji,pj->pi", poses[:, :3, :3], points - poses[:, :3, 3])
+    return np.einsum("pij,pj->pi", poses[:, :3, :3], np.clip(local, -half, half)) + poses[:, :3, 3]
+
+
+def _core_gaps_by_alternating_projections(poses_a, half_a, poses_b, half_b, iterations=2000) -> np.ndarray:
+    """Distances between cores that do not overlap, by projecting onto one and the other in turn: slow,
+    and nothing shared with GJK (2,000 rounds meet GJK's distances to 1e-12 m; 500 leave 7e-6)."""
+    on_a = poses_a[:, :3, 3].copy()
+    for _ in range(iterations):
+        on_b = _project(poses_b, half_b, on_a)
+        on_a = _project(poses_a, half_a, on_b)
+    return np.linalg.norm(on_a - on_b, axis=1)
+
+
+def _on_surface(points: np.ndarray, half: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Whether each point (in its geometry's frame) is on its box's faces, or its capsule's radius from
+    the capsule's segment."""
+    off_core = np.linalg.norm(points - np.clip(points, -half, half), axis=1)
+    on_a_face = np.isclose(np.abs(points), half, atol=1e-12).any(axis=1)
+    return np.isclose(off_core, radius, atol=1e-12) & ((radius > 0) | on_a_face)
+
+
+def test_every_pair_s_distance_and_closest_points_are_those_found_by_alternating_projections(model):
+    """safety.distance's GJK against a plain reference over all the candidate pairs, however far: the
+    same signed distance to 1e-9 m, and the closest points on the two surfaces that far apart along
+    the normal. (Drake's own query is no reference: it puts some box pairs up to 26 mm too far.)"""
+    gaps, reference, apart = [], [], []
+    for poses in _random_states(model, 40, seed=11):
+        kept, signed, witnesses, overlap = distance.pair_distances(poses, model._half, model._radius, model._first,
+                                                                   model._second, np.inf)
+        assert len(kept) == len(model._first)  # no influence distance: every pair
+        a, b = model._first[~overlap], model._second[~overlap]
+        radii = model._radius[a] + model._radius[b]
+        gaps.append(signed[~overlap] + radii)
+        reference.append(_core_gaps_by_alternating_projections(poses[a], model._half[a], poses[b], model._half[b]))
+        on_a = np.einsum("pij,pj->pi", poses[a, :3, :3], witnesses[~overlap, 0]) + poses[a, :3, 3]
+        on_b = np.einsum("pij,pj->pi", poses[b, :3, :3], witnesses[~overlap, 1]) + poses[b, :3, 3]
+        apart.append(np.abs(on_a - on_b - signed[~overlap, None] * witnesses[~overlap, 2]).max(axis=1))
+        for side, rows in enumerate((a, b)):
+            assert np.all(_on_surface(witnesses[~overlap, side], model._half[rows], model._radius[rows]))
+    gaps, reference, apart = map(np.concatenate, (gaps, reference, apart))
+    assert len(gaps) > 1500
+    assert np.abs(gaps - reference).max() < 1e-9
+    assert apart.max() < 1e-12
+
+
+def test_pairs_within_the_influence_distance_are_kept_and_only_those(model):
+    for poses in _random_states(model, 20, seed=12):
+        every = distance.pair_distances(poses, model._half, model._radius, model._first, model._second, np.inf)
+        near = distance.pair_distances(poses, model._half, model._radius, model._first, model._second,
+                                       model.influence)
+        within = every[0][(every[1] <= model.influence) | every[3]]
+        assert np.array_equal(near[0], within)
+        assert np.array_equal(near[1], every[1][np.isin(every[0], within)])
+
+
+def test_where_the_cores_overlap_the_model_gives_drakes_signed_distance_and_normal(model):
+    asked = 0
+    for poses in _random_states(model, 60, seed=13):
+        kept, _, _, overlap = distance.pair_distances(poses, model._half, model._radius, model._first, model._second,
+                                                      model.influence)
+        to_drake = set(zip(model._first[kept[overlap]], model._second[kept[overlap]]))
+        found = model.clearances()
+        query = model.plant.get_geometry_query_input_port().Eval(model._context())
+        for i in range(len(found.distance)):
+            first, second = (found.arm_rows[i], found.faced_rows[i])[::1 if found.arm_first[i] else -1]
+            if (first, second) not in to_drake:
+                continue
+            pair = query.ComputeSignedDistancePairClosestPoints(model._ids[first], model._ids[second])
+            sign = 1.0 if pair.id_A == model._ids[first] else -1.0
+            assert found.distance[i] == pair.distance < 0
+            assert np.array_equal(found.witnesses[i, 2], sign * pair.nhat_BA_W)
+            asked += 1
+    assert asked > 10
+
+
 def test_the_nearest_pairs_are_the_closest_of_all_with_the_same_gradients(model):
     q = np.array([0.0, 0.9, 0.3, 0.2])
     every = model.clearances(q)
@@ -65,14 +156,17 @@ def test_one_plant_serves_every_lever_position_and_moving_the_lever_moves_its_ge
         near.set_lever_base_x(0.5)
 
 
-def test_the_arm_bodies_are_where_drake_puts_them(model):
-    """The model places the arm's bodies from its joints itself; Drake's own poses are the reference."""
+def test_the_arm_and_lever_bodies_are_where_drake_puts_them(model):
+    """The model places the arm's and the lever's bodies from the joints itself; Drake's own poses are
+    the reference."""
     rng = np.random.default_rng(3)
     for _ in range(50):
+        model.set_lever_base_x(rng.uniform(*scene.LEVER_BASE_X_RANGE))
         model.set_configuration(rng.uniform(omx.LOWER, omx.UPPER), rng.uniform(*omx.GRIPPER_RANGE), rng.uniform(-1, 1))
         every = model.plant.get_body_poses_output_port().Eval(model._context())
-        drake = np.array([every[int(body.index())].GetAsMatrix4() for body in model._arm_bodies])
+        drake = np.array([every[int(body.index())].GetAsMatrix4() for body in model._posed_bodies])
         assert np.abs(model._body_poses() - drake).max() < 1e-12
+    model.set_lever_base_x(scene.lever_base_position()[0])
 
 
 def test_the_closest_point_on_the_handle_is_on_its_surface_and_turning_the_lever_moves_it_by_its_radius(model):
@@ -88,8 +182,8 @@ def test_the_closest_point_on_the_handle_is_on_its_surface_and_turning_the_lever
         angle = rng.uniform(-1.2, 1.2)
         model.set_configuration(q, omx.GRIPPER_RANGE[1], angle)
         found = model.clearances(q)
-        for pair, distance, point in zip(found.pairs, found.distance, found.faced_points):
-            if pair[1] != "lever_handle" or distance < 1e-3:
+        for pair, gap, point in zip(found.pairs, found.distance, found.faced_points):
+            if pair[1] != "lever_handle" or gap < 1e-3:
                 continue
             offset = np.abs(point - centre)
             assert np.all(offset <= half + 1e-6) and np.any(np.abs(offset - half) < 1e-6)  # on the box's surface
