@@ -48,83 +48,98 @@ def pair_distances(poses, half, radius, first, second, influence):
     distance = np.empty(count)
     witnesses = np.empty((count, 3, 3))
     overlap = np.zeros(count, dtype=np.bool_)
-    on_a, on_b = np.empty(3), np.empty(3)
+    bound = np.empty(half.shape[0])  # the radius of a sphere about each geometry's centre holding it
+    for g in range(half.shape[0]):
+        bound[g] = np.sqrt(half[g, 0] ** 2 + half[g, 1] ** 2 + half[g, 2] ** 2) + radius[g]
+    scratch, weights = np.empty((SCRATCH_ROWS, 3)), np.empty(4)
+    on_a, on_b, normal = scratch[ON_A], scratch[ON_B], scratch[NORMAL]
     found = 0
     for p in range(count):
         a, b = first[p], second[p]
-        reach = _bounding_radius(half[a], radius[a]) + _bounding_radius(half[b], radius[b]) + influence
-        centres = poses[a, :3, 3] - poses[b, :3, 3]
-        if _dot(centres, centres) > reach * reach:
+        reach = bound[a] + bound[b] + influence
+        if ((poses[a, 0, 3] - poses[b, 0, 3]) ** 2 + (poses[a, 1, 3] - poses[b, 1, 3]) ** 2
+                + (poses[a, 2, 3] - poses[b, 2, 3]) ** 2 > reach * reach):
             continue
-        if not core_closest_points(poses[a], half[a], poses[b], half[b], on_a, on_b):
+        if not _core_closest_points(poses[a], half[a], poses[b], half[b], scratch, weights):
             kept[found], distance[found], overlap[found] = p, -np.inf, True
             found += 1
             continue
-        gap = on_a - on_b
-        core = np.sqrt(_dot(gap, gap))
+        core = np.sqrt((on_a[0] - on_b[0]) ** 2 + (on_a[1] - on_b[1]) ** 2 + (on_a[2] - on_b[2]) ** 2)
         signed = core - radius[a] - radius[b]
         if signed > influence:
             continue
-        normal = gap / core
+        for i in range(3):
+            normal[i] = (on_a[i] - on_b[i]) / core
+            on_a[i] -= radius[a] * normal[i]
+            on_b[i] += radius[b] * normal[i]
         kept[found], distance[found] = p, signed
-        _to_frame(poses[a], on_a - radius[a] * normal, witnesses[found, 0])
-        _to_frame(poses[b], on_b + radius[b] * normal, witnesses[found, 1])
+        _to_frame(poses[a], on_a, witnesses[found, 0])
+        _to_frame(poses[b], on_b, witnesses[found, 1])
         witnesses[found, 2] = normal
         found += 1
     return kept[:found], distance[:found], witnesses[:found], overlap[:found]
 
 
+# rows of the scratch array: the two closest points, the normal, the point of the simplex nearest the
+# origin, the two new support points, and the simplex's four vertices with the points of A and of B
+# they come from
+ON_A, ON_B, NORMAL, CLOSEST, POINT_A, POINT_B, SIMPLEX, FROM_A, FROM_B = 0, 1, 2, 3, 4, 5, 6, 10, 14
+SCRATCH_ROWS = 18
+
+
 @compiled
-def core_closest_points(pose_a, half_a, pose_b, half_b, on_a, on_b):
+def _core_closest_points(pose_a, half_a, pose_b, half_b, scratch, weights):
     """GJK on two cores (a box, a segment or a point: `half` sizes about each pose): their closest
-    points in the world into `on_a`, `on_b`; False when they overlap."""
-    simplex, from_a, from_b = np.empty((4, 3)), np.empty((4, 3)), np.empty((4, 3))
-    weights = np.empty(4)
-    direction = pose_a[:3, 3] - pose_b[:3, 3]  # B towards A: A's nearest side faces the other way
-    _support(pose_a, half_a, -direction, from_a[0])
-    _support(pose_b, half_b, direction, from_b[0])
-    simplex[0] = from_a[0] - from_b[0]
+    points in the world into scratch[ON_A], scratch[ON_B]; False when they overlap. `weights` (4,)
+    holds the nearest point's barycentric weights on the simplex."""
+    simplex, from_a, from_b = scratch[SIMPLEX:SIMPLEX + 4], scratch[FROM_A:FROM_A + 4], scratch[FROM_B:FROM_B + 4]
+    closest, point_a, point_b = scratch[CLOSEST], scratch[POINT_A], scratch[POINT_B]
+    for i in range(3):
+        closest[i] = pose_a[i, 3] - pose_b[i, 3]  # B towards A: A's nearest side faces the other way
+    _support(pose_a, half_a, closest, -1.0, from_a[0])
+    _support(pose_b, half_b, closest, 1.0, from_b[0])
+    for i in range(3):
+        simplex[0, i] = from_a[0, i] - from_b[0, i]
+        closest[i] = simplex[0, i]
     weights[0] = 1.0
     vertices = 1
-    closest = simplex[0].copy()
-    point_a, point_b = np.empty(3), np.empty(3)
     for _ in range(MAX_ITERATIONS):
         squared = _dot(closest, closest)
         if squared < CORES_TOUCH * CORES_TOUCH:
             return False
-        _support(pose_a, half_a, -closest, point_a)
-        _support(pose_b, half_b, closest, point_b)
-        new = point_a - point_b
-        if squared - _dot(closest, new) <= CONVERGED * squared or _in_simplex(simplex, vertices, new):
+        _support(pose_a, half_a, closest, -1.0, point_a)
+        _support(pose_b, half_b, closest, 1.0, point_b)
+        gain = squared
+        for i in range(3):
+            gain -= closest[i] * (point_a[i] - point_b[i])
+        if gain <= CONVERGED * squared or _in_simplex(simplex, vertices, point_a, point_b):
             break
-        simplex[vertices], from_a[vertices], from_b[vertices] = new, point_a, point_b
+        for i in range(3):
+            simplex[vertices, i] = point_a[i] - point_b[i]
+            from_a[vertices, i], from_b[vertices, i] = point_a[i], point_b[i]
         vertices += 1
         if not _nearest_on_simplex(simplex, vertices, weights):
             return False  # the origin is inside: the cores overlap
         vertices = _keep_weighted(simplex, from_a, from_b, weights, vertices)
-        closest[:] = 0.0
-        for i in range(vertices):
-            closest += weights[i] * simplex[i]
-    on_a[:] = 0.0
-    on_b[:] = 0.0
-    for i in range(vertices):
-        on_a += weights[i] * from_a[i]
-        on_b += weights[i] * from_b[i]
+        for i in range(3):
+            closest[i] = 0.0
+            for v in range(vertices):
+                closest[i] += weights[v] * simplex[v, i]
+    for i in range(3):
+        scratch[ON_A, i], scratch[ON_B, i] = 0.0, 0.0
+        for v in range(vertices):
+            scratch[ON_A, i] += weights[v] * from_a[v, i]
+            scratch[ON_B, i] += weights[v] * from_b[v, i]
     return True
 
 
 @compiled
-def _bounding_radius(half, radius):
-    return np.sqrt(_dot(half, half)) + radius
-
-
-@compiled
-def _support(pose, half, direction, out):
-    """The core's point farthest along `direction` (world), in the world."""
+def _support(pose, half, direction, sign, out):
+    """The core's point farthest along sign x `direction` (world), in the world."""
     for i in range(3):
         out[i] = pose[i, 3]
     for k in range(3):
-        along = pose[0, k] * direction[0] + pose[1, k] * direction[1] + pose[2, k] * direction[2]
+        along = sign * (pose[0, k] * direction[0] + pose[1, k] * direction[1] + pose[2, k] * direction[2])
         corner = half[k] if along >= 0.0 else -half[k]
         for i in range(3):
             out[i] += pose[i, k] * corner
@@ -140,10 +155,11 @@ def _to_frame(pose, point, out):
 
 
 @compiled
-def _in_simplex(simplex, vertices, point):
-    for i in range(vertices):
-        if (simplex[i, 0] == point[0] and simplex[i, 1] == point[1]
-                and simplex[i, 2] == point[2]):
+def _in_simplex(simplex, vertices, point_a, point_b):
+    """Whether point_a - point_b is a vertex already (support points come out bit for bit the same)."""
+    for v in range(vertices):
+        if (simplex[v, 0] == point_a[0] - point_b[0] and simplex[v, 1] == point_a[1] - point_b[1]
+                and simplex[v, 2] == point_a[2] - point_b[2]):
             return True
     return False
 
@@ -156,19 +172,20 @@ def _nearest_on_simplex(simplex, vertices, weights):
     if vertices == 1:
         weights[0] = 1.0
     elif vertices == 2:
-        weights[0], weights[1] = _on_segment(simplex[0], simplex[1])
+        weights[0], weights[1] = _on_segment(simplex, 0, 1)
     elif vertices == 3:
-        weights[0], weights[1], weights[2] = _on_triangle(simplex[0], simplex[1], simplex[2])
+        weights[0], weights[1], weights[2] = _on_triangle(simplex, 0, 1, 2)
     else:
         return _on_tetrahedron(simplex, weights)
     return True
 
 
 @compiled
-def _on_segment(a, b):
-    ab = b - a
-    length = _dot(ab, ab)
-    t = -_dot(a, ab) / length if length > 0.0 else 0.0
+def _on_segment(simplex, i, j):
+    """Weights of the point of segment ij of the simplex nearest the origin."""
+    aa, ab, bb = _dot(simplex[i], simplex[i]), _dot(simplex[i], simplex[j]), _dot(simplex[j], simplex[j])
+    length = aa - 2.0 * ab + bb
+    t = (aa - ab) / length if length > 0.0 else 0.0
     if t <= 0.0:
         return 1.0, 0.0
     if t >= 1.0:
@@ -177,21 +194,22 @@ def _on_segment(a, b):
 
 
 @compiled
-def _on_triangle(a, b, c):
-    """Weights of the point of triangle abc nearest the origin, by its Voronoi regions (Ericson,
-    Real-Time Collision Detection, 5.1.5)."""
-    ab, ac = b - a, c - a
-    d1, d2 = -_dot(ab, a), -_dot(ac, a)
+def _on_triangle(simplex, i, j, k):
+    """Weights of the point of triangle ijk (a, b, c) of the simplex nearest the origin, by its Voronoi
+    regions (Ericson, Real-Time Collision Detection, 5.1.5), from the vertices' dot products."""
+    a, b, c = simplex[i], simplex[j], simplex[k]
+    aa, ab, ac, bb, bc = _dot(a, a), _dot(a, b), _dot(a, c), _dot(b, b), _dot(b, c)
+    d1, d2 = aa - ab, aa - ac  # (b - a) . (0 - a), (c - a) . (0 - a)
     if d1 <= 0.0 and d2 <= 0.0:
         return 1.0, 0.0, 0.0
-    d3, d4 = -_dot(ab, b), -_dot(ac, b)
+    d3, d4 = ab - bb, ab - bc  # the same from b
     if d3 >= 0.0 and d4 <= d3:
         return 0.0, 1.0, 0.0
     vc = d1 * d4 - d3 * d2
     if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
         t = d1 / (d1 - d3)
         return 1.0 - t, t, 0.0
-    d5, d6 = -_dot(ab, c), -_dot(ac, c)
+    d5, d6 = ac - bc, ac - _dot(c, c)  # and from c
     if d6 >= 0.0 and d5 <= d6:
         return 0.0, 0.0, 1.0
     vb = d5 * d2 - d1 * d6
@@ -204,20 +222,20 @@ def _on_triangle(a, b, c):
         return 0.0, 1.0 - t, t
     area = va + vb + vc
     if area <= 0.0:  # a degenerate triangle: its nearest edge
-        return _on_edges(a, b, c)
+        return _on_edges(simplex, i, j, k)
     v, w = vb / area, vc / area
     return 1.0 - v - w, v, w
 
 
 @compiled
-def _on_edges(a, b, c):
+def _on_edges(simplex, i, j, k):
     best, weights = np.inf, (1.0, 0.0, 0.0)
     for edge in range(3):
-        p, q = (a, b) if edge == 0 else (a, c) if edge == 1 else (b, c)
-        s, t = _on_segment(p, q)
-        point = s * p + t * q
-        if _dot(point, point) < best:
-            best = _dot(point, point)
+        p, q = (i, j) if edge == 0 else (i, k) if edge == 1 else (j, k)
+        s, t = _on_segment(simplex, p, q)
+        squared = _squared_norm(simplex, p, q, -1, s, t, 0.0)
+        if squared < best:
+            best = squared
             weights = (s, t, 0.0) if edge == 0 else (s, 0.0, t) if edge == 1 else (0.0, s, t)
     return weights
 
@@ -229,32 +247,44 @@ def _on_tetrahedron(simplex, weights):
     best = np.inf
     for f in range(4):
         i, j, k, opposite = FACES[f, 0], FACES[f, 1], FACES[f, 2], FACES[f, 3]
-        normal = _cross(simplex[j] - simplex[i], simplex[k] - simplex[i])
-        origin_side = -_dot(simplex[i], normal)
-        other = simplex[opposite] - simplex[i]
-        opposite_side = _dot(other, normal)
-        flat = abs(opposite_side) <= 1e-12 * np.sqrt(_dot(normal, normal) * _dot(other, other))
+        u0, u1, u2 = simplex[j, 0] - simplex[i, 0], simplex[j, 1] - simplex[i, 1], simplex[j, 2] - simplex[i, 2]
+        w0, w1, w2 = simplex[k, 0] - simplex[i, 0], simplex[k, 1] - simplex[i, 1], simplex[k, 2] - simplex[i, 2]
+        n0, n1, n2 = u1 * w2 - u2 * w1, u2 * w0 - u0 * w2, u0 * w1 - u1 * w0  # the face's normal
+        o0, o1, o2 = (simplex[opposite, 0] - simplex[i, 0], simplex[opposite, 1] - simplex[i, 1],
+                      simplex[opposite, 2] - simplex[i, 2])
+        origin_side = -(simplex[i, 0] * n0 + simplex[i, 1] * n1 + simplex[i, 2] * n2)
+        opposite_side = o0 * n0 + o1 * n1 + o2 * n2
+        flat = opposite_side ** 2 <= 1e-24 * (n0 * n0 + n1 * n1 + n2 * n2) * (o0 * o0 + o1 * o1 + o2 * o2)
         if not flat and origin_side * opposite_side >= 0.0:
             continue
-        s, t, u = _on_triangle(simplex[i], simplex[j], simplex[k])
-        point = s * simplex[i] + t * simplex[j] + u * simplex[k]
-        if _dot(point, point) < best:
-            best = _dot(point, point)
+        s, t, u = _on_triangle(simplex, i, j, k)
+        squared = _squared_norm(simplex, i, j, k, s, t, u)
+        if squared < best:
+            best = squared
             weights[:] = 0.0
             weights[i], weights[j], weights[k] = s, t, u
     return best < np.inf
 
 
 @compiled
+def _squared_norm(simplex, i, j, k, s, t, u):
+    """|s v_i + t v_j + u v_k|^2 (k = -1: without the third)."""
+    total = 0.0
+    for c in range(3):
+        value = s * simplex[i, c] + t * simplex[j, c] + (u * simplex[k, c] if k >= 0 else 0.0)
+        total += value * value
+    return total
+
+
+@compiled
 def _keep_weighted(simplex, from_a, from_b, weights, vertices):
     """Drop the vertices of weight 0 (the nearest point lies on the others); the count kept."""
     kept = 0
-    for i in range(vertices):
-        if weights[i] > 0.0:
-            simplex[kept] = simplex[i]
-            from_a[kept] = from_a[i]
-            from_b[kept] = from_b[i]
-            weights[kept] = weights[i]
+    for v in range(vertices):
+        if weights[v] > 0.0:
+            for i in range(3):
+                simplex[kept, i], from_a[kept, i], from_b[kept, i] = simplex[v, i], from_a[v, i], from_b[v, i]
+            weights[kept] = weights[v]
             kept += 1
     return kept
 
@@ -262,8 +292,3 @@ def _keep_weighted(simplex, from_a, from_b, weights, vertices):
 @compiled
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-@compiled
-def _cross(a, b):
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
