@@ -9,10 +9,10 @@ cores overlap get no answer here: the safety model asks Drake for those.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
-compiled = numba.njit(cache=True)
+from safety.kernels import compiled
+
 MAX_ITERATIONS = 64  # GJK ends in far fewer on boxes and segments (it is exact on polytopes)
 CONVERGED = 1e-12  # relative: the closest point found is within this share of the distance
 CORES_TOUCH = 1e-9  # m: cores closer than this overlap, for all the normal they give

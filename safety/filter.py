@@ -13,7 +13,7 @@ with w_1 largest, subject to
     a load holds a joint near its end stop, the other joints' set points lead no further and their
     nominal goes back toward q_m, and the pushed joint's nominal backs off its stop,
   - for every geometry pair within the influence distance, d + grad d . (q_k - q_0) >= d_safe,
-    linearised at q_0 from Drake's signed distances and Jacobians; a pair already closer than d_safe
+    linearised at q_0 from signed distances and Jacobians (safety.model); a pair already closer than d_safe
     must regain a fraction of its shortfall (a discrete-time barrier: merely "no closer" lets the arm
     creep in, sliding along a curved surface or after a jittering lever reading), or, when no plan
     can, may at least get no closer; facing the lever handle, d_safe plus how far the handle may be
@@ -30,8 +30,9 @@ before it is trusted. If the QP is infeasible or the solver
 fails, the filter applies the next step of the last certified plan (or holds still): it never
 passes an uncertified command.
 
-A step's arithmetic on these few-element arrays runs compiled (safety.kernels): in NumPy calls it
-cost several times Drake's distance query.
+A step's arithmetic on these few-element arrays runs compiled (safety.kernels), and so does the
+distance of each pair (safety.distance): in NumPy calls and Drake's query, read pair by pair through
+its Python bindings, they cost several times what they do now.
 
 The filter certifies set points, the positions the servos are told to go to: it tracks the set
 point it last let through and falls back to the measured joints when the two disagree by more than

@@ -235,8 +235,8 @@ class SafetyModel:
             self._set(self._finger_index, gripper)
 
     def _set(self, index, value) -> None:
-        """Positions go to Drake's context once, when a query needs them (a SetPositions costs about as
-        much as the distance query itself)."""
+        """Positions go to Drake's context only when a query of Drake's needs them (overlapping cores,
+        a touching pair's gradient): a SetPositions costs more than measuring every pair."""
         self._positions[index] = value
         self._stale = True
 
