@@ -1,10 +1,11 @@
 """Signed distances between the rig's collision shapes, boxes and capsules, compiled with numba.
 
 Drake's pairwise query cost a filter call more to read into arrays (pybind, ~10 us a pair) than to
-run. Here GJK (Gilbert, Johnson and Keerthi 1988) runs on each pair's cores, a box or a capsule's
-segment, and the capsules' radii come off after, as they do in Drake. A shape is its half sizes in
-its own frame: a box's three, a capsule's (0, 0, half its length) with its radius apart. Pairs whose
-cores overlap get no answer here: the safety model asks Drake for those.
+run, and it put some box pairs of the arm up to 27 mm farther apart than they are. Here GJK
+(Gilbert, Johnson and Keerthi 1988) runs on each pair's cores, a box or a capsule's segment, and
+the capsules' radii come off after, as they do in Drake. A shape is its half sizes in its own
+frame: a box's three, a capsule's (0, 0, half its length) with its radius apart. Pairs whose cores
+overlap get no answer here: the safety model asks Drake for those.
 """
 
 from __future__ import annotations

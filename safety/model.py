@@ -74,8 +74,8 @@ class Clearances:
 
 
 # arm pairs whose relative pose only the joints of a short chain set, and which those joints' limits
-# keep at least KEPT_APART_BY (m) apart (tests/safety/test_model.py checks it over the limits): Drake
-# need not measure them on every call (they were a third of the pairs within the influence distance)
+# keep at least KEPT_APART_BY (m) apart (tests/safety/test_model.py checks it over the limits): they
+# need not be measured on every call (they were a third of the pairs within the influence distance)
 KEPT_APART_BY_LIMITS = (("link1_base", "link3_upper_arm"), ("link3_upper_arm", "platform"),
                         ("finger_left", "link4_forearm"), ("finger_right", "link4_forearm"))
 KEPT_APART_BY = 0.025

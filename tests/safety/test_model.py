@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from models import omx, scene
-from safety import distance
+from safety import distance, kernels
 from safety.model import KEPT_APART_BY, KEPT_APART_BY_LIMITS, SafetyModel
 
 STEP = 1e-6  # rad, for central differences
@@ -208,16 +208,15 @@ def test_the_pairs_left_to_the_joint_limits_stay_apart_over_all_of_them(model):
     """KEPT_APART_BY_LIMITS: for each pair, the joints that move one geometry and not the other, over
     their whole limits (finger openings too), by branch and bound: a box of joint values whose centre
     is d away cannot come closer than d - ARM_REACH x its half-widths summed."""
-    ids = dict(zip(model._names, model._ids))
-    context = model.diagram.CreateDefaultContext()  # Drake's own filters only: the pair is measured
-    plant_context = model.plant.GetMyContextFromRoot(context)
+    rows = {name: row for row, name in enumerate(model._names)}
     positions = model._positions.copy()
 
-    def distance(pair, joints, values):
+    def apart(pair, joints, values):  # the pair is measured though the model's pair list leaves it out
         positions[joints] = values
-        model.plant.SetPositions(plant_context, positions)
-        query = model.plant.get_geometry_query_input_port().Eval(plant_context)
-        return query.ComputeSignedDistancePairClosestPoints(ids[pair[0]], ids[pair[1]]).distance
+        poses = distance.geometry_poses(kernels.body_poses(positions, *model._chain), model._posed_by, model._in_body)
+        _, signed, _, overlap = distance.pair_distances(poses, model._half, model._radius, np.array([rows[pair[0]]]),
+                                                        np.array([rows[pair[1]]]), np.inf)
+        return -np.inf if overlap[0] else signed[0]
 
     for pair in KEPT_APART_BY_LIMITS:
         joints = _joints_between(model, pair)
@@ -227,10 +226,10 @@ def test_the_pairs_left_to_the_joint_limits_stay_apart_over_all_of_them(model):
             positions[:] = rng.uniform(np.maximum(model.plant.GetPositionLowerLimits(), -1), np.minimum(
                 model.plant.GetPositionUpperLimits(), 1))
             values = rng.uniform(lower, upper)
-            held = distance(pair, joints, values)
+            held = apart(pair, joints, values)
             positions[:] = 0.0
-            assert distance(pair, joints, values) == pytest.approx(held, abs=1e-6), pair  # GJK's tolerance
-        closest = _least_over_box(lambda values: distance(pair, joints, values), lower, upper, KEPT_APART_BY)
+            assert apart(pair, joints, values) == pytest.approx(held, abs=1e-12), pair
+        closest = _least_over_box(lambda values: apart(pair, joints, values), lower, upper, KEPT_APART_BY)
         assert closest >= KEPT_APART_BY, pair
 
 
