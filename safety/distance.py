@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from safety.kernels import compiled
+from safety.kernels import compiled, pose_product
 
 MAX_ITERATIONS = 64  # GJK ends in far fewer on boxes and segments (it is exact on polytopes)
 CONVERGED = 1e-12  # relative: the closest point found is within this share of the distance
@@ -29,11 +29,7 @@ def geometry_poses(body_poses, body_of, in_body):
         if body_of[g] < 0:
             poses[g] = in_body[g]
             continue
-        body = body_poses[body_of[g]]
-        for i in range(4):
-            for j in range(4):
-                poses[g, i, j] = (body[i, 0] * in_body[g, 0, j] + body[i, 1] * in_body[g, 1, j]
-                                  + body[i, 2] * in_body[g, 2, j] + body[i, 3] * in_body[g, 3, j])
+        poses[g] = pose_product(body_poses[body_of[g]], in_body[g])
     return poses
 
 

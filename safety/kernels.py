@@ -42,7 +42,7 @@ def pair_gradients(witnesses, geometry, slot, in_body, body_poses, joint_child, 
         pair, side = row % count, row // count
         sign = 1.0 if side == 0 else -1.0  # B's points move the distance the other way
         n = witnesses[pair, 2] * sign
-        to_world = _product(body_poses[body], in_body[geometry[row]])
+        to_world = pose_product(body_poses[body], in_body[geometry[row]])
         p = np.empty(3)
         for i in range(3):
             p[i] = to_world[i, 3]
@@ -397,8 +397,8 @@ def body_poses(positions, parent, kind, index, on_parent, on_child, axis):
     for b in range(bodies):
         _joint_motion(moved, kind[b], positions[index[b]] if index[b] >= 0 else 0.0, axis[b])
         _inverse_pose(child_inverse, on_child[b])
-        inboard = _product(np.eye(4) if parent[b] < 0 else poses[parent[b]], on_parent[b])
-        poses[b] = _product(_product(inboard, moved), child_inverse)
+        inboard = pose_product(np.eye(4) if parent[b] < 0 else poses[parent[b]], on_parent[b])
+        poses[b] = pose_product(pose_product(inboard, moved), child_inverse)
     return poses
 
 
@@ -435,7 +435,8 @@ def _inverse_pose(out, pose):
 
 
 @compiled
-def _product(a, b):
+def pose_product(a, b):
+    """a @ b for two 4 x 4 poses, without NumPy's call overhead."""
     out = np.empty((4, 4))
     for i in range(4):
         for j in range(4):

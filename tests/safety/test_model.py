@@ -80,7 +80,7 @@ def _on_surface(points: np.ndarray, half: np.ndarray, radius: np.ndarray) -> np.
 def test_every_pair_s_distance_and_closest_points_are_those_found_by_alternating_projections(model):
     """safety.distance's GJK against a plain reference over all the candidate pairs, however far: the
     same signed distance to 1e-9 m, and the closest points on the two surfaces that far apart along
-    the normal. (Drake's own query is no reference: it puts some box pairs up to 26 mm too far.)"""
+    the normal. (Drake's own query is no reference: it puts some box pairs up to 27 mm too far.)"""
     gaps, reference, apart = [], [], []
     for poses in _random_states(model, 40, seed=11):
         kept, signed, witnesses, overlap = distance.pair_distances(poses, model._half, model._radius, model._first,
