@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 import multiprocessing
+import os
 import traceback
 from typing import Callable
 
@@ -22,6 +23,11 @@ import torch
 from agent.her import DDPG
 from agent.policy import Policy
 from models.errors import InvalidValue
+
+# how much lower a rollout worker's scheduling priority is than the learner's: with two workers and
+# the learner on two cores, the learner's updates keep a core of their own and the workers share what
+# is left (an epoch of the recipe: 45 s at equal priority, 35 s so, 2026-12-17)
+WORKER_NICENESS = 10
 
 
 def import_env_module(module: str | None) -> None:
@@ -165,6 +171,7 @@ def _serve(connection, env_id: str, env_kwargs: dict, env_module: str | None) ->
     """A worker: make the env, then run each batch of episodes asked for until told to stop (None);
     an error goes back to the learner, which raises it."""
     torch.set_num_threads(1)
+    os.nice(WORKER_NICENESS)
     try:
         import_env_module(env_module)
         envs = make_vector_env(env_id, env_kwargs)

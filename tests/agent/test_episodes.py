@@ -83,3 +83,16 @@ def test_training_with_overlapped_rollouts_still_learns():
                        test_episodes=20, buffer_episodes=500, seed=5, overlap_rollouts=True)
     _, history = train("test/PointReach-v0", config, env_module="point_env")
     assert history[-1]["test_success"] >= 0.7
+
+
+def test_the_rollout_workers_run_at_a_lower_priority_than_the_learner():
+    import os
+
+    from agent.episodes import WORKER_NICENESS
+
+    workers = ProcessRollouts("test/PointReach-v0", {}, "point_env", 2)
+    try:
+        niceness = [os.getpriority(os.PRIO_PROCESS, process.pid) for process in workers._processes]
+    finally:
+        workers.close()
+    assert niceness == [os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICENESS] * 2
