@@ -15,6 +15,9 @@ from torch import nn
 from torch.nn import functional as F
 
 from agent.config import HerConfig
+from models.errors import InvalidValue
+
+TRAINING_STATE = ("actor", "critic", "actor_target", "critic_target", "optimiser")  # what a resumed run loads
 
 
 class Normalizer:
@@ -184,8 +187,9 @@ class DDPG:
         self.actor_target, self.critic_target = make(Actor), make(Critic)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.critic_target.load_state_dict(self.critic.state_dict())
-        self.actor_optimiser = torch.optim.Adam(self.actor.parameters(), lr=config.lr_actor, fused=True)
-        self.critic_optimiser = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic, fused=True)
+        # one Adam, a parameter group a network: an update makes one fused step, not two
+        self.optimiser = torch.optim.Adam([{"params": self.actor.parameters(), "lr": config.lr_actor},
+                                           {"params": self.critic.parameters(), "lr": config.lr_critic}], fused=True)
         norm = (config.clip_obs, config.clip_range, config.std_floor)
         self.obs_norm = Normalizer(dims["observation"], *norm)
         self.goal_norm = Normalizer(dims["goal"], *norm)
@@ -232,23 +236,23 @@ class DDPG:
             imitation = (better * (chosen[-demos:] - action[-demos:]).pow(2).sum(-1, keepdim=True)).mean()
             actor_loss = actor_loss + cfg.bc_weight * imitation
             kept = float(better.mean())
-        self.critic_optimiser.zero_grad()
-        self.actor_optimiser.zero_grad()
+        self.optimiser.zero_grad()
         (critic_loss + actor_loss).backward()
-        self.critic_optimiser.step()
-        self.actor_optimiser.step()
+        self.optimiser.step()
         return float(critic_loss.detach()), float(actor_loss.detach()), float(q.detach().mean()), kept
 
     def training_state(self) -> dict:
-        """Everything a resumed run needs: the four networks, both optimisers, the normalizers' sums."""
-        nets = {name: getattr(self, name).state_dict() for name in
-                ("actor", "critic", "actor_target", "critic_target", "actor_optimiser", "critic_optimiser")}
+        """Everything a resumed run needs: the four networks, the optimiser, the normalizers' sums."""
+        nets = {name: getattr(self, name).state_dict() for name in TRAINING_STATE}
         sums = {f"{norm}.{k}": torch.as_tensor(v) for norm in ("obs_norm", "goal_norm")
                 for k, v in getattr(self, norm).sums().items()}
         return {**nets, "normalizers": sums}
 
     def load_training_state(self, state: dict) -> None:
-        for name in ("actor", "critic", "actor_target", "critic_target", "actor_optimiser", "critic_optimiser"):
+        if "optimiser" not in state:
+            raise InvalidValue("this training state has an optimiser per network (saved by an older mimir) and "
+                               "cannot be resumed: train anew into another --out")
+        for name in TRAINING_STATE:
             getattr(self, name).load_state_dict(state[name])
         for norm in ("obs_norm", "goal_norm"):
             getattr(self, norm).load_sums({k: state["normalizers"][f"{norm}.{k}"].numpy()

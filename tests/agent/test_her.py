@@ -153,6 +153,11 @@ def test_a_resumed_run_continues_exactly_where_it_stopped(tmp_path, average_epoc
         assert torch.allclose(a, b, atol=1e-6)
     with pytest.raises(ValueError, match="nothing to resume"):
         train("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "empty", resume=True)
+    saved = torch.load(tmp_path / "state" / "agent.pt", weights_only=True)
+    optimiser = saved.pop("optimiser")
+    torch.save({**saved, "actor_optimiser": optimiser, "critic_optimiser": optimiser}, tmp_path / "state" / "agent.pt")
+    with pytest.raises(ValueError, match="an optimiser per network"):
+        train("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "state", resume=True)
 
 
 class PreferenceCritic(torch.nn.Module):
