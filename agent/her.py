@@ -14,10 +14,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from agent.arrays import Adam, Layers
 from agent.config import HerConfig
 from models.errors import InvalidValue
 
-TRAINING_STATE = ("actor", "critic", "actor_target", "critic_target", "optimiser")  # what a resumed run loads
+NETWORKS = ("actor", "critic", "actor_target", "critic_target")
 
 
 class Normalizer:
@@ -61,16 +62,8 @@ class MLP(nn.Sequential):
     layer's module call costs about as much as its arithmetic."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.run(x)
-
-    def run(self, x: torch.Tensor, held: bool = False) -> torch.Tensor:
-        """With `held`, the weights are held fixed: gradients reach the inputs, not the weights."""
         for layer in self:
-            if isinstance(layer, nn.Linear):
-                weight, bias = (layer.weight.detach(), layer.bias.detach()) if held else (layer.weight, layer.bias)
-                x = F.linear(x, weight, bias)
-            else:
-                x = torch.relu(x)
+            x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else torch.relu(x)
         return x
 
 
@@ -100,10 +93,6 @@ class Critic(nn.Module):
 
     def forward(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([x, action], dim=-1))
-
-    def held(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The value with the weights held fixed: its gradients reach the inputs, not the weights."""
-        return self.net.run(torch.cat([x, action], dim=-1), held=True)
 
 
 class EpisodeBuffer:
@@ -172,12 +161,15 @@ class EpisodeBuffer:
                 "discount": gamma ** taken}
 
 
-def _column(values) -> torch.Tensor:
-    """A batch's per-transition numbers as a column, as the critic gives its values."""
-    return torch.as_tensor(values, dtype=torch.float32).unsqueeze(-1)
+def _column(values) -> np.ndarray:
+    """A batch's per-transition numbers as a float32 column, as the critic gives its values."""
+    return np.asarray(values, dtype=np.float32).reshape(-1, 1)
 
 
 class DDPG:
+    """DDPG's networks as torch modules (what a policy is made of), trained by numpy arithmetic on
+    their weights (agent.arrays)."""
+
     def __init__(self, dims: dict[str, int], config: HerConfig):
         self.config = config
         torch.manual_seed(config.seed)
@@ -187,26 +179,25 @@ class DDPG:
         self.actor_target, self.critic_target = make(Actor), make(Critic)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.critic_target.load_state_dict(self.critic.state_dict())
-        # one Adam, a parameter group a network: an update makes one fused step, not two
-        self.optimiser = torch.optim.Adam([{"params": self.actor.parameters(), "lr": config.lr_actor},
-                                           {"params": self.critic.parameters(), "lr": config.lr_critic}], fused=True)
+        self.layers = {name: Layers(getattr(self, name).net) for name in NETWORKS}
+        self.adam = {"actor": Adam(self.layers["actor"], config.lr_actor),
+                     "critic": Adam(self.layers["critic"], config.lr_critic)}
         norm = (config.clip_obs, config.clip_range, config.std_floor)
         self.obs_norm = Normalizer(dims["observation"], *norm)
         self.goal_norm = Normalizer(dims["goal"], *norm)
 
-    def inputs(self, obs: np.ndarray, goal: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.concatenate([self.obs_norm(obs), self.goal_norm(goal)], axis=-1),
-                               dtype=torch.float32)
+    def inputs(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        return np.concatenate([self.obs_norm(obs), self.goal_norm(goal)], axis=-1).astype(np.float32)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        return self.actor(self.inputs(obs, goal)).numpy()
+        return self.actor(torch.from_numpy(self.inputs(obs, goal))).numpy()
 
-    def tensors(self, batch: dict) -> dict[str, torch.Tensor]:
-        """A sampled batch as `step` takes it: the inputs normalised, all as tensors. The normalisers
+    def arrays(self, batch: dict) -> dict[str, np.ndarray]:
+        """A sampled batch as `step` takes it: the inputs normalised, all float32. The normalisers
         stand still through a cycle's updates, so a cycle's batches can be made in one go."""
         return {"x": self.inputs(batch["obs"], batch["goal"]), "x_next": self.inputs(batch["next_obs"], batch["goal"]),
-                "action": torch.as_tensor(batch["action"], dtype=torch.float32),
+                "action": np.asarray(batch["action"], dtype=np.float32),
                 "return": _column(batch["return"]), "discount": _column(batch["discount"])}
 
     def update(self, batch: dict, demo: dict | None = None) -> tuple[float, float, float, float]:
@@ -214,52 +205,61 @@ class DDPG:
         `demo`, if any); (critic loss, actor loss, mean Q, share of demo actions the Q-filter kept)."""
         if demo is not None:
             batch = {key: np.concatenate([batch[key], demo[key]]) for key in batch}
-        return self.step(self.tensors(batch), 0 if demo is None else len(demo["obs"]))
+        return self.step(self.arrays(batch), 0 if demo is None else len(demo["obs"]))
 
-    def step(self, batch: dict[str, torch.Tensor], demos: int = 0) -> tuple[float, float, float, float]:
-        """`update` on a batch already made into tensors, its last `demos` rows demonstrations."""
-        cfg = self.config
-        x, x_next, action = batch["x"], batch["x_next"], batch["action"]
-        returns, discount = batch["return"], batch["discount"]
-        with torch.no_grad():
-            target = returns + discount * self.critic_target(x_next, self.actor_target(x_next))
-            target = target.clamp(-cfg.clip_return, 0.0)  # rewards are <= 0, so returns lie in [-1/(1-g), 0]
-        q = self.critic(x, action)
-        critic_loss = (q - target).pow(2).mean()
-        # both losses from the same critic, in one backward pass: the actor's goes through held weights
-        chosen = self.actor(x)
-        q_chosen = self.critic.held(x, chosen)
-        actor_loss = -q_chosen.mean() + cfg.action_l2 * chosen.pow(2).mean()
+    def step(self, batch: dict[str, np.ndarray], demos: int = 0) -> tuple[float, float, float, float]:
+        """`update` on a batch already made into arrays, its last `demos` rows demonstrations. Both
+        losses see the networks as they stand: the critic's gradient comes from its own loss, the
+        actor's through the critic's weights held fixed."""
+        cfg, nets = self.config, self.layers
+        x, action = batch["x"], batch["action"]
+        rows, actions = action.shape
+        next_action = np.tanh(nets["actor_target"].forward(batch["x_next"])[-1])
+        next_q = nets["critic_target"].forward(np.concatenate([batch["x_next"], next_action], axis=1))[-1]
+        # rewards are <= 0, so returns lie in [-1/(1-g), 0]
+        target = np.clip(batch["return"] + batch["discount"] * next_q, -cfg.clip_return, 0.0)
+        critic_pass = nets["critic"].forward(np.concatenate([x, action], axis=1))
+        q = critic_pass[-1]
+        nets["critic"].backward(critic_pass, 2.0 * (q - target) / rows)
+        actor_pass = nets["actor"].forward(x)
+        chosen = np.tanh(actor_pass[-1])
+        chosen_pass = nets["critic"].forward(np.concatenate([x, chosen], axis=1))
+        q_chosen = chosen_pass[-1]
+        toward = nets["critic"].backward(chosen_pass, np.full_like(q_chosen, -1.0 / rows), weights=False,
+                                         inputs=True)[:, -actions:]
+        toward += (2.0 * cfg.action_l2 / chosen.size) * chosen
+        actor_loss = -float(q_chosen.mean()) + cfg.action_l2 * float(np.mean(chosen ** 2))
         kept = 0.0
         if demos:
-            better = (q.detach()[-demos:] > q_chosen.detach()[-demos:]).float()
-            imitation = (better * (chosen[-demos:] - action[-demos:]).pow(2).sum(-1, keepdim=True)).mean()
-            actor_loss = actor_loss + cfg.bc_weight * imitation
+            better = (q[-demos:] > q_chosen[-demos:]).astype(np.float32)
+            gap = chosen[-demos:] - action[-demos:]
+            actor_loss += cfg.bc_weight * float(np.mean(better * (gap ** 2).sum(axis=1, keepdims=True)))
+            toward[-demos:] += (2.0 * cfg.bc_weight / demos) * better * gap
             kept = float(better.mean())
-        self.optimiser.zero_grad()
-        (critic_loss + actor_loss).backward()
-        self.optimiser.step()
-        return float(critic_loss.detach()), float(actor_loss.detach()), float(q.detach().mean()), kept
+        nets["actor"].backward(actor_pass, toward * (1.0 - chosen ** 2))
+        self.adam["critic"].step()
+        self.adam["actor"].step()
+        return float(np.mean((q - target) ** 2)), actor_loss, float(q.mean()), kept
 
     def training_state(self) -> dict:
-        """Everything a resumed run needs: the four networks, the optimiser, the normalizers' sums."""
-        nets = {name: getattr(self, name).state_dict() for name in TRAINING_STATE}
+        """Everything a resumed run needs: the four networks, the optimisers, the normalizers' sums."""
+        nets = {name: getattr(self, name).state_dict() for name in NETWORKS}
         sums = {f"{norm}.{k}": torch.as_tensor(v) for norm in ("obs_norm", "goal_norm")
                 for k, v in getattr(self, norm).sums().items()}
-        return {**nets, "normalizers": sums}
+        return {**nets, "adam": {name: adam.state() for name, adam in self.adam.items()}, "normalizers": sums}
 
     def load_training_state(self, state: dict) -> None:
-        if "optimiser" not in state:
-            raise InvalidValue("this training state has an optimiser per network (saved by an older mimir) and "
-                               "cannot be resumed: train anew into another --out")
-        for name in TRAINING_STATE:
+        if "adam" not in state:
+            raise InvalidValue("this training state holds torch's optimisers (saved by an older mimir) and cannot "
+                               "be resumed: train anew into another --out")
+        for name in NETWORKS:
             getattr(self, name).load_state_dict(state[name])
+        for name, adam in self.adam.items():
+            adam.load(state["adam"][name])
         for norm in ("obs_norm", "goal_norm"):
             getattr(self, norm).load_sums({k: state["normalizers"][f"{norm}.{k}"].numpy()
                                            for k in ("total", "total_sq", "count")})
 
-    @torch.no_grad()
     def update_targets(self) -> None:
-        for net, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-            for p, p_target in zip(net.parameters(), target.parameters()):
-                p_target.mul_(self.config.polyak).add_((1 - self.config.polyak) * p)
+        for name in ("actor", "critic"):
+            self.layers[f"{name}_target"].follow(self.layers[name], self.config.polyak)

@@ -206,13 +206,15 @@ def _cycle_batches(agent: DDPG, buffer: EpisodeBuffer, demo_buffer: EpisodeBuffe
     def drawn(source: EpisodeBuffer, size: int) -> tuple[dict, float]:
         sample = source.sample(size * config.batches, config.replay_k, compute_reward, rng, config.n_step,
                                config.gamma)
-        return {key: column.split(size) for key, column in agent.tensors(sample).items()}, float(sample["reward"].mean())
+        return {key: np.split(column, config.batches) for key, column in agent.arrays(sample).items()}, \
+            float(sample["reward"].mean())
 
     parts, reward = drawn(buffer, config.batch_size)
     batches = [{key: parts[key][i] for key in parts} for i in range(config.batches)]
     if demo_buffer is not None:
         demo_parts, _ = drawn(demo_buffer, config.demo_batch_size)
-        batches = [{key: torch.cat([batch[key], demo_parts[key][i]]) for key in batch} for i, batch in enumerate(batches)]
+        batches = [{key: np.concatenate([batch[key], demo_parts[key][i]]) for key in batch}
+                   for i, batch in enumerate(batches)]
     return batches, reward
 
 
@@ -251,7 +253,9 @@ def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, 
             "expert": expert if config.demo_episodes else None, "history": list(history)}
     normalizers = {"obs_mean": agent.obs_norm.mean, "obs_std": agent.obs_norm.std,
                    "goal_mean": agent.goal_norm.mean, "goal_std": agent.goal_norm.std}
-    return Policy(agent.actor if actor is None else actor, normalizers, meta)
+    # a copy of the live actor: a policy is a snapshot, and sending one to a rollout worker moves its
+    # tensors to shared memory (torch's pickling), away from under the learner's arrays (agent.arrays)
+    return Policy(copy.deepcopy(agent.actor) if actor is None else actor, normalizers, meta)
 
 
 def _save_state(folder: Path, agent: DDPG, buffer: EpisodeBuffer, rng: np.random.Generator,

@@ -1,3 +1,4 @@
+import copy
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -154,43 +155,47 @@ def test_a_resumed_run_continues_exactly_where_it_stopped(tmp_path, average_epoc
     with pytest.raises(ValueError, match="nothing to resume"):
         train("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "empty", resume=True)
     saved = torch.load(tmp_path / "state" / "agent.pt", weights_only=True)
-    optimiser = saved.pop("optimiser")
-    torch.save({**saved, "actor_optimiser": optimiser, "critic_optimiser": optimiser}, tmp_path / "state" / "agent.pt")
-    with pytest.raises(ValueError, match="an optimiser per network"):
+    saved.pop("adam")  # as a state of torch's optimisers has it
+    torch.save(saved, tmp_path / "state" / "agent.pt")
+    with pytest.raises(ValueError, match="holds torch's optimisers"):
         train("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "state", resume=True)
 
 
-class PreferenceCritic(torch.nn.Module):
-    """A fixed critic that ranks actions by their distance to `best` but gives the actor no
-    gradient: whatever moves the actor is imitation."""
+def _linear_in_action(critic: torch.nn.Module, inputs: int, slope: float) -> None:
+    """Set an MLP critic to Q = slope * sum(action + 1): its ReLUs pass the action (in [-1, 1]) through."""
+    linears = [m for m in critic.net if isinstance(m, torch.nn.Linear)]
+    actions = linears[0].in_features - inputs
+    with torch.no_grad():
+        for i, linear in enumerate(linears):
+            linear.weight.zero_()
+            linear.bias.zero_()
+            if i == 0:
+                linear.weight[range(actions), range(inputs, inputs + actions)] = 1.0
+                linear.bias[:actions] = 1.0
+            elif i < len(linears) - 1:
+                linear.weight[range(actions), range(actions)] = 1.0
+            else:
+                linear.weight[0, :actions] = slope
 
-    def __init__(self, best: float):
-        super().__init__()
-        self.best = best
-        self.offset = torch.nn.Parameter(torch.zeros(1))  # something for the critic's loss to differentiate
 
-    def forward(self, x, action):
-        return self.offset - (action.detach() - self.best).pow(2).sum(-1, keepdim=True)
-
-    def held(self, x, action):
-        return self.forward(x, action).detach()
-
-
-@pytest.mark.parametrize("critic_best, imitates", [(0.8, True), (-0.8, False)])
-def test_the_actor_imitates_demonstrations_only_where_the_critic_rates_them_higher(critic_best, imitates):
-    agent = DDPG({"observation": 2, "goal": 2, "action": 2}, HerConfig(action_l2=0.0, seed=1))
-    agent.critic = agent.critic_target = PreferenceCritic(critic_best)
+@pytest.mark.parametrize("slope, imitates", [(0.5, True), (-0.5, False)])
+def test_the_actor_imitates_demonstrations_only_where_the_critic_rates_them_higher(slope, imitates):
+    """The critic held fixed (no learning rate) and linear in the action: rising, it rates the
+    expert's 0.8 above the actor's first actions (near 0); falling, below them."""
+    agent = DDPG({"observation": 2, "goal": 2, "action": 2}, HerConfig(action_l2=0.0, lr_critic=0.0, seed=1))
+    for critic in (agent.critic, agent.critic_target):
+        _linear_in_action(critic, 4, slope)
     obs = np.random.default_rng(0).normal(size=(64, 2))
     batch = {"obs": obs, "next_obs": obs, "goal": np.zeros((64, 2)), "action": np.zeros((64, 2)),
              "reward": np.zeros(64), "return": np.zeros(64), "discount": np.full(64, 0.98)}
     demo = {**batch, "action": np.full((64, 2), 0.8)}
     before = np.abs(agent.act(obs, batch["goal"]) - 0.8).mean()
-    kept = np.mean([agent.update(batch, demo)[3] for _ in range(60)])
+    kept = [agent.update(batch, demo)[3] for _ in range(60)]
     after = np.abs(agent.act(obs, batch["goal"]) - 0.8).mean()
     if imitates:  # the expert's 0.8 ranks above the actor's actions: the actor takes it up
-        assert kept > 0.9 and after < 0.2 < before
-    else:  # the critic ranks the expert's action below the actor's: imitation is filtered out
-        assert kept < 0.1 and abs(after - before) < 0.01
+        assert kept[0] > 0.9 and after < 0.2 < before
+    else:  # ranked below: imitation is filtered out, and the critic alone pulls the actor away from 0.8
+        assert max(kept) < 0.1 and after > before
 
 
 def test_demonstrations_keep_only_the_experts_successes():
@@ -400,5 +405,57 @@ def test_a_cycles_batches_are_drawn_at_once_normalised_with_their_demonstrations
     assert len(batches) == 4 and mean_reward == -1.0
     for batch in batches:
         assert all(len(column) == 11 for column in batch.values())
-        assert torch.all(batch["action"][:8] == -0.5) and torch.all(batch["action"][8:] == 0.5)
-        assert torch.allclose(batch["x"][:, :2], torch.ones(11, 2))
+        assert np.all(batch["action"][:8] == -0.5) and np.all(batch["action"][8:] == 0.5)
+        np.testing.assert_allclose(batch["x"][:, :2], np.ones((11, 2)))
+
+
+def _autograd_update(actor, critic, actor_target, critic_target, optimisers, batch, config, demos):
+    """DDPG's update written plainly in torch, its gradients by autograd: the reference for agent.arrays."""
+    x, x_next, action = (torch.from_numpy(batch[key]) for key in ("x", "x_next", "action"))
+    with torch.no_grad():
+        next_q = critic_target(x_next, actor_target(x_next))
+        target = (torch.from_numpy(batch["return"]) + torch.from_numpy(batch["discount"]) * next_q)
+        target = target.clamp(-config.clip_return, 0.0)
+    q = critic(x, action)
+    critic_loss = (q - target).pow(2).mean()
+    chosen = actor(x)
+    frozen = copy.deepcopy(critic).requires_grad_(False)  # the actor's loss moves the actor alone
+    q_chosen = frozen(x, chosen)
+    actor_loss = -q_chosen.mean() + config.action_l2 * chosen.pow(2).mean()
+    if demos:
+        better = (q.detach()[-demos:] > q_chosen.detach()[-demos:]).float()
+        actor_loss = actor_loss + config.bc_weight * (
+            better * (chosen[-demos:] - action[-demos:]).pow(2).sum(-1, keepdim=True)).mean()
+    for optimiser in optimisers:
+        optimiser.zero_grad()
+    (critic_loss + actor_loss).backward()
+    for optimiser in optimisers:
+        optimiser.step()
+
+
+@pytest.mark.parametrize("demos", [0, 16])
+def test_the_numpy_update_gives_the_weights_autograd_and_torchs_adam_give(demos):
+    config = HerConfig(hidden=32, lr_actor=1e-3, lr_critic=3e-3, action_l2=0.5, clip_return=5.0)
+    agent = DDPG({"observation": 5, "goal": 2, "action": 3}, config)
+    nets = [copy.deepcopy(getattr(agent, name)) for name in ("actor", "critic", "actor_target", "critic_target")]
+    optimisers = [torch.optim.Adam(nets[0].parameters(), lr=config.lr_actor),
+                  torch.optim.Adam(nets[1].parameters(), lr=config.lr_critic)]
+    rng = np.random.default_rng(4)
+    for update in range(12):
+        batch = {"x": rng.normal(size=(48, 7)), "x_next": rng.normal(size=(48, 7)),
+                 "action": rng.uniform(-1, 1, (48, 3)), "return": -rng.uniform(0, 3, (48, 1)),
+                 "discount": np.full((48, 1), 0.98 ** 3)}
+        batch = {key: value.astype(np.float32) for key, value in batch.items()}
+        agent.step(batch, demos)
+        _autograd_update(*nets, optimisers, batch, config, demos)
+        if update % 4 == 3:
+            agent.update_targets()
+            with torch.no_grad():
+                for net, target in ((nets[0], nets[2]), (nets[1], nets[3])):
+                    for p, p_target in zip(net.parameters(), target.parameters()):
+                        p_target.mul_(config.polyak).add_((1 - config.polyak) * p)
+    for name, reference in zip(("actor", "critic", "actor_target", "critic_target"), nets):
+        for ours, theirs in zip(getattr(agent, name).parameters(), reference.parameters()):
+            torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-6)
+    moved = sum(float((a - b).abs().sum()) for a, b in zip(agent.actor.state_dict().values(), nets[2].state_dict().values()))
+    assert moved > 0.01  # the actor did learn away from its targets
