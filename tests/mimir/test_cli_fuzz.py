@@ -138,6 +138,14 @@ def interrupt(signum, frame):
     raise StillRunning()
 
 
+def _caused_by(error: BaseException, kind: type) -> bool:
+    while error is not None:
+        if isinstance(error, kind):
+            return True
+        error = error.__cause__ or error.__context__
+    return False
+
+
 @pytest.fixture
 def in_a_scratch_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # what a command writes by default lands here
@@ -163,6 +171,10 @@ def test_any_command_line_ends_in_a_code_and_at_most_one_line(panel_warmed_up, i
             code = exit.code
         except StillRunning:
             code = "running"  # it took these arguments and was running
+        except SystemError as error:  # the interrupt landed inside numba loading a compiled function
+            if not _caused_by(error, StillRunning):
+                raise
+            code = "running"
         finally:
             signal.setitimer(signal.ITIMER_REAL, 0.0)
     if code == "running":
