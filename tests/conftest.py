@@ -1,5 +1,6 @@
 import os
 
+import mimir  # noqa: F401  # isort: skip - first: it gives numpy's BLAS one thread, read when numpy loads
 import numpy as np
 import pytest
 

@@ -9,7 +9,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # point_env, the tests' own goal environment
 
-from agent.her import DDPG, EpisodeBuffer, HerConfig, Normalizer  # noqa: E402
+from agent.her import DDPG, NETWORKS, EpisodeBuffer, HerConfig, Normalizer  # noqa: E402
 from agent.policy import Policy, wilson_interval  # noqa: E402
 from agent.train import evaluate, train  # noqa: E402
 from sim.lever_pull import LeverPullEnv  # noqa: E402
@@ -437,7 +437,7 @@ def _autograd_update(actor, critic, actor_target, critic_target, optimisers, bat
 def test_the_numpy_update_gives_the_weights_autograd_and_torchs_adam_give(demos):
     config = HerConfig(hidden=32, lr_actor=1e-3, lr_critic=3e-3, action_l2=0.5, clip_return=5.0)
     agent = DDPG({"observation": 5, "goal": 2, "action": 3}, config)
-    nets = [copy.deepcopy(getattr(agent, name)) for name in ("actor", "critic", "actor_target", "critic_target")]
+    nets = [copy.deepcopy(getattr(agent, name)) for name in NETWORKS]
     optimisers = [torch.optim.Adam(nets[0].parameters(), lr=config.lr_actor),
                   torch.optim.Adam(nets[1].parameters(), lr=config.lr_critic)]
     rng = np.random.default_rng(4)
@@ -454,7 +454,7 @@ def test_the_numpy_update_gives_the_weights_autograd_and_torchs_adam_give(demos)
                 for net, target in ((nets[0], nets[2]), (nets[1], nets[3])):
                     for p, p_target in zip(net.parameters(), target.parameters()):
                         p_target.mul_(config.polyak).add_((1 - config.polyak) * p)
-    for name, reference in zip(("actor", "critic", "actor_target", "critic_target"), nets):
+    for name, reference in zip(NETWORKS, nets):
         for ours, theirs in zip(getattr(agent, name).parameters(), reference.parameters()):
             torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-6)
     moved = sum(float((a - b).abs().sum()) for a, b in zip(agent.actor.state_dict().values(), nets[2].state_dict().values()))
