@@ -1,6 +1,5 @@
-"""Episodes: the environment by id, an agent's exploring actions, one episode in every env of a
-vector env, and rollout workers: processes of this machine that each run whole episodes with the
-cycle's policy.
+"""Episodes: the environment by id, an agent's exploring actions, one episode of an env, and
+rollout workers: processes of this machine that each run whole episodes with the cycle's policy.
 
 Workers run whole episodes rather than stepping in lockstep with the learner: on this machine kind
 a process that waits between steps finds its core cold, and an env step in a worker of gymnasium's
@@ -29,6 +28,9 @@ from models.errors import InvalidValue
 # is left (an epoch of the recipe: 45 s at equal priority, 35 s so, 2026-12-17)
 WORKER_NICENESS = 10
 
+# an info value kept with the episode (as the buffer's per-step numbers); others (lists, arrays) are not
+NUMBER = (bool, int, float, np.number, np.bool_)
+
 
 def import_env_module(module: str | None) -> None:
     """Import the module that registers the environment (e.g. `sim` for mimir/LeverPull-v0)."""
@@ -55,13 +57,8 @@ def make_env(env_id: str, env_kwargs: dict):
                          f"with --env-module") from None
 
 
-def make_vector_env(env_id: str, env_kwargs: dict):
-    """A vector env of one environment, in this process (rollout gives its arrays that leading axis)."""
-    return gym.vector.SyncVectorEnv([lambda: make_env(env_id, env_kwargs)])
-
-
 def explore(agent: DDPG | Policy, rng: np.random.Generator, noise: float = 0.0, random_eps: float = 0.0):
-    """The agent's (or a policy's) actions for a vector env's observations, with Gaussian noise and
+    """The agent's (or a policy's) actions for a batch of observations, with Gaussian noise and
     random actions."""
     def act(obs: dict) -> np.ndarray:
         if isinstance(agent, Policy):
@@ -76,48 +73,51 @@ def explore(agent: DDPG | Policy, rng: np.random.Generator, noise: float = 0.0, 
     return act
 
 
-def rollout(envs, act: Callable[[dict], np.ndarray], seed: int | None = None,
+def rollout(env, act: Callable[[dict], np.ndarray], seed: int | None = None,
             start: Callable[[dict], None] | None = None, on_step: Callable[[dict], None] | None = None) -> dict:
-    """One episode in every env of the vector env, actions from `act(observations)` (`start` sees
-    the first observations, `on_step` each step's infos); arrays shaped (envs, steps, ...)."""
-    obs, _ = envs.reset(seed=seed)
+    """One episode of the env, actions from `act(observations)` given as a batch of one (`start`
+    sees the first observations, `on_step` each step's info); arrays shaped (1, steps, ...), as the
+    buffer stores a batch of episodes. The env is stepped directly: gymnasium's vector env of one
+    copied every observation and info and cost 0.15 of a filtered LeverPull step's 1.05 ms
+    (2026-12-18)."""
+    space = env.observation_space
+    batch = lambda obs: {key: np.asarray(value, dtype=space[key].dtype)[None] for key, value in obs.items()}  # noqa: E731
+    obs = batch(env.reset(seed=seed)[0])
     if start:
         start(obs)
-    observations, achieved, goals, actions, infos, success = [obs["observation"]], [obs["achieved_goal"]], [], [], [], None
+    observations, achieved, goals, actions, infos = [obs["observation"]], [obs["achieved_goal"]], [], [], []
     while True:
         action = np.asarray(act(obs), dtype=np.float64)
         goals.append(obs["desired_goal"])
-        obs, _, terminated, truncated, info = envs.step(action.astype(np.float32))
+        step_obs, _, terminated, truncated, info = env.step(action[0].astype(np.float32))
         if on_step:
             on_step(info)
+        obs = batch(step_obs)
         observations.append(obs["observation"])
         achieved.append(obs["achieved_goal"])
         actions.append(action)
-        infos.append({k: np.asarray(v, dtype=float) for k, v in info.items()
-                      if not k.startswith("_") and np.asarray(v).dtype.kind in "biuf" and np.ndim(v) == 1})
-        if np.any(terminated | truncated):
-            if not np.all(terminated | truncated):
-                raise InvalidValue("HER needs episodes of one length: the envs did not all end together")
-            success = np.asarray(info.get("is_success", np.zeros(len(action))), dtype=float)
+        infos.append({key: float(value) for key, value in info.items() if isinstance(value, NUMBER)})
+        if terminated or truncated:
             break
     keys = set.intersection(*(set(i) for i in infos))
     stack = lambda xs: np.stack(xs, axis=1)  # noqa: E731
     return {"obs": stack(observations), "achieved": stack(achieved), "goal": stack(goals), "action": stack(actions),
-            "info": {k: np.stack([i[k] for i in infos], axis=1) for k in sorted(keys)}, "success": success}
+            "info": {k: np.array([[i[k] for i in infos]]) for k in sorted(keys)},
+            "success": np.array([float(info.get("is_success", 0.0))])}
 
 
-def run_episodes(envs, policy: Policy, count: int, noise: float, random_eps: float, seed: int) -> list[dict]:
-    """`count` episodes of `policy` in `envs`, exploring with `noise` and `random_eps`, all drawn from `seed`."""
+def run_episodes(env, policy: Policy, count: int, noise: float, random_eps: float, seed: int) -> list[dict]:
+    """`count` episodes of `policy` in `env`, exploring with `noise` and `random_eps`, all drawn from `seed`."""
     rng = np.random.default_rng(seed)
     act = explore(policy, rng, noise, random_eps)
-    return [rollout(envs, act, seed=int(rng.integers(2 ** 31))) for _ in range(count)]
+    return [rollout(env, act, seed=int(rng.integers(2 ** 31))) for _ in range(count)]
 
 
 class ProcessRollouts:
     """`workers` processes of this machine, each with its own environment: a cycle's episodes are
     shared out among them (in the workers' order), each run with the policy as the learner has it
-    then. `episodes` waits for them, so the learner updates while no rollout runs, as with a vector
-    env stepping in lockstep; `send` then `receive` lets it update meanwhile."""
+    then. `episodes` waits for them, so the learner updates while no rollout runs, as when it runs the
+    episodes itself; `send` then `receive` lets it update meanwhile."""
 
     def __init__(self, env_id: str, env_kwargs: dict, env_module: str | None, workers: int):
         if workers < 1:
@@ -174,7 +174,7 @@ def _serve(connection, env_id: str, env_kwargs: dict, env_module: str | None) ->
     os.nice(WORKER_NICENESS)
     try:
         import_env_module(env_module)
-        envs = make_vector_env(env_id, env_kwargs)
+        env = make_env(env_id, env_kwargs)
     except Exception as error:  # noqa: BLE001 - raised again in the learner, with its own type
         connection.send(("error", (error, traceback.format_exc())))
         return
@@ -182,11 +182,11 @@ def _serve(connection, env_id: str, env_kwargs: dict, env_module: str | None) ->
     try:
         while (job := connection.recv()) is not None:
             try:
-                connection.send(("episodes", run_episodes(envs, *job)))
+                connection.send(("episodes", run_episodes(env, *job)))
             except Exception as error:  # noqa: BLE001 - as above
                 connection.send(("error", (error, traceback.format_exc())))
     finally:
-        envs.close()
+        env.close()
 
 
 def _answer(connection):

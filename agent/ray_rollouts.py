@@ -15,7 +15,7 @@ import os
 import numpy as np
 import ray
 
-from agent.episodes import import_env_module, make_vector_env, run_episodes
+from agent.episodes import import_env_module, make_env, run_episodes
 from agent.policy import Policy
 from models.errors import InvalidValue
 
@@ -39,13 +39,13 @@ class RolloutWorker:
 
         torch.set_num_threads(1)
         import_env_module(env_module)
-        self.envs = make_vector_env(env_id, env_kwargs)
+        self.env = make_env(env_id, env_kwargs)
 
     def pid(self) -> int:
         return os.getpid()
 
     def episodes(self, policy: Policy, count: int, noise: float, random_eps: float, seed: int) -> list[dict]:
-        return run_episodes(self.envs, policy, count, noise, random_eps, seed)
+        return run_episodes(self.env, policy, count, noise, random_eps, seed)
 
 
 class RayRollouts:

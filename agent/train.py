@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from agent.episodes import ProcessRollouts, explore, import_env_module, make_env, make_vector_env, rollout
+from agent.episodes import ProcessRollouts, explore, import_env_module, make_env, rollout
 from agent.her import DDPG, EpisodeBuffer, HerConfig
 from agent.policy import Policy, average, observation_layout, wilson_interval
 from models.errors import InvalidValue
@@ -67,24 +67,24 @@ def _record_demonstrations(env_id: str, env_kwargs: dict, env_module: str | None
     """(up to `quota` successful episodes, attempts made) of one worker. An expert is told the action
     a safety filter let through (info["safety_applied"]), so its idea of the joint targets stays true."""
     import_env_module(env_module)
-    envs = gym.vector.SyncVectorEnv([lambda: make_env(env_id, env_kwargs)])
-    demonstrator = load_expert(expert)(envs.envs[0])
+    env = make_env(env_id, env_kwargs)
+    demonstrator = load_expert(expert)(env)
     single = lambda obs: {k: v[0] for k, v in obs.items()}  # noqa: E731
 
     def applied(info: dict) -> None:
         if "safety_applied" in info and hasattr(demonstrator, "applied"):
-            demonstrator.applied(info["safety_applied"][0])
+            demonstrator.applied(info["safety_applied"])
     kept, attempt = [], 0
     try:
         while len(kept) < quota and attempt < 2 * quota:
-            episode = rollout(envs, lambda obs: np.asarray(demonstrator.act(single(obs)))[None],
+            episode = rollout(env, lambda obs: np.asarray(demonstrator.act(single(obs)))[None],
                               seed=first_seed + seed_step * attempt, start=lambda obs: demonstrator.reset(single(obs)),
                               on_step=applied)
             attempt += 1
             if episode["success"][0]:
                 kept.append(episode)
     finally:
-        envs.close()
+        env.close()
     return kept, attempt
 
 
@@ -139,7 +139,7 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
     elif config.num_envs > 1:
         envs = ProcessRollouts(env_id, env_kwargs, env_module, config.num_envs)
     else:
-        envs = make_vector_env(env_id, env_kwargs)
+        envs = make_env(env_id, env_kwargs)
     snapshot = lambda actor=None: _policy(agent, env_id, env_module, env_kwargs, layout, history, expert, actor)  # noqa: E731
     kept = EpochActors(config.average_epochs)
     buffer = None
@@ -289,21 +289,19 @@ def _cycle_episodes(envs, agent: DDPG, snapshot: Callable[[], Policy], config: H
                     rng: np.random.Generator):
     """A cycle's exploring episodes: from the env in this process one at a time, or all at once from
     the rollout workers, local or on Ray (with the policy as it stands)."""
-    if not isinstance(envs, gym.vector.VectorEnv):
+    if not isinstance(envs, gym.Env):
         yield from envs.episodes(snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng)
         return
-    for _ in range(config.episodes_per_cycle // config.num_envs):
+    for _ in range(config.episodes_per_cycle):
         yield rollout(envs, explore(agent, rng, noise, config.random_eps), seed=int(rng.integers(2 ** 31)))
 
 
 def evaluate_agent(envs, policy: Policy, episodes: int, rng: np.random.Generator) -> float:
     """The policy's test success, without exploration, in the training's envs or rollout workers."""
-    if not isinstance(envs, gym.vector.VectorEnv):
+    if not isinstance(envs, gym.Env):
         return float(np.mean([e["success"] for e in envs.episodes(policy, episodes, 0.0, 0.0, rng)]))
-    outcomes = []
-    while len(outcomes) < episodes:
-        outcomes.extend(rollout(envs, explore(policy, rng), seed=int(rng.integers(2 ** 31)))["success"])
-    return float(np.mean(outcomes[:episodes]))
+    return float(np.mean([rollout(envs, explore(policy, rng), seed=int(rng.integers(2 ** 31)))["success"][0]
+                          for _ in range(episodes)]))
 
 
 def evaluate(policy: Policy, episodes: int, seed: int = 0, env_kwargs: dict | None = None,

@@ -10,7 +10,7 @@ sys.path.insert(0, str(Path(__file__).parent))  # point_env, the tests' own goal
 
 import point_env  # noqa: E402, F401 - registers test/PointReach-v0
 
-from agent.episodes import ProcessRollouts, make_vector_env, run_episodes  # noqa: E402
+from agent.episodes import ProcessRollouts, make_env, rollout, run_episodes  # noqa: E402
 from agent.her import HerConfig  # noqa: E402
 from agent.train import train  # noqa: E402
 from models.errors import InvalidValue  # noqa: E402
@@ -32,15 +32,34 @@ def test_the_workers_run_the_episodes_the_learner_would_have_run_itself(point_po
     finally:
         workers.close()
     seeds = np.random.default_rng(5).integers(2 ** 31, size=2)
-    envs = make_vector_env("test/PointReach-v0", {})
-    expected = (run_episodes(envs, point_policy, 2, 0.3, 0.2, int(seeds[0]))
-                + run_episodes(envs, point_policy, 1, 0.3, 0.2, int(seeds[1])))
-    envs.close()
+    env = make_env("test/PointReach-v0", {})
+    expected = (run_episodes(env, point_policy, 2, 0.3, 0.2, int(seeds[0]))
+                + run_episodes(env, point_policy, 1, 0.3, 0.2, int(seeds[1])))
+    env.close()
     assert len(episodes) == 3
     for got, wanted in zip(episodes, expected):
         for key in ("obs", "goal", "action"):
             np.testing.assert_array_equal(got[key], wanted[key])
     assert not np.array_equal(episodes[0]["action"], episodes[1]["action"])  # two episodes, not one twice
+
+
+def test_an_episode_is_recorded_as_a_batch_of_one_with_the_steps_numbers():
+    """The point env ends after its 15 steps: every step's observation, goal and action in arrays
+    of a leading axis of one, the info's numbers kept, and success as of the last step."""
+    env = make_env("test/PointReach-v0", {})
+    steps_seen = []
+    try:
+        episode = rollout(env, lambda obs: np.clip((obs["desired_goal"] - obs["observation"]) / 0.2, -1, 1),
+                          seed=3, on_step=steps_seen.append)
+    finally:
+        env.close()
+    assert episode["obs"].shape == (1, point_env.STEPS + 1, 2) and episode["action"].shape == (1, point_env.STEPS, 2)
+    assert episode["goal"].shape == (1, point_env.STEPS, 2) and episode["achieved"].shape == (1, point_env.STEPS + 1, 2)
+    np.testing.assert_array_equal(episode["obs"][0, 0], [0.0, 0.0])  # the reset's observation first
+    assert len(steps_seen) == point_env.STEPS
+    assert list(episode["info"]) == ["is_success"]
+    np.testing.assert_array_equal(episode["info"]["is_success"][0], [float(i["is_success"]) for i in steps_seen])
+    assert episode["success"].tolist() == [float(steps_seen[-1]["is_success"])] == [1.0]
 
 
 def test_a_worker_that_cannot_make_its_env_is_one_clear_error_in_the_learner():
