@@ -78,8 +78,7 @@ def rollout(env, act: Callable[[dict], np.ndarray], seed: int | None = None,
     """One episode of the env, actions from `act(observations)` given as a batch of one (`start`
     sees the first observations, `on_step` each step's info); arrays shaped (1, steps, ...), as the
     buffer stores a batch of episodes. The env is stepped directly: gymnasium's vector env of one
-    copied every observation and info and cost 0.15 of a filtered LeverPull step's 1.05 ms
-    (2026-12-18)."""
+    copied every observation and info, a tenth of a filtered LeverPull step (docs/results.md)."""
     space = env.observation_space
     batch = lambda obs: {key: np.asarray(value, dtype=space[key].dtype)[None] for key, value in obs.items()}  # noqa: E731
     obs = batch(env.reset(seed=seed)[0])
