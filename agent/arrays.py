@@ -1,31 +1,37 @@
-"""The learner's arithmetic in numpy: a torch MLP's layers as arrays that share its parameters'
-memory, their forward and backward passes, and Adam on them.
+"""The learner's arithmetic, compiled with numba: a torch MLP's layers as arrays that share its
+parameters' memory, and DDPG's whole update on them (both networks' forward and backward passes,
+then Adam) as one compiled call.
 
-For networks this small (3 x 64 units, batches of 128) an update is mostly per-operation overhead,
-which torch's autograd and optimisers have more of than numpy: the same DDPG update costs 1.6 ms
-here against 2.6-2.9 ms in torch (2026-12-17, one BLAS thread; see mimir/__init__.py). The torch
-modules stay what a policy is saved, loaded, averaged and run from; training writes their weights
-in place.
+For networks this small (3 x 64 units, batches of 128) an update is mostly per-operation overhead:
+the same DDPG update cost 2.6-2.9 ms in torch, 1.6 ms as numpy calls, and compiled it leaves little
+but the matrix products (docs/results.md). The torch modules stay what a policy is saved, loaded,
+averaged and run from; training writes their weights in place. Compiled on first use and cached
+beside this file.
 """
 
 from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import torch
 from torch import nn
 
+compiled = numba.njit(cache=True)
+
 # torch.optim.Adam's defaults
 BETAS = (0.9, 0.999)
 EPS = 1e-8
+TINY = 1e-30  # Adam's moments below this are 0 (see _adam)
 
 
 class Layers:
     """The linear layers of an MLP (ReLUs between them) as numpy views of its parameters, all in one
-    flat buffer (`values`, with `grads` laid out alike), so that one optimiser step is a few array
-    operations. The module's parameters become views of that buffer: loading a state into the module
-    reaches the arrays, and updating the arrays changes the module."""
+    flat buffer (`values`, with `grads` laid out alike), so that one optimiser step is one pass over
+    it. The module's parameters become views of that buffer: loading a state into the module reaches
+    the arrays, and updating the arrays changes the module. `net` is what the compiled passes take:
+    (weights, biases, weight gradients, bias gradients), each a tuple by layer."""
 
     def __init__(self, net: nn.Module):
         linears = [module for module in net if isinstance(module, nn.Linear)]
@@ -33,43 +39,16 @@ class Layers:
         flat = torch.cat([p.detach().reshape(-1) for p in parameters])
         self.values = flat.numpy()
         self.grads = np.zeros_like(self.values)
-        self.weights, self.biases, self.weight_grads, self.bias_grads = [], [], [], []
+        weights, biases, weight_grads, bias_grads = [], [], [], []
         at = 0
         for linear in linears:
-            for p, values, grads in ((linear.weight, self.weights, self.weight_grads),
-                                     (linear.bias, self.biases, self.bias_grads)):
+            for p, values, grads in ((linear.weight, weights, weight_grads), (linear.bias, biases, bias_grads)):
                 size = p.numel()
                 p.data = flat[at:at + size].view_as(p)
                 values.append(self.values[at:at + size].reshape(p.shape))
                 grads.append(self.grads[at:at + size].reshape(p.shape))
                 at += size
-
-    def forward(self, x: np.ndarray) -> list[np.ndarray]:
-        """The input and every layer's output (after its ReLU), the last being the network's."""
-        seen = [x]
-        last = len(self.weights) - 1
-        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            x = x @ weight.T
-            x += bias
-            if i < last:
-                np.maximum(x, 0.0, out=x)
-            seen.append(x)
-        return seen
-
-    def backward(self, seen: list[np.ndarray], grad: np.ndarray, weights: bool = True,
-                 inputs: bool = False) -> np.ndarray | None:
-        """Back from the gradient at the output of the pass `seen`: with `weights`, the weights'
-        gradients are written into `grads`; with `inputs`, the gradient at the input is returned."""
-        last = len(self.weights) - 1
-        for i in range(last, -1, -1):
-            if i < last:
-                grad = grad * (seen[i + 1] > 0.0)
-            if weights:
-                np.matmul(grad.T, seen[i], out=self.weight_grads[i])
-                grad.sum(axis=0, out=self.bias_grads[i])
-            if i or inputs:
-                grad = grad @ self.weights[i]
-        return grad if inputs else None
+        self.net = (tuple(weights), tuple(biases), tuple(weight_grads), tuple(bias_grads))
 
     def follow(self, source: "Layers", polyak: float) -> None:
         """Move these weights toward `source`'s: w <- polyak w + (1 - polyak) w_source."""
@@ -78,8 +57,8 @@ class Layers:
 
 
 class Adam:
-    """torch.optim.Adam's arithmetic (its default betas and eps, no weight decay) on the flat buffer
-    of one Layers."""
+    """torch.optim.Adam's state (its default betas and eps, no weight decay) for the flat buffer of
+    one Layers; `ddpg_step` takes its step."""
 
     def __init__(self, layers: Layers, lr: float):
         self.layers, self.lr = layers, lr
@@ -87,17 +66,12 @@ class Adam:
         self.mean_sq = np.zeros_like(layers.values)
         self.steps = 0
 
-    def step(self) -> None:
-        grads = self.layers.grads
+    def next_step(self) -> tuple:
+        """(values, grads, mean, mean_sq, step size, sqrt of the second moment's bias correction) of
+        the next step, as `adam` takes them."""
         self.steps += 1
-        self.mean *= BETAS[0]
-        self.mean += (1.0 - BETAS[0]) * grads
-        self.mean_sq *= BETAS[1]
-        self.mean_sq += (1.0 - BETAS[1]) * grads * grads
-        denominator = np.sqrt(self.mean_sq)
-        denominator /= math.sqrt(1.0 - BETAS[1] ** self.steps)
-        denominator += EPS
-        self.layers.values -= (self.lr / (1.0 - BETAS[0] ** self.steps)) * self.mean / denominator
+        return (self.layers.values, self.layers.grads, self.mean, self.mean_sq,
+                self.lr / (1.0 - BETAS[0] ** self.steps), math.sqrt(1.0 - BETAS[1] ** self.steps))
 
     def state(self) -> dict[str, torch.Tensor]:
         return {"mean": torch.from_numpy(self.mean.copy()), "mean_sq": torch.from_numpy(self.mean_sq.copy()),
@@ -107,3 +81,132 @@ class Adam:
         self.mean[:] = state["mean"].numpy()
         self.mean_sq[:] = state["mean_sq"].numpy()
         self.steps = int(state["steps"])
+
+
+def ddpg_step(actor: Layers, critic: Layers, actor_target: Layers, critic_target: Layers, adams: tuple[Adam, Adam],
+              batch: dict[str, np.ndarray], demos: int, clip_return: float, action_l2: float,
+              bc_weight: float) -> tuple[float, float, float, float]:
+    """DDPG's update on `batch` (float32 arrays x, x_next, action, return, discount; its last
+    `demos` rows demonstrations): the critic's and the actor's gradients, both from the networks as
+    they stand, then an Adam step of each (`adams`: the actor's, the critic's). (critic loss, actor
+    loss, mean Q, share of demonstration actions the Q-filter kept)."""
+    columns = [np.ascontiguousarray(batch[key], dtype=np.float32) for key in ("x", "x_next", "action", "return",
+                                                                               "discount")]
+    losses = _gradients(actor.net, critic.net, actor_target.net, critic_target.net, *columns, demos,
+                        clip_return, action_l2, bc_weight)
+    for adam in adams:
+        _adam(*adam.next_step())
+    return losses
+
+
+@compiled
+def forward(net, x):
+    """The input and every layer's output (after its ReLU), the last being the network's."""
+    weights, biases = net[0], net[1]
+    seen = [x]
+    last = len(weights) - 1
+    for i in range(len(weights)):
+        out = np.dot(seen[-1], weights[i].T)
+        bias = biases[i]
+        for r in range(out.shape[0]):
+            for c in range(out.shape[1]):
+                value = out[r, c] + bias[c]
+                out[r, c] = value if i == last or value > 0.0 else 0.0
+        seen.append(out)
+    return seen
+
+
+@compiled
+def _backward(net, seen, grad, write_weights, want_inputs):
+    """Back from the gradient at the output of the pass `seen`: with `write_weights`, the weights'
+    gradients are written into the net's; with `want_inputs`, the gradient at the input is returned."""
+    weights, weight_grads, bias_grads = net[0], net[2], net[3]
+    last = len(weights) - 1
+    for i in range(last, -1, -1):
+        if i < last:
+            after = seen[i + 1]
+            for r in range(grad.shape[0]):
+                for c in range(grad.shape[1]):
+                    if after[r, c] <= 0.0:
+                        grad[r, c] = 0.0
+        if write_weights:
+            weight_grads[i][:, :] = np.dot(grad.T, seen[i])
+            bias_grad = bias_grads[i]
+            bias_grad[:] = 0.0
+            for r in range(grad.shape[0]):
+                for c in range(grad.shape[1]):
+                    bias_grad[c] += grad[r, c]
+        if i > 0 or want_inputs:
+            grad = np.dot(grad, weights[i])
+    return grad
+
+
+@compiled
+def _tanh(values):
+    out = np.empty_like(values)
+    for r in range(values.shape[0]):
+        for c in range(values.shape[1]):
+            out[r, c] = math.tanh(values[r, c])
+    return out
+
+
+@compiled
+def _gradients(actor, critic, actor_target, critic_target, x, x_next, action, returns, discount, demos,
+               clip_return, action_l2, bc_weight):
+    """Both networks' gradients written: the critic's squared TD error to targets clipped to the
+    return range (rewards are <= 0, so returns lie in [-1/(1-g), 0]), and the actor's loss through
+    the critic's weights held fixed, with the Q-filtered imitation of the last `demos` rows."""
+    rows, actions = action.shape
+    next_action = _tanh(forward(actor_target, x_next)[-1])
+    next_q = forward(critic_target, np.concatenate((x_next, next_action), axis=1))[-1]
+    critic_seen = forward(critic, np.concatenate((x, action), axis=1))
+    q = critic_seen[-1]
+    error = np.empty_like(q)
+    critic_loss = 0.0
+    for r in range(rows):
+        target = min(max(returns[r, 0] + discount[r, 0] * next_q[r, 0], -clip_return), 0.0)
+        error[r, 0] = q[r, 0] - target
+        critic_loss += error[r, 0] * error[r, 0]
+    actor_seen = forward(actor, x)
+    chosen = _tanh(actor_seen[-1])
+    chosen_seen = forward(critic, np.concatenate((x, chosen), axis=1))
+    q_chosen = chosen_seen[-1]
+    _backward(critic, critic_seen, error * np.float32(2.0 / rows), True, False)
+    toward = _backward(critic, chosen_seen, np.full_like(q_chosen, -1.0 / rows), False, True)
+    toward = np.ascontiguousarray(toward[:, toward.shape[1] - actions:])
+    scale = 2.0 * action_l2 / chosen.size
+    actor_loss, kept = 0.0, 0.0
+    for r in range(rows):
+        actor_loss -= q_chosen[r, 0] / rows
+        imitated = r >= rows - demos and q[r, 0] > q_chosen[r, 0]
+        if imitated:
+            kept += 1.0
+        for a in range(actions):
+            actor_loss += action_l2 * chosen[r, a] * chosen[r, a] / chosen.size
+            toward[r, a] += scale * chosen[r, a]
+            if imitated:
+                gap = chosen[r, a] - action[r, a]
+                actor_loss += bc_weight * gap * gap / demos
+                toward[r, a] += 2.0 * bc_weight / demos * gap
+            toward[r, a] *= 1.0 - chosen[r, a] * chosen[r, a]
+    _backward(actor, actor_seen, toward, True, False)
+    return critic_loss / rows, actor_loss, float(q.mean()), kept / demos if demos else 0.0
+
+
+@numba.njit(cache=True, fastmath=True)
+def _adam(values, grads, mean, mean_sq, step_size, correction):
+    """One step of torch.optim.Adam's arithmetic over a flat float32 buffer, its bias corrections
+    given. In float32, so that the loop runs on vectors; moments below TINY are kept as 0: a weight
+    whose gradient stays 0 (a dead unit) would otherwise decay them into float32's denormals, on
+    which each operation is many times slower."""
+    beta, beta_sq = np.float32(BETAS[0]), np.float32(BETAS[1])
+    step_size, correction, eps = np.float32(step_size), np.float32(correction), np.float32(EPS)
+    one, tiny, zero = np.float32(1.0), np.float32(TINY), np.float32(0.0)
+    for i in range(values.size):
+        grad = grads[i]
+        first = beta * mean[i] + (one - beta) * grad
+        second = beta_sq * mean_sq[i] + (one - beta_sq) * grad * grad
+        first = first if abs(first) > tiny else zero
+        second = second if second > tiny else zero
+        mean[i], mean_sq[i] = first, second
+        values[i] -= step_size * first / (np.sqrt(second) / correction + eps)

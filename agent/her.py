@@ -14,7 +14,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from agent.arrays import Adam, Layers
+from agent.arrays import Adam, Layers, ddpg_step
 from agent.config import HerConfig
 from models.errors import InvalidValue
 
@@ -209,48 +209,11 @@ class DDPG:
 
     def step(self, batch: dict[str, np.ndarray], demos: int = 0) -> tuple[float, float, float, float]:
         """`update` on a batch already made into arrays, its last `demos` rows demonstrations. Both
-        losses see the networks as they stand; then both take their Adam step."""
-        q, critic_loss = self._critic_gradient(batch)
-        actor_loss, kept = self._actor_gradient(batch, q, demos)
-        self.adam["critic"].step()
-        self.adam["actor"].step()
-        return critic_loss, actor_loss, float(q.mean()), kept
-
-    def _critic_gradient(self, batch: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
-        """The critic's values of the batch's actions and its loss; its gradient written (agent.arrays)."""
-        nets = self.layers
-        next_action = np.tanh(nets["actor_target"].forward(batch["x_next"])[-1])
-        next_q = nets["critic_target"].forward(np.concatenate([batch["x_next"], next_action], axis=1))[-1]
-        # rewards are <= 0, so returns lie in [-1/(1-g), 0]
-        target = np.clip(batch["return"] + batch["discount"] * next_q, -self.config.clip_return, 0.0)
-        seen = nets["critic"].forward(np.concatenate([batch["x"], batch["action"]], axis=1))
-        q = seen[-1]
-        nets["critic"].backward(seen, 2.0 * (q - target) / len(q))
-        return q, float(np.mean((q - target) ** 2))
-
-    def _actor_gradient(self, batch: dict[str, np.ndarray], q: np.ndarray, demos: int) -> tuple[float, float]:
-        """The actor's loss through the critic's weights held fixed, with the Q-filtered imitation of
-        the last `demos` rows; its gradient written. And the share of those rows the filter kept."""
+        losses see the networks as they stand; then both take their Adam step (agent.arrays)."""
         cfg, nets = self.config, self.layers
-        x, action = batch["x"], batch["action"]
-        rows, actions = action.shape
-        seen = nets["actor"].forward(x)
-        chosen = np.tanh(seen[-1])
-        chosen_seen = nets["critic"].forward(np.concatenate([x, chosen], axis=1))
-        q_chosen = chosen_seen[-1]
-        toward = nets["critic"].backward(chosen_seen, np.full_like(q_chosen, -1.0 / rows), weights=False,
-                                         inputs=True)[:, -actions:]
-        toward += (2.0 * cfg.action_l2 / chosen.size) * chosen
-        loss = -float(q_chosen.mean()) + cfg.action_l2 * float(np.mean(chosen ** 2))
-        kept = 0.0
-        if demos:
-            better = (q[-demos:] > q_chosen[-demos:]).astype(np.float32)
-            gap = chosen[-demos:] - action[-demos:]
-            loss += cfg.bc_weight * float(np.mean(better * (gap ** 2).sum(axis=1, keepdims=True)))
-            toward[-demos:] += (2.0 * cfg.bc_weight / demos) * better * gap
-            kept = float(better.mean())
-        nets["actor"].backward(seen, toward * (1.0 - chosen ** 2))
-        return loss, kept
+        return ddpg_step(nets["actor"], nets["critic"], nets["actor_target"], nets["critic_target"],
+                         (self.adam["actor"], self.adam["critic"]), batch, demos, cfg.clip_return, cfg.action_l2,
+                         cfg.bc_weight)
 
     def training_state(self) -> dict:
         """Everything a resumed run needs: the four networks, the optimisers, the normalizers' sums."""
