@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import importlib
 import multiprocessing
+import multiprocessing.connection
 import os
+import pickle
 import traceback
 from typing import Callable
 
@@ -144,18 +146,39 @@ class ProcessRollouts:
 
     def send(self, policy: Policy, count: int, noise: float, random_eps: float, rng: np.random.Generator) -> None:
         """Start `count` episodes on the workers; `receive` returns them (the learner may work meanwhile)."""
-        workers = len(self._connections)
-        shares = [count // workers + (i < count % workers) for i in range(workers)]
-        for connection, share in zip(self._connections, shares):
-            connection.send((policy, share, noise, random_eps, int(rng.integers(2 ** 31))))
+        for connection, job in zip(self._connections, self._jobs(policy, count, noise, random_eps, rng)):
+            connection.send_bytes(job)
 
     def receive(self) -> list[dict]:
         return [episode for connection in self._connections for episode in _answer(connection)]
 
+    def exchange(self, policy: Policy, count: int, noise: float, random_eps: float,
+                 rng: np.random.Generator) -> list[dict]:
+        """`receive`, starting each worker on its share of the next `count` episodes (as `send`) the
+        moment it has answered, not once all have: a worker done first does not wait for the others."""
+        jobs = self._jobs(policy, count, noise, random_eps, rng)
+        waiting = {connection: worker for worker, connection in enumerate(self._connections)}
+        answers = {}
+        while waiting:
+            for connection in multiprocessing.connection.wait(list(waiting)):
+                worker = waiting.pop(connection)
+                answers[worker] = _answer(connection)
+                connection.send_bytes(jobs[worker])
+        return [episode for worker in sorted(answers) for episode in answers[worker]]
+
+    def _jobs(self, policy: Policy, count: int, noise: float, random_eps: float,
+              rng: np.random.Generator) -> list[bytes]:
+        """Each worker's job: its share of the episodes (in the workers' order), the seed they are
+        drawn from, pickled plainly (a connection's own pickling moves a policy's tensors to shared
+        memory: 7.5 ms a policy sent and loaded, against 1.3 ms so, 2026-12-18)."""
+        workers = len(self._connections)
+        shares = [count // workers + (i < count % workers) for i in range(workers)]
+        return [pickle.dumps((policy, share, noise, random_eps, int(rng.integers(2 ** 31)))) for share in shares]
+
     def close(self) -> None:
         for connection in self._connections:
             try:
-                connection.send(None)
+                connection.send_bytes(pickle.dumps(None))
             except OSError:  # that worker has gone already (it could not make its env)
                 pass
             connection.close()
@@ -179,7 +202,7 @@ def _serve(connection, env_id: str, env_kwargs: dict, env_module: str | None) ->
         return
     connection.send(("ready", None))
     try:
-        while (job := connection.recv()) is not None:
+        while (job := pickle.loads(connection.recv_bytes())) is not None:
             try:
                 connection.send(("episodes", run_episodes(env, *job)))
             except Exception as error:  # noqa: BLE001 - as above

@@ -156,11 +156,14 @@ def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_mo
             stats = []
             ahead = False  # the workers are running this cycle's episodes already
             for cycle in range(config.cycles):
-                episodes = envs.receive() if ahead else _cycle_episodes(envs, agent, snapshot, config, noise, rng)
-                ahead = config.overlap_rollouts and cycle + 1 < config.cycles  # none across a test
-                if ahead:
-                    episodes = list(episodes)  # this cycle's all run before the next cycle's start
-                    envs.send(snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng)
+                running, ahead = ahead, config.overlap_rollouts and cycle + 1 < config.cycles  # none across a test
+                next_cycle = (snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng) if ahead else None
+                if running:
+                    episodes = envs.exchange(*next_cycle) if ahead else envs.receive()
+                else:
+                    episodes = list(_cycle_episodes(envs, agent, snapshot, config, noise, rng))
+                    if ahead:
+                        envs.send(*next_cycle)
                 for episode in episodes:
                     if buffer is None:
                         horizon = episode["action"].shape[1]
@@ -253,8 +256,7 @@ def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, 
             "expert": expert if config.demo_episodes else None, "history": list(history)}
     normalizers = {"obs_mean": agent.obs_norm.mean, "obs_std": agent.obs_norm.std,
                    "goal_mean": agent.goal_norm.mean, "goal_std": agent.goal_norm.std}
-    # a copy of the live actor: a policy is a snapshot, and sending one to a rollout worker moves its
-    # tensors to shared memory (torch's pickling), away from under the learner's arrays (agent.arrays)
+    # a copy of the live actor: a policy is a snapshot, and the learner's arrays change the actor in place
     return Policy(copy.deepcopy(agent.actor) if actor is None else actor, normalizers, meta)
 
 

@@ -43,6 +43,29 @@ def test_the_workers_run_the_episodes_the_learner_would_have_run_itself(point_po
     assert not np.array_equal(episodes[0]["action"], episodes[1]["action"])  # two episodes, not one twice
 
 
+def test_an_exchange_receives_and_starts_the_episodes_a_receive_then_a_send_would(point_policy):
+    """Whichever worker answers first, the episodes come back in the workers' order and the next ones
+    are drawn from the same seeds as by `receive` and then `send`."""
+    cycles = {}
+    for way in ("receive then send", "exchange"):
+        rng = np.random.default_rng(8)
+        workers = ProcessRollouts("test/PointReach-v0", {}, "point_env", 2)
+        try:
+            workers.send(point_policy, 3, 0.3, 0.2, rng)
+            if way == "exchange":
+                first = workers.exchange(point_policy, 3, 0.3, 0.2, rng)
+            else:
+                first = workers.receive()
+                workers.send(point_policy, 3, 0.3, 0.2, rng)
+            cycles[way] = first + workers.receive()
+        finally:
+            workers.close()
+    assert len(cycles["exchange"]) == 6
+    for got, wanted in zip(cycles["exchange"], cycles["receive then send"]):
+        np.testing.assert_array_equal(got["action"], wanted["action"])
+    assert not np.array_equal(cycles["exchange"][0]["action"], cycles["exchange"][3]["action"])
+
+
 def test_an_episode_is_recorded_as_a_batch_of_one_with_the_steps_numbers():
     """The point env ends after its 15 steps: every step's observation, goal and action in arrays
     of a leading axis of one, the info's numbers kept, and success as of the last step."""
@@ -70,12 +93,12 @@ def test_a_worker_that_cannot_make_its_env_is_one_clear_error_in_the_learner():
 
 def _training_events(monkeypatch, overlap: bool) -> list[str]:
     """What the learner does, in order, over one epoch of three cycles on two workers: 'send' and
-    'receive' of episodes, and 'update' (each cycle's updates once)."""
+    'receive' of episodes, 'exchange' (both at once), and 'update' (each cycle's updates once)."""
     from agent.her import DDPG
 
     events = []
     for owner, attribute, event in ((ProcessRollouts, "send", "send"), (ProcessRollouts, "receive", "receive"),
-                                    (DDPG, "update_targets", "update")):
+                                    (ProcessRollouts, "exchange", "exchange"), (DDPG, "update_targets", "update")):
         def logged(*args, event=event, method=getattr(owner, attribute), **kwargs):
             events.append(event)
             return method(*args, **kwargs)
@@ -90,7 +113,7 @@ def test_overlapped_rollouts_run_the_next_cycle_while_the_learner_updates(monkey
     assert _training_events(monkeypatch, overlap=False) == ["send", "receive", "update"] * 3 + ["send", "receive"]
     assert _training_events(monkeypatch, overlap=True) == [
         "send", "receive", "send", "update",  # the first cycle's episodes, then the second's start
-        "receive", "send", "update",
+        "exchange", "update",  # the second's episodes in, the third's started
         "receive", "update",  # the epoch's last cycle: nothing runs on into the test episodes
         "send", "receive"]
     with pytest.raises(InvalidValue, match="overlap_rollouts needs rollout workers"):
