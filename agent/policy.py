@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agent.arrays import act
 from agent.her import Actor
 from models.errors import InvalidValue
 
@@ -50,27 +51,24 @@ class Policy:
         self._obs_mean, self._obs_std = normalizers["obs_mean"], normalizers["obs_std"]
         self._goal_mean, self._goal_std = normalizers["goal_mean"], normalizers["goal_std"]
         self._clip_obs, self._clip_range = meta["clip_obs"], meta["clip_range"]
-        # the actor as numpy matrices: one small forward pass costs microseconds, not torch's overhead
-        self._layers = [(m.weight.detach().numpy().astype(np.float64), m.bias.detach().numpy().astype(np.float64))
-                        for m in actor.net if isinstance(m, torch.nn.Linear)]
+        # the actor's weights for agent.arrays.act: one small forward pass costs microseconds, not
+        # torch's overhead
+        linears = [m for m in actor.net if isinstance(m, torch.nn.Linear)]
+        self._weights = tuple(m.weight.detach().numpy().astype(np.float64) for m in linears)
+        self._biases = tuple(m.bias.detach().numpy().astype(np.float64) for m in linears)
 
     @property
     def env_id(self) -> str:
         return self.meta["env_id"]
 
-    def _normalise(self, values, mean, std) -> np.ndarray:
-        values = np.clip(np.asarray(values, dtype=np.float64), -self._clip_obs, self._clip_obs)
-        return np.clip((values - mean) / std, -self._clip_range, self._clip_range)
-
     def act(self, observation: dict) -> np.ndarray:
         """The action for a dict observation (or a vector env's batch of them), deterministic, no gradients."""
-        x = np.concatenate([self._normalise(observation["observation"], self._obs_mean, self._obs_std),
-                            self._normalise(observation["desired_goal"], self._goal_mean, self._goal_std)], axis=-1)
-        for i, (weight, bias) in enumerate(self._layers):
-            x = x @ weight.T + bias
-            if i < len(self._layers) - 1:
-                x = np.maximum(x, 0.0)
-        return np.tanh(x).astype(np.float32)
+        obs = np.asarray(observation["observation"], dtype=np.float64)
+        goal = np.asarray(observation["desired_goal"], dtype=np.float64)
+        rows = obs.shape[:-1]
+        action = act(self._weights, self._biases, obs.reshape(-1, obs.shape[-1]), goal.reshape(-1, goal.shape[-1]),
+                     self._obs_mean, self._obs_std, self._goal_mean, self._goal_std, self._clip_obs, self._clip_range)
+        return action.reshape(*rows, -1)
 
     def check_env(self, env) -> None:
         """Refuse an environment whose observation layout is not the one the policy was trained on."""
