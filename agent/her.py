@@ -42,7 +42,9 @@ class Normalizer:
 
     def __call__(self, values: np.ndarray) -> np.ndarray:
         values = np.clip(values, -self.clip_obs, self.clip_obs)
-        return np.clip((values - self.mean) / self.std, -self.clip_range, self.clip_range)
+        values -= self.mean
+        values /= self.std
+        return np.clip(values, -self.clip_range, self.clip_range, out=values)
 
     def state(self) -> dict[str, np.ndarray]:
         return {"mean": self.mean, "std": self.std}

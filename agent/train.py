@@ -209,7 +209,8 @@ def _cycle_batches(agent: DDPG, buffer: EpisodeBuffer, demo_buffer: EpisodeBuffe
     def drawn(source: EpisodeBuffer, size: int) -> tuple[dict, float]:
         sample = source.sample(size * config.batches, config.replay_k, compute_reward, rng, config.n_step,
                                config.gamma)
-        return {key: np.split(column, config.batches) for key, column in agent.arrays(sample).items()}, \
+        rows = [slice(i * size, (i + 1) * size) for i in range(config.batches)]
+        return {key: [column[part] for part in rows] for key, column in agent.arrays(sample).items()}, \
             float(sample["reward"].mean())
 
     parts, reward = drawn(buffer, config.batch_size)
