@@ -1,6 +1,6 @@
 """The learner's arithmetic, compiled with numba: a torch MLP's layers as arrays that share its
-parameters' memory, and DDPG's whole update on them (both networks' forward and backward passes,
-then Adam) as one compiled call.
+parameters' memory, and DDPG's whole update on them: both networks' forward and backward passes in
+one compiled call, then one Adam step a network.
 
 For networks this small (3 x 64 units, batches of 128) an update is mostly per-operation overhead:
 the same DDPG update cost 2.6-2.9 ms in torch, 1.6 ms as numpy calls, and compiled it leaves little

@@ -169,8 +169,8 @@ def _column(values) -> np.ndarray:
 
 
 class DDPG:
-    """DDPG's networks as torch modules (what a policy is made of), trained by numpy arithmetic on
-    their weights (agent.arrays)."""
+    """DDPG's networks as torch modules (what a policy is made of), trained by compiled arithmetic
+    on their weights (agent.arrays)."""
 
     def __init__(self, dims: dict[str, int], config: HerConfig):
         self.config = config
