@@ -68,7 +68,7 @@ class Adam:
 
     def next_step(self) -> tuple:
         """(values, grads, mean, mean_sq, step size, sqrt of the second moment's bias correction) of
-        the next step, as `adam` takes them."""
+        the next step, as `_adam` takes them."""
         self.steps += 1
         return (self.layers.values, self.layers.grads, self.mean, self.mean_sq,
                 self.lr / (1.0 - BETAS[0] ** self.steps), math.sqrt(1.0 - BETAS[1] ** self.steps))

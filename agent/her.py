@@ -41,7 +41,7 @@ class Normalizer:
         self.std = np.sqrt(np.maximum(self.std_floor ** 2, self.total_sq / self.count - self.mean ** 2))
 
     def __call__(self, values: np.ndarray) -> np.ndarray:
-        values = np.clip(values, -self.clip_obs, self.clip_obs)
+        values = np.clip(values, -self.clip_obs, self.clip_obs, dtype=np.float64)  # a new array, worked on in place
         values -= self.mean
         values /= self.std
         return np.clip(values, -self.clip_range, self.clip_range, out=values)
