@@ -5,8 +5,9 @@ noise, gripper open), move them there first, so the arm leaves the floor or the 
 turns. Align: turn joint 1 until the tool is in the lever's plane (|y_EF - y_lever| < 5 mm; slow
 within 5 cm) and joint 1 is on the lever's bearing, as every LeverPull episode starts. Run: the
 policy on the live lever reading, every action through the safety filter; a reading older than 0.5 s
-pauses it. Success (the lever within the threshold, held for `settle_time`, and the lever at rest): the
-bulb lights for 3 s while the arm lets go and retracts.
+pauses it. Once the lever has settled at its goal (models.task.Settled: in the band for the settle
+time, and at rest) the bulb lights for 3 s while the arm lets go and retracts. Whether the run
+succeeded is not AI control's to say: that is the task's rule on the lever as the run ends.
 Leaving FLIP_HAND suspends all of this at once; flipping again resumes where it stopped.
 An arm handed over with its tool behind joint 1's axis is refused: no motion through the safety
 filter's inner cylinder leads from there to the front (turning joint 1 keeps the tool behind the
@@ -15,21 +16,19 @@ axis; bringing it ahead moves it through the axis), so AI control holds and says
 
 from __future__ import annotations
 
-import collections
 import enum
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from hmi.operator import FASTEST, OperatorRates, operator_command
 from models import ArmState, Command, CommandSource, LeverReading, omx, task
-from safety.commands import FASTEST, OperatorRates, operator_command
 
 ALIGNED = 0.005  # m of |y_EF - y_lever| that counts as aligned
 PRECISION_RANGE = 0.05  # m: within this, align at the slow rate
 SLOW_SHARE = 0.2
 STALE_READING = 0.5  # s: an older lever reading pauses the agent
-RATE_WINDOW = 0.2  # s of lever readings its turning rate is taken over
 BULB_TIME = 3.0  # s the success bulb stays lit
 START_SPREAD = 1.0  # the trained starts: home plus this many sigmas of the training noise
 START_SPEED = 1.0  # rad/s of each joint on the way to a trained start
@@ -74,7 +73,7 @@ class AiConfig:
     """AI control's settings; the task's (period, action scales, start noise) are the ones the policy
     was trained with (models.task)."""
 
-    settle_time: float = 0.5  # s the lever must stay within the threshold to count as success
+    settle_time: float = task.SETTLE_TIME  # s the lever must stay in the band, at rest, before the arm lets go
     time_limit: float = task.TIME_LIMIT  # s the agent gets: one LeverPull episode
     period: float = task.CONTROL_PERIOD
     action_scale: float = task.ACTION_SCALE
@@ -96,11 +95,10 @@ class AiControl:
     def reset(self) -> None:
         self.phase = Phase.TO_START
         self.bulb_until = -math.inf
-        self.success = False
+        self.let_go = False  # the lever settled at its goal and the arm let go of it
         self._gripper = omx.GRIPPER_RANGE[1]
         self._started = 0.0
-        self._settled_since: float | None = None
-        self._lever_seen: collections.deque[LeverReading] = collections.deque()  # the readings of the last RATE_WINDOW
+        self._settled = task.Settled(settle_time=self.config.settle_time)
         self._phase_since = 0.0
         self._on_bearing_since: float | None = None  # when joint 1's set point reached the lever's bearing
         self._last_action: np.ndarray | None = None
@@ -183,8 +181,7 @@ class AiControl:
         if error < ALIGNED and self._on_bearing(state, bearing, now):
             self._enter(Phase.RUN, now)
             self._started = now
-            self._settled_since = None
-            self._lever_seen.clear()
+            self._settled.reset()
             if hasattr(self.agent, "reset"):
                 self.agent.reset(self._observe(state, reading, goal))
             return self._run(state, reading, goal, now)
@@ -226,29 +223,12 @@ class AiControl:
         tool = omx.forward_kinematics(state.q)[:3, 3]
         return task.observe(state, reading.angle, reading.position, tool, goal, self._reference)
 
-    def _lever_at_rest(self, reading: LeverReading) -> bool:
-        """The lever turned slower than task.SETTLED_RATE over the last RATE_WINDOW of readings (a window,
-        not one step, so that a sensor's count of jitter does not read as motion)."""
-        seen = self._lever_seen
-        if not seen or reading.timestamp > seen[-1].timestamp:
-            seen.append(reading)
-        while len(seen) > 1 and seen[1].timestamp <= reading.timestamp - RATE_WINDOW:
-            seen.popleft()
-        span = seen[-1].timestamp - seen[0].timestamp
-        return span >= RATE_WINDOW - 1e-9 and abs(seen[-1].angle - seen[0].angle) <= task.SETTLED_RATE * span
-
     def _run(self, state: ArmState, reading: LeverReading, goal: float, now: float) -> Command:
-        at_rest = self._lever_at_rest(reading)
-        if task.is_success(reading.angle, goal):
-            self._settled_since = now if self._settled_since is None else self._settled_since
-            held = now - self._settled_since >= self.config.settle_time - 1e-9
-            if held and at_rest:
-                self.success = True
-                self.bulb_until = now + BULB_TIME
-                self._enter(Phase.RELEASE, now)
-                return self._retract(state, now)
-        else:
-            self._settled_since = None
+        if self._settled.update(reading.angle, goal, reading.timestamp):
+            self.let_go = True
+            self.bulb_until = now + BULB_TIME
+            self._enter(Phase.RELEASE, now)
+            return self._retract(state, now)
         if now - self._started > self.config.time_limit:
             self._enter(Phase.TIMED_OUT, now)
             return self._hold(state)

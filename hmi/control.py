@@ -12,8 +12,8 @@ import numpy as np
 from hmi.camera import OPERATOR_FOCAL_SHARE
 from hmi.fsm import State
 from hmi.hand import Hand
+from hmi.operator import FASTEST, OperatorRates, operator_command
 from models import ArmState, Command, CommandSource, omx, task
-from safety.commands import FASTEST, OperatorRates, operator_command
 
 SLOW_SHARE = 0.2  # the slow states run at a fifth of the speed (8.33 -> 1.67 cm/s, 19.10 -> 3.82 deg/s)
 GRIP_WIDTH = -0.010  # m, the gripper's closed reference (Table 4.2: -1.0 cm)

@@ -1,5 +1,10 @@
 """`mimir report LOG --out DIR`: the thesis's chapter-5 figures (Figs. 5.5-5.8) and the safety
-filter's record, drawn from a run log, with one HTML page that shows them and the run's summary."""
+filter's record, drawn from a run log, with one HTML page that shows them and the run's summary.
+
+`summary(log)` is the one run summary: `mimir demo` prints it for the log it has just written, and
+`mimir report` shows it for any log, so the two never disagree. Success is the run log's `/outcome`
+record (the task's rule on the lever as the run ended); a log cut short before it has none and is
+judged by the same rule on its last lever reading."""
 
 from __future__ import annotations
 
@@ -11,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from hmi.loop import state_name, visited
-from hmi.runlog import TOPICS, read_log
+from hmi.runlog import OUTCOME_TOPIC, TOPICS, read_log
 from models import omx, task
 from models.errors import InvalidValue
 
@@ -19,7 +24,7 @@ FIGURES = {
     "path_3d.png": "End-effector path and the lever tip's path in 3D, coloured by time (Fig. 5.5)",
     "polar.png": "End-effector path in the XY plane and the lever in the XZ plane, polar, with the goal threshold (Fig. 5.6)",
     "pose_state.png": "End-effector pose and the state machine's state over time (Fig. 5.7)",
-    "lever.png": "Lever angle and position, measured and estimated; cumulative reward and success (Fig. 5.8)",
+    "lever.png": "Lever angle and position, measured and estimated; cumulative reward and the let-go (Fig. 5.8)",
     "safety.png": "The safety filter: clearance, interventions and backup plans over time",
 }
 
@@ -42,26 +47,49 @@ def load(path: Path) -> dict:
             if not isinstance(message, dict) or set(fields) - set(message):
                 raise InvalidValue(f"{path} is not a mimir run log: a {topic} message lacks "
                                    f"{', '.join(sorted(set(fields) - set(message or {})))}")
-    return {topic: log[topic][:ticks] for topic in TOPICS}
+    outcome = log.get(OUTCOME_TOPIC, [])
+    if outcome and not (isinstance(outcome[-1], dict) and set(OUTCOME_FIELDS) <= set(outcome[-1])):
+        raise InvalidValue(f"{path} is not a mimir run log: its {OUTCOME_TOPIC} record lacks {', '.join(OUTCOME_FIELDS)}")
+    return {**{topic: log[topic][:ticks] for topic in TOPICS}, OUTCOME_TOPIC: outcome[-1:]}
+
+
+OUTCOME_FIELDS = ("final_angle", "judged_on", "goal", "success")
+
+
+def outcome(log: dict) -> dict:
+    """The run's verdict: its /outcome record, or for a log cut short before one, the task's rule on
+    its last lever reading."""
+    if log[OUTCOME_TOPIC]:
+        return log[OUTCOME_TOPIC][0]
+    readings = [m["angle_measured"] for m in log["/lever"] if m["angle_measured"] is not None]
+    final, goal = (readings[-1] if readings else math.nan), log["/tick"][-1]["goal"]
+    return {"final_angle": final, "judged_on": "the last lever reading (the run was cut short)", "goal": goal,
+            "success": bool(task.is_success(final, goal)), "agent": None}
 
 
 def summary(log: dict) -> dict:
-    ticks, lever_messages = log["/tick"], log["/lever"]
-    angles = _series(lever_messages, "angle_measured")
-    states = visited(state_name(t["state"], t["ai_phase"]) for t in ticks)
-    safety = log["/safety"]
+    ticks, safety = log["/tick"], log["/safety"]
+    verdict = outcome(log)
+    final = verdict["final_angle"]
     clearance = _series(safety, "min_clearance")
+    solve_ms = _series(safety, "solve_time") * 1e3
     return {
-        "ticks": len(ticks),
-        "duration_s": round(ticks[-1]["time"] - ticks[0]["time"], 2),
-        "goal_deg": round(math.degrees(ticks[-1]["goal"]), 2),
-        "final_angle_deg": round(math.degrees(angles[-1]), 2) if np.isfinite(angles[-1]) else None,
-        "success": bool(ticks[-1]["success"]),
-        "states_visited": states,
+        "success": bool(verdict["success"]),
+        "goal_deg": round(math.degrees(verdict["goal"]), 2),
+        "final_angle_deg": round(math.degrees(final), 2) if final is not None and math.isfinite(final) else None,
+        "judged_on": verdict["judged_on"],
+        "agent": verdict.get("agent"),
+        "states_visited": visited(state_name(t["state"], t["ai_phase"]) for t in ticks),
+        "let_go": bool(any(t["let_go"] for t in ticks)),
+        "bulb_lit": bool(any(t["bulb"] for t in ticks)),
         "collision_ticks": int(sum(t["collisions"] > 0 for t in ticks)),
         "interventions": int(sum(s["intervened"] for s in safety)),
         "backup_used": int(sum(s["backup_used"] for s in safety)),
         "min_clearance_m": round(float(np.nanmin(clearance)), 4) if np.any(np.isfinite(clearance)) else None,
+        "ticks": len(ticks),
+        "duration_s": round(ticks[-1]["time"] - ticks[0]["time"] + task.CONTROL_PERIOD, 2),
+        "filter_ms_p50": round(float(np.nanpercentile(solve_ms, 50)), 3),
+        "filter_ms_p99": round(float(np.nanpercentile(solve_ms, 99)), 3),
     }
 
 
@@ -126,7 +154,7 @@ def draw(log: dict, out: Path) -> list[Path]:
     written.append(_save(fig, out / "pose_state.png"))
 
     reward = _series(log["/tick"], "reward")
-    success = np.array([m["success"] for m in log["/tick"]], dtype=float)
+    let_go = np.array([m["let_go"] for m in log["/tick"]], dtype=float)
     fig, axes = plt.subplots(2, 2, figsize=(11, 6), sharex=True)
     axes[0, 0].plot(t, np.degrees(measured), label="measured")
     axes[0, 0].plot(t, np.degrees(estimated), label="estimated")
@@ -140,8 +168,8 @@ def draw(log: dict, out: Path) -> list[Path]:
     axes[0, 1].legend(fontsize=8)
     axes[1, 0].plot(t, np.nancumsum(reward))
     axes[1, 0].set_ylabel("cumulative reward")
-    axes[1, 1].step(t, success, where="post")
-    axes[1, 1].set_ylabel("success")
+    axes[1, 1].step(t, let_go, where="post")
+    axes[1, 1].set_ylabel("let go at the goal")
     for axis in axes[1]:
         axis.set_xlabel("time (s)")
     if np.all(np.isnan(estimated)):

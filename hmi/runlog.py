@@ -1,5 +1,6 @@
 """The run log: every tick of the cooperation loop as MCAP records with JSON-schema messages, one
-topic per kind of record, which Foxglove opens as it is (File > Open local file).
+topic per kind of record, which Foxglove opens as it is (File > Open local file). As the run ends, one
+`/outcome` record: the lever's final angle, the goal and the task's verdict on them (models.task).
 
 The writer writes unchunked and uncompressed and flushes after every tick, so a killed process
 loses at most the tick it was writing; `read_log` reads a log with or without its footer and
@@ -33,7 +34,7 @@ _PAIR = {"type": ["array", "null"], "items": {"type": "string"}}
 _COMMAND = {"dq": _VECTOR, "gripper": _NUMBER, "source": _TEXT, "duration": _NUMBER}
 TOPICS = {
     "/tick": {"time": _NUMBER, "state": _TEXT, "gesture": _TEXT, "zone": _TEXT, "ai_phase": _TEXT, "goal": _NUMBER,
-              "bulb": _FLAG, "success": _FLAG, "reward": _NUMBER, "collisions": _NUMBER},
+              "bulb": _FLAG, "let_go": _FLAG, "reward": _NUMBER, "collisions": _NUMBER},
     "/command/nominal": _COMMAND,
     "/command/filtered": _COMMAND,
     "/safety": {"intervened": _FLAG, "delta_norm": _NUMBER, "min_clearance": _NUMBER, "closest_pair": _PAIR,
@@ -42,6 +43,9 @@ TOPICS = {
     "/lever": {"angle_measured": _NUMBER, "position_measured": _VECTOR, "angle_estimated": _NUMBER,
                "position_estimated": _VECTOR, "tip": _VECTOR, "age": _NUMBER},
 }
+OUTCOME_TOPIC = "/outcome"
+OUTCOME = {"time": _NUMBER, "final_angle": _NUMBER, "judged_on": _TEXT, "goal": _NUMBER, "success": _FLAG,
+           "agent": _TEXT}
 
 
 def _plain(value):
@@ -59,7 +63,7 @@ def _plain(value):
     return value
 
 
-def tick_messages(tick: Tick, success: bool, estimate=None) -> dict[str, dict]:
+def tick_messages(tick: Tick, let_go: bool, estimate=None) -> dict[str, dict]:
     """The records of one tick by topic. `estimate`: (angle, position) from a second lever source."""
     reading = tick.lever
     reward = None
@@ -69,7 +73,7 @@ def tick_messages(tick: Tick, success: bool, estimate=None) -> dict[str, dict]:
     report = tick.report
     return {
         "/tick": {"time": tick.time, "state": tick.state, "gesture": tick.gesture, "zone": tick.zone,
-                  "ai_phase": tick.ai_phase, "goal": tick.goal, "bulb": tick.bulb, "success": success,
+                  "ai_phase": tick.ai_phase, "goal": tick.goal, "bulb": tick.bulb, "let_go": let_go,
                   "reward": reward, "collisions": tick.collisions},
         "/command/nominal": command(tick.nominal),
         "/command/filtered": command(tick.safe),
@@ -100,7 +104,7 @@ class RunLog:
         self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE)
         self._writer.start(profile="", library="mimir")
         self._channels = {}
-        for topic, properties in TOPICS.items():
+        for topic, properties in {**TOPICS, OUTCOME_TOPIC: OUTCOME}.items():
             schema = {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties}
             schema_id = self._writer.register_schema(topic.strip("/").replace("/", "."), "jsonschema",
                                                      json.dumps(schema).encode())
@@ -108,13 +112,26 @@ class RunLog:
         self._file.flush()
         self._sequence = 0
 
-    def write(self, tick: Tick, success: bool = False, estimate=None) -> None:
+    def write(self, tick: Tick, let_go: bool = False, estimate=None) -> None:
+        """One tick; `let_go`: AI control has let go of a lever settled at its goal."""
         stamp = int(round(tick.time * 1e9))
-        for topic, message in tick_messages(tick, success, estimate).items():
-            data = json.dumps({k: _plain(v) for k, v in message.items()}, allow_nan=False).encode()
-            self._writer.add_message(self._channels[topic], stamp, data, stamp, self._sequence)
+        for topic, message in tick_messages(tick, let_go, estimate).items():
+            self._add(topic, message, stamp)
         self._sequence += 1
         self._file.flush()
+
+    def write_outcome(self, time: float, final_angle: float, judged_on: str, goal: float, agent: str) -> dict:
+        """The run's verdict, by the task's one success rule on the lever's final angle (judged on the
+        simulator's true angle, or on the sensor's last reading); the record written."""
+        outcome = {"time": time, "final_angle": final_angle, "judged_on": judged_on, "goal": goal,
+                   "success": bool(task.is_success(final_angle, goal)), "agent": agent}
+        self._add(OUTCOME_TOPIC, outcome, int(round(time * 1e9)))
+        self._file.flush()
+        return outcome
+
+    def _add(self, topic: str, message: dict, stamp: int) -> None:
+        data = json.dumps({k: _plain(v) for k, v in message.items()}, allow_nan=False).encode()
+        self._writer.add_message(self._channels[topic], stamp, data, stamp, self._sequence)
 
     def close(self) -> None:
         if not self._file.closed:

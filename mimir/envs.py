@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import gymnasium
 
+from mimir.recipe import ENV_ID
 from models import LeverSource
 from models.errors import InvalidValue
-from sim.lever_pull import LeverPullConfig, LeverPullEnv, read_toml
-
-ENV_ID = "mimir/LeverPull-v0"
+from sim.lever_pull import LeverPullConfig, LeverPullEnv
 
 
 def make_lever_pull(config: LeverPullConfig | None = None, render_mode: str | None = None,
@@ -36,18 +35,6 @@ def make_lever_pull(config: LeverPullConfig | None = None, render_mode: str | No
 
         env = SafetyFilterWrapper(env)
     return env
-
-
-def options_from_toml(path) -> dict:
-    """`make_lever_pull`'s keyword arguments from a TOML file's [lever_pull] table: the env's config,
-    and `safety_filter` (how the application composes the env) when the table says."""
-    table = read_toml(path).get("lever_pull", {})
-    if not isinstance(table, dict):
-        raise InvalidValue(f"{path}: [lever_pull] must be a table of LeverPull options, got {table!r}")
-    table, options = dict(table), {}
-    if "safety_filter" in table:
-        options["safety_filter"] = table.pop("safety_filter")
-    return {"config": LeverPullConfig.from_table(table, str(path)), **options}
 
 
 if ENV_ID not in gymnasium.registry:

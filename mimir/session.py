@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from hmi.ai import AiControl
-from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick, state_name, visited
+from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick
 from hmi.runlog import RunLog
 from mimir.rigs import Rig, open_rig
 from models import LeverSource, task
@@ -111,7 +111,7 @@ class Session:
         self.log_path = self.run_dir / "run.mcap"
         self.ticks: list[Tick] = []
         self.began = time.perf_counter()
-        self.final_angle = math.nan
+        self.outcome: dict | None = None  # the run's verdict, written into its log as it closes
         self._closed = False
         self.rig = open_rig(options)
         try:
@@ -142,7 +142,7 @@ class Session:
     def record(self, tick: Tick, estimate=None) -> Tick:
         """Log a tick the loop made (a benchmark times `loop.tick` alone, then records it)."""
         self.ticks.append(tick)
-        self.log.write(tick, self.loop.ai.success, estimate)
+        self.log.write(tick, self.loop.ai.let_go, estimate)
         return tick
 
     def close(self) -> None:
@@ -153,24 +153,31 @@ class Session:
             self.loop.stop()
         finally:
             try:
-                self.log.close()
+                if self.ticks:
+                    final, judged_on = self._final_angle()
+                    self.outcome = self.log.write_outcome(self.ticks[-1].time, final, judged_on, self.loop.goal,
+                                                          self.agent_name)
             finally:
-                self.final_angle = self._final_angle()
-                self.rig.close()
+                try:
+                    self.log.close()
+                finally:
+                    self.rig.close()
 
-    def _final_angle(self) -> float:
+    def _final_angle(self) -> tuple[float, str]:
         """The lever's true angle on the simulated rig; on the real one, its last reading."""
         if hasattr(self.rig.arm, "lever_angle"):
-            return float(self.rig.arm.lever_angle())
+            return float(self.rig.arm.lever_angle()), "the simulator's true lever angle"
         readings = [t.lever.angle for t in self.ticks if t.lever is not None]
-        return readings[-1] if readings else math.nan
+        return (readings[-1] if readings else math.nan), "the last lever reading"
 
     def summary(self) -> dict:
-        summary = summarise(self.ticks, self.options.goal_deg, self.final_angle, self.loop.ai.success,
-                            self.agent_name)
-        summary["wall_time_s"] = round(time.perf_counter() - self.began, 2)
-        summary["run_log"] = str(self.log_path)
-        return summary
+        """The run summary of its log (hmi.report.summary, as `mimir report` gives it), and the time it took."""
+        from hmi.report import load, summary
+
+        figures = summary(load(self.log_path))
+        figures["wall_time_s"] = round(time.perf_counter() - self.began, 2)
+        figures["run_log"] = str(self.log_path)
+        return figures
 
 
 def run_demo(options: SessionOptions, on_tick=None) -> dict:
@@ -181,24 +188,3 @@ def run_demo(options: SessionOptions, on_tick=None) -> dict:
             if on_tick:
                 on_tick(tick, frame)
     return session.summary()
-
-
-def summarise(ticks: list[Tick], goal_deg: float, final_angle: float, success: bool, agent_name: str) -> dict:
-    states = visited(state_name(t.state.value, t.ai_phase.value if t.ai_phase else None) for t in ticks)
-    latency = np.array([t.report.solve_time for t in ticks]) * 1e3
-    return {
-        "success": bool(success and task.is_success(final_angle, math.radians(goal_deg))),
-        "goal_deg": goal_deg,
-        "final_angle_deg": None if math.isnan(final_angle) else round(math.degrees(final_angle), 2),
-        "states_visited": states,
-        "collisions": int(sum(t.collisions > 0 for t in ticks)),
-        "interventions": int(sum(t.report.intervened for t in ticks)),
-        "backup_used": int(sum(t.report.backup_used for t in ticks)),
-        "min_clearance_m": round(float(min(t.report.min_clearance for t in ticks)), 4) if ticks else math.inf,
-        "bulb_lit": bool(any(t.bulb for t in ticks)),
-        "duration_s": round(ticks[-1].time - ticks[0].time + task.CONTROL_PERIOD, 2) if ticks else 0.0,
-        "ticks": len(ticks),
-        "filter_ms_p50": round(float(np.percentile(latency, 50)), 3) if ticks else 0.0,
-        "filter_ms_p99": round(float(np.percentile(latency, 99)), 3) if ticks else 0.0,
-        "agent": agent_name,
-    }

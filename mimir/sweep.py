@@ -15,15 +15,14 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+from mimir.recipe import her_config, read_recipe, training_settings
+from models.config import read_toml
 from models.errors import InvalidValue
 
 TARGET = 0.9
 
 
 def read_sweep(path: Path) -> dict:
-    from mimir.cli.learn import TRAINING_DEFAULTS, read_recipe
-    from sim.lever_pull import read_toml
-
     sweep = read_toml(path)
     unknown = set(sweep) - {"recipe", "seeds", "settings"}
     if unknown:
@@ -39,14 +38,12 @@ def read_sweep(path: Path) -> dict:
         raise InvalidValue(f"{path}: setting names must differ, got {names}")
     recipe_path = sweep.get("recipe")
     recipe = read_recipe(None if recipe_path is None else (path.parent / recipe_path))
-    training = {**TRAINING_DEFAULTS, **recipe.get("training", {})}
+    training = training_settings(recipe)
     return {"recipe": recipe, "training": training, "seeds": seeds, "settings": settings}
 
 
 def trials(sweep: dict) -> list[dict]:
     """Every (setting, seed): its name, HerConfig and env options."""
-    from agent.config import HerConfig
-
     made = []
     for setting in sweep["settings"]:
         unknown = set(setting) - {"name", "lever_pull", "her"}
@@ -54,10 +51,7 @@ def trials(sweep: dict) -> list[dict]:
             raise InvalidValue(f"setting {setting['name']!r}: unknown key(s) {sorted(unknown)}; give lever_pull and her")
         her = {**sweep["recipe"].get("her", {}), **setting.get("her", {})}
         env_kwargs = {**sweep["recipe"].get("lever_pull", {}), **setting.get("lever_pull", {})}
-        try:
-            base = HerConfig(**her)
-        except TypeError as error:
-            raise InvalidValue(f"setting {setting['name']!r}: [her] {error}") from None
+        base = her_config(her, f"setting {setting['name']!r}")
         for seed in sweep["seeds"]:
             made.append({"name": f"{setting['name']}-s{seed}", "config": replace(base, seed=seed), "env_kwargs": env_kwargs})
     return made

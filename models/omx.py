@@ -42,6 +42,7 @@ LOWER = np.array([scene.joint_spec(n).lower for n in scene.ARM_JOINTS])
 UPPER = np.array([scene.joint_spec(n).upper for n in scene.ARM_JOINTS])
 GRIPPER_RANGE = (scene.joint_spec("gripper_left").lower, scene.joint_spec("gripper_left").upper)
 HOME = np.array([0.0, -1.05, 0.35, 0.70])  # ROBOTIS teleop "home"; the thesis's second initial pose
+SERVO_SPEED = 4.8  # rad/s, the XM430's no-load speed in the ROBOTIS URDF (the filter's velocity limit too)
 
 # the original's workspace for the tool point (FACTS §7): below a ceiling, between two cylinders about
 # joint 1's axis; the safety filter keeps every command inside it

@@ -16,6 +16,8 @@ joint 1 stays where it is, aligned with the lever.
 
 from __future__ import annotations
 
+import collections
+
 import numpy as np
 
 from models import omx
@@ -29,6 +31,8 @@ ACTION_SCALE = 0.2  # rad of joint target per step at |action| = 1
 GRIPPER_ACTION_SCALE = 0.2  # share of the finger stroke per step at |action| = 1
 SUCCESS_THRESHOLD = 0.025  # rad: the lever is at its goal within this (thesis eq. 3.3)
 SETTLED_RATE = 0.04  # rad/s: a lever turning slower has come to rest; let go of faster, it runs on past its goal
+SETTLE_TIME = 0.5  # s the lever must stay in the band, and at rest, before the arm lets go of it
+RATE_WINDOW = 0.2  # s of readings the lever's turning rate is taken over
 # rad, sigma of the noise on joints 2-4 about home where episodes not begun on the lever start: AI
 # control brings the arm within it before the policy takes over
 HOME_NOISE = 0.2
@@ -83,9 +87,45 @@ def goal_error(achieved_goal, desired_goal) -> np.ndarray:
 
 
 def is_success(lever_angle, goal) -> np.ndarray | bool:
-    """The lever at its goal (thesis eq. 3.3), vectorised."""
+    """The one success rule, on the final state: the lever at its goal (thesis eq. 3.3), vectorised.
+    The env judges an episode by it at its last step, a session by it on the lever as the run ends
+    (written into its run log), and every benchmark and report reads one of those."""
     at_goal = np.abs(np.asarray(lever_angle, dtype=float) - np.asarray(goal, dtype=float)) <= SUCCESS_THRESHOLD
     return bool(at_goal) if at_goal.ndim == 0 else at_goal
+
+
+class Settled:
+    """When to let go of the lever: its angle in the band about the goal (SUCCESS_THRESHOLD unless
+    told) for `settle_time` in a row, and turning slower than SETTLED_RATE over the last RATE_WINDOW
+    of readings (a window, not one step, so that a sensor's count of jitter does not read as motion).
+    Feed it every reading with `update(angle, goal, timestamp)`; `reset()` for a new pull."""
+
+    def __init__(self, band: float = SUCCESS_THRESHOLD, settle_time: float = SETTLE_TIME):
+        self.band, self.settle_time = band, settle_time
+        self.reset()
+
+    def reset(self) -> None:
+        self._in_band_since: float | None = None
+        self._seen: collections.deque[tuple[float, float]] = collections.deque()  # (timestamp, angle)
+
+    def update(self, angle: float, goal: float, timestamp: float) -> bool:
+        """Whether the lever has now settled at its goal."""
+        at_rest = self._at_rest(angle, timestamp)
+        if abs(angle - goal) > self.band:
+            self._in_band_since = None
+            return False
+        if self._in_band_since is None:
+            self._in_band_since = timestamp
+        return timestamp - self._in_band_since >= self.settle_time - 1e-9 and at_rest
+
+    def _at_rest(self, angle: float, timestamp: float) -> bool:
+        seen = self._seen
+        if not seen or timestamp > seen[-1][0]:
+            seen.append((timestamp, angle))
+        while len(seen) > 1 and seen[1][0] <= timestamp - RATE_WINDOW:
+            seen.popleft()
+        span = seen[-1][0] - seen[0][0]
+        return span >= RATE_WINDOW - 1e-9 and abs(seen[-1][1] - seen[0][1]) <= SETTLED_RATE * span
 
 
 def reward(kind: str, achieved_goal, desired_goal, ee_lever_distance=None) -> np.ndarray:

@@ -56,7 +56,6 @@ import scipy.sparse as sparse
 from models import ArmState, Command, LeverReading, omx, scene, task
 from models.errors import InvalidValue, check_fields
 from safety import kernels
-from safety.commands import SERVO_SPEED
 from safety.model import Clearances, SafetyModel
 
 JOINTS = 4
@@ -81,7 +80,7 @@ class SafetyConfig:
     d_safe: float = 0.012
     influence: float = 0.08  # m: pairs farther than this are not constrained this step
     limit_margin: float = 0.03  # rad inside each joint limit
-    velocity_limit: float = SERVO_SPEED  # rad/s
+    velocity_limit: float = omx.SERVO_SPEED  # rad/s
     # rad/s^2: the XM430 reaches full speed within ~0.1 s; this leaves a stop from full speed
     # inside the default horizon at the 20 Hz agent rate and inside 0.25 s at 100 Hz
     acceleration_limit: float = 20.0
@@ -314,7 +313,7 @@ def agent_filter(lever_base_x: float, action_scale: float = task.ACTION_SCALE, p
                  solver: str = SafetyConfig.solver) -> SafetyFilter:
     """The filter for LeverPull's agent: joint 1 held, and no faster than the env moves its joint
     targets (action_scale a step), so the env's targets stay the set points the filter certified."""
-    config = SafetyConfig(velocity_limit=min(SERVO_SPEED, action_scale / period), solver=solver)
+    config = SafetyConfig(velocity_limit=min(omx.SERVO_SPEED, action_scale / period), solver=solver)
     return SafetyFilter(config, lever_base_x=lever_base_x, movable=(False, True, True, True))
 
 

@@ -27,9 +27,11 @@ TURN_RATE = 0.04  # rad of lever a step
 MAX_LEAD = 1.0  # rad the commanded handle angle may run past the goal to drag the lever there
 REACH_SPEED = 0.015  # m of tool path a step on the way to the handle
 REACH_TURN = 0.08  # rad of tool pitch a step on the way
-SETTLED = 0.3 * task.SUCCESS_THRESHOLD  # close enough to let go
-SETTLED_STEPS = 4
-SETTLED_DRIFT = task.SETTLED_RATE * task.CONTROL_PERIOD  # rad a step: a lever turning faster has not settled
+# the task's let-go rule (task.Settled) in a tighter band and a shorter time: the expert steers the lever
+# to the goal itself, so it can afford to wait for the middle of the band, where a lever that creeps on
+# after it is let go still ends inside it
+SETTLE_BAND = 0.3 * task.SUCCESS_THRESHOLD
+EXPERT_SETTLE_TIME = 0.15  # s
 ARRIVED = 0.03  # rad: joints this near their target count as there
 OPENED = CLAMPED_FINGERS + 0.01  # m: the fingers have let go of the handle
 EMPTY_GRIP = 0.004  # m the fingers close past the handle's sides when nothing is between them
@@ -55,14 +57,18 @@ class ScriptedExpert:
     expert and the env changes its action (a safety filter), report what was applied with
     `applied(action)`, so the expert's idea of the env's joint targets stays true."""
 
-    def __init__(self, env: LeverPullEnv | None = None, *, model=None, action_scale: float | None = None):
-        """For an env, or, driving a rig outside one, for the rig's MuJoCo model and LeverPull's action scale."""
+    def __init__(self, env: LeverPullEnv | None = None, *, model=None, action_scale: float | None = None,
+                 period: float = task.CONTROL_PERIOD):
+        """For an env, or, driving a rig outside one, for the rig's MuJoCo model, LeverPull's action
+        scale and the control period."""
         if env is not None:
-            model, action_scale = env.unwrapped.arm.model, env.unwrapped.config.action_scale
+            config = env.unwrapped.config
+            model, action_scale, period = env.unwrapped.arm.model, config.action_scale, config.control_period
         if model is None or action_scale is None:
             raise InvalidValue("ScriptedExpert needs an env, or the rig's model and the action scale")
         self.planner = GraspPlanner(model)
         self.scale = action_scale
+        self.period = period
         self.phase = Phase.REACH
 
     # --- what the expert sees -------------------------------------------------------------
@@ -79,11 +85,11 @@ class ScriptedExpert:
         self._pending: np.ndarray | None = None
         self._held_back = 0  # steps in a row the action was cut short (by a safety filter)
         self.counter = 0
-        self.settled = 0
+        self.settled = task.Settled(SETTLE_BAND, EXPERT_SETTLE_TIME)
+        self._steps = 0  # the expert's clock: steps of the control period
         self.grasp_pitch = 0.0
         self.grasp_angle = 0.0
         self.turn_command = self._lever_angle(obs)
-        self._last_angle = self.turn_command
         self.released_at = self.target  # where the gripper let go of the handle
         gripping = obs["observation"][0] < CLAMPED_FINGERS + 0.002
         self.phase = Phase.TURN if gripping else Phase.REACH
@@ -108,7 +114,7 @@ class ScriptedExpert:
         self._integrate_last_action()
         goal = float(obs["desired_goal"][0])
         angle = self._lever_angle(obs)
-        drift, self._last_angle = abs(angle - self._last_angle), angle
+        self._steps += 1
         gripper, wanted = 0.0, self.target
         if self.phase is Phase.REACH:
             gripper = 1.0
@@ -138,8 +144,7 @@ class ScriptedExpert:
                 self._enter(Phase.REACH)  # the fingers closed on nothing: the grasp missed, try again
                 return self._command(1.0, self.target)
             wanted = self._turn(angle, goal)
-            self.settled = self.settled + 1 if abs(angle - goal) < SETTLED and drift < SETTLED_DRIFT else 0
-            if self.settled >= SETTLED_STEPS:
+            if self.settled.update(angle, goal, self._steps * self.period):
                 self._enter(Phase.RELEASE)
         elif self.phase is Phase.RELEASE:
             gripper = 1.0  # the env may hold the gripper shut for a while: wait until it opens
@@ -158,6 +163,8 @@ class ScriptedExpert:
 
     def _enter(self, phase: Phase) -> None:
         self.phase, self.counter = phase, 0
+        if phase is Phase.TURN:
+            self.settled.reset()
 
     def _arrived(self, obs: dict, wanted: np.ndarray) -> bool:
         return bool(np.max(np.abs(self._joints(obs)[1:] - wanted[1:])) < ARRIVED)

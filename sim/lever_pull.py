@@ -13,8 +13,7 @@ means real success.
 from __future__ import annotations
 
 import math
-import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
@@ -22,6 +21,7 @@ import numpy as np
 from gymnasium import spaces
 
 from models import AGENT_LEVER_SOURCES, LeverReading, LeverSource, omx, scene, task
+from models.config import from_table, read_toml
 from models.errors import InvalidValue, check_fields
 from models.lever import CLAMPED_FINGERS, LEVER_RANGE
 from sim.arm import SimArm
@@ -80,52 +80,21 @@ class LeverPullConfig:
     @classmethod
     def from_toml(cls, path: str | Path) -> "LeverPullConfig":
         """Read the [lever_pull] table (and [lever_pull.estimate]) of a TOML file; absent keys keep
-        their defaults (sim/lever_pull.toml lists them all)."""
+        their defaults (`mimir options` lists them all)."""
         return cls.from_table(read_toml(path).get("lever_pull", {}), str(path))
 
     @classmethod
     def from_table(cls, table: dict, where: str = "config") -> "LeverPullConfig":
         """The config from a [lever_pull] table already read; `where` names it in errors."""
-        if not isinstance(table, dict):
-            raise InvalidValue(f"{where}: [lever_pull] must be a table of LeverPull options, got {table!r}")
         try:
-            return cls().with_overrides(**table)
+            return from_table(cls, table, "[lever_pull]")
         except InvalidValue as error:
             raise InvalidValue(f"{where}: {error}") from None
 
     def with_overrides(self, **overrides) -> "LeverPullConfig":
         """This config with `overrides`, as a TOML table or JSON gives them too: lists for the ranges,
         a table for `estimate`."""
-        known = {f.name for f in fields(self)}
-        unknown = set(overrides) - known
-        if unknown:
-            raise InvalidValue(f"unknown LeverPull option(s) {sorted(unknown)}; known: {sorted(known)}")
-        for key in ("goal_range", "lever_base_x_range"):
-            if isinstance(overrides.get(key), list):
-                overrides[key] = tuple(overrides[key])
-        if isinstance(overrides.get("estimate"), dict):
-            overrides["estimate"] = _estimate(overrides["estimate"])
-        return replace(self, **overrides)
-
-
-def _estimate(table: dict) -> EstimateNoise:
-    known = {f.name for f in fields(EstimateNoise)}
-    if set(table) - known:
-        raise InvalidValue(f"unknown [lever_pull.estimate] key(s) {sorted(set(table) - known)}; known: {sorted(known)}")
-    return EstimateNoise(**table)
-
-
-def read_toml(path: str | Path) -> dict:
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InvalidValue(f"config file {path} does not exist; give the path of a TOML file") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise InvalidValue(f"cannot read the config file {path} ({getattr(error, 'strerror', None) or error}); "
-                           f"give the path of a TOML file") from None
-    except tomllib.TOMLDecodeError as error:
-        raise InvalidValue(f"config file {path} is not valid TOML: {error}") from None
+        return from_table(type(self), overrides, "LeverPull option", base=self)
 
 
 def lever_sensor(config: LeverPullConfig) -> LeverSensor:

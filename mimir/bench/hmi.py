@@ -243,8 +243,8 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
                 collisions += tick.collisions > 0
                 if tick.state is State.AI_CONTROL and loop.ai.phase.value in ("done", "timed_out"):
                     break
-            results.append({"q": q.round(3).tolist(), "goal": goal, "success": loop.ai.success,
-                            "final_error_deg": abs(float(np.degrees(arm.lever_angle() - goal))),
-                            "collision_ticks": collisions, "phase": loop.ai.phase.value})
+        results.append({"q": q.round(3).tolist(), "goal": goal, "success": session.outcome["success"],
+                        "final_error_deg": abs(float(np.degrees(session.outcome["final_angle"] - goal))),
+                        "collision_ticks": collisions, "phase": loop.ai.phase.value})
     return {"poses": poses, "agent": agent_name, "run_logs": str(run_dir), "successes": int(sum(r["success"] for r in results)),
             "collision_ticks": int(sum(r["collision_ticks"] for r in results)), "results": results}

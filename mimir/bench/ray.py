@@ -15,8 +15,7 @@ import time
 import numpy as np
 
 from agent.her import HerConfig
-
-ENV_ID, ENV_MODULE = "mimir/LeverPull-v0", "mimir.envs"
+from mimir.recipe import ENV_ID, ENV_MODULE
 
 
 def _throughput(config: HerConfig, env_kwargs: dict, workers: int) -> dict:

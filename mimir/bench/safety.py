@@ -14,8 +14,8 @@ from typing import Callable
 
 import numpy as np
 
+from hmi.operator import FASTEST, OperatorRates, operator_command
 from models import omx, task
-from safety.commands import FASTEST, OperatorRates, operator_command
 from safety.filter import SafetyConfig
 from safety.model import SafetyModel
 from safety.wrapper import SafetyFilterWrapper

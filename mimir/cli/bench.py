@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from mimir.cli.common import count, path, positive_int, seed, write_json
-from mimir.cli.learn import add_training_options, her_config
+from mimir.cli.learn import add_training_options, resolve
 from mimir.session import AGENTS
 from models import AGENT_LEVER_SOURCES
 
@@ -121,10 +121,10 @@ def _rig(args: argparse.Namespace) -> int:
 
 def _expert(args: argparse.Namespace) -> int:
     from mimir.bench.expert import benchmark
-    from mimir.envs import options_from_toml
+    from mimir.recipe import lever_pull_options
     from sim.lever_pull import LeverPullConfig
 
-    config = options_from_toml(args.config)["config"] if args.config else LeverPullConfig()
+    config = lever_pull_options(args.config)["config"] if args.config else LeverPullConfig()
     if args.lever_source:
         config = config.with_overrides(lever_source=args.lever_source)
     goal = None if args.goal_deg is None else math.radians(args.goal_deg)
@@ -157,7 +157,7 @@ def _safety(args: argparse.Namespace) -> int:
 def _agent(args: argparse.Namespace) -> int:
     from mimir.bench.agent import LEARNERS, benchmark, format_table
     budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
-    config = her_config(args)  # resolves the recipe and the flags into args
+    config = resolve(args).her  # the recipe and the flags, resolved into args
     figures = benchmark(args.env, args.env_kwargs, args.env_module, config, args.target,
                         args.expert, progress=lambda line: print(line, file=sys.stderr, flush=True),
                         budget_s=budget_s, learners=LEARNERS if args.learner == "both" else (args.learner,))
@@ -217,7 +217,7 @@ def add_commands(commands) -> None:
     expert.add_argument("--episodes", type=positive_int, default=10)
     expert.add_argument("--goal-deg", type=float, help="goal lever angle in degrees (default: drawn at random)")
     expert.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
-    expert.add_argument("--config", type=path, help="TOML file with a [lever_pull] table (see sim/lever_pull.toml)")
+    expert.add_argument("--config", type=path, help="TOML file with a [lever_pull] table (`mimir options` lists its keys)")
     expert.add_argument("--lever-source", choices=AGENT_LEVER_SOURCES,
                         help="what the expert sees of the lever (default: the config's, measured)")
     expert.set_defaults(run=_expert)

@@ -5,22 +5,18 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
-from mimir.cli.common import add_fields, dataclass_from, env_options, path, positive_float, positive_int, seed, write_json
-from models.errors import InvalidValue
+from mimir.cli.common import add_fields, env_options, path, positive_float, positive_int, seed, write_json
+from mimir.recipe import ENV_MODULE, TRAINING_DEFAULTS, her_config, read_recipe, training_settings
 
-ENV_MODULE = "mimir.envs"  # registers mimir/LeverPull-v0
 HER_HELP = {"epochs": "training epochs", "cycles": "cycles an epoch", "seed": "the run's seed",
             "demo_episodes": "record N successful episodes of --expert first and learn from them too (DDPG + "
                              "HER + demonstrations, Nair et al. 2018; 0: the thesis's method)",
             "n_step": "rewards the critic's target sums before it bootstraps (1: the thesis's one-step target)",
             "target_updates": "the target networks' updates a cycle, spread over its batches (1: the thesis's, after the last)",
             "average_epochs": "test and save the actor averaged over the last N epochs' ends (0: as it stands)"}
-
-
-TRAINING_DEFAULTS = {"env": "mimir/LeverPull-v0", "env_module": ENV_MODULE, "expert": "sim.expert:ScriptedExpert"}
 
 
 def add_training_options(parser: argparse.ArgumentParser) -> None:
@@ -37,37 +33,17 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--expert", help="MODULE:NAME of the expert for --demos (default: LeverPull's scripted expert)")
 
 
-def read_recipe(path: Path | None) -> dict:
-    """A recipe's tables ({} without one): lever_pull (env options), her (HerConfig fields), training."""
-    if path is None:
-        return {}
-    from sim.lever_pull import read_toml
-
-    recipe = read_toml(path)
-    for name, table in recipe.items():
-        if name not in ("lever_pull", "her", "training") or not isinstance(table, dict):
-            raise InvalidValue(f"{path}: [{name}] is not a recipe table; a recipe has [lever_pull], [her] and "
-                               f"[training] tables")
-    unknown = set(recipe.get("training", {})) - set(TRAINING_DEFAULTS)
-    if unknown:
-        raise InvalidValue(f"{path}: unknown [training] key(s) {sorted(unknown)}; known: {sorted(TRAINING_DEFAULTS)}")
-    return recipe
-
-
 def resolve(args: argparse.Namespace) -> argparse.Namespace:
     """The training settings in force: dataclass defaults, then the recipe, then the flags given."""
     from agent.config import HerConfig
 
     recipe = read_recipe(args.recipe)
-    training = {**TRAINING_DEFAULTS, **recipe.get("training", {})}
+    training = training_settings(recipe)
     for name in TRAINING_DEFAULTS:
         if getattr(args, name) is None:
             setattr(args, name, training[name])
-    try:
-        args.her = dataclass_from(args, HerConfig, **{k: v for k, v in recipe.get("her", {}).items()
-                                                      if getattr(args, k, None) is None})
-    except TypeError as error:  # a key that is no HerConfig field
-        raise InvalidValue(f"{args.recipe}: [her] {error}") from None
+    flags = {f.name: getattr(args, f.name) for f in fields(HerConfig) if getattr(args, f.name, None) is not None}
+    args.her = her_config({**recipe.get("her", {}), **flags}, f"{args.recipe or 'the flags'}")
     args.env_kwargs = {**recipe.get("lever_pull", {}), **env_options(args.env_option)}
     args.recipe_settings = {"file": None if args.recipe is None else str(args.recipe), "env": args.env,
                             "env_module": args.env_module, "env_kwargs": args.env_kwargs, "her": asdict(args.her),
@@ -83,10 +59,6 @@ def _sweep(args: argparse.Namespace) -> int:
     print(f"wrote each trial's policy, JSON and PNG in {args.out}, the summary in {args.out / 'summary.json'}")
     write_json(args.json, results)
     return 0
-
-
-def her_config(args: argparse.Namespace):
-    return resolve(args).her
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -156,8 +128,19 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _options(args: argparse.Namespace) -> int:
+    from mimir.recipe import default_recipe
+
+    print(default_recipe(), end="")
+    return 0
+
+
 def add_commands(commands) -> None:
     from models import AGENT_LEVER_SOURCES
+
+    options_cmd = commands.add_parser("options", help="print a recipe holding every LeverPull option and HER "
+                                                      "setting with its default")
+    options_cmd.set_defaults(run=_options)
 
     train_cmd = commands.add_parser("train", help="train DDPG + HER on a goal environment")
     add_training_options(train_cmd)

@@ -47,8 +47,8 @@ def _demo(args: argparse.Namespace) -> int:
     print(f"  goal {summary['goal_deg']:+.1f} deg, {final}: "
           f"{'SUCCESS' if summary['success'] else 'FAILED'}; bulb {'lit' if summary['bulb_lit'] else 'never lit'}")
     print(f"  states: {' -> '.join(summary['states_visited'])}")
-    print(f"  {summary['duration_s']:.1f} s of rig time in {summary['wall_time_s']:.1f} s; collisions "
-          f"{summary['collisions']}; filter interventions {summary['interventions']} of {summary['ticks']} ticks, "
+    print(f"  {summary['duration_s']:.1f} s of rig time in {summary['wall_time_s']:.1f} s; collision ticks "
+          f"{summary['collision_ticks']}; filter interventions {summary['interventions']} of {summary['ticks']} ticks, "
           f"backup plan {summary['backup_used']}, closest approach {summary['min_clearance_m'] * 1e3:.1f} mm")
     log = Path(summary["run_log"])
     page = report(log, log.parent / "report")

@@ -10,7 +10,6 @@ from hmi.hand import Gesture, Hand, classify
 from hmi.synthetic import POSES, landmarks
 from hmi.zones import Zone, zone_centre, zone_of
 from models import ArmState, omx
-from safety.commands import SERVO_SPEED
 
 PERIOD = 0.05
 
@@ -102,7 +101,7 @@ def test_random_landmark_streams_stay_within_the_limits_and_losing_the_hand_stop
         zone = zone_of(hand.palm(), 640, 480) if hand is not None else None
         state = machine.step(classify(hand), zone, i * PERIOD, i * PERIOD)
         command = controller.command(state, _state(q), hand_distance(hand, 640, 480) if hand else None)
-        assert np.all(np.abs(command.dq) <= SERVO_SPEED * PERIOD)
+        assert np.all(np.abs(command.dq) <= omx.SERVO_SPEED * PERIOD)
         assert omx.GRIPPER_RANGE[0] <= command.gripper <= omx.GRIPPER_RANGE[1]
         if hand is None:
             assert state is State.STOP and np.all(command.dq == 0)

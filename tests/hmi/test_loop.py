@@ -50,7 +50,7 @@ def test_the_cooperation_challenge_succeeds_with_the_scripted_expert(tmp_path):
     summary = run_demo(SessionOptions(agent="expert", run_dir=tmp_path))
     assert summary["success"] and summary["bulb_lit"]
     assert abs(summary["final_angle_deg"] - summary["goal_deg"]) < 1.5
-    assert summary["collisions"] == 0
+    assert summary["collision_ticks"] == 0
     visited = summary["states_visited"]
     for state in ("tilt_down", "move_height", "turn_right", "ai_control:align", "ai_control:run",
                   "ai_control:retract", "ai_control:done"):
@@ -100,12 +100,12 @@ def test_a_lever_still_turning_through_its_goal_is_not_yet_a_success():
         control.command(state, LeverReading(angle, position, LeverSource.MEASURED, timestamp=now), goal, now)
         now, angle = now + control.period, angle + rate * control.period
     assert now > 1.5 * control.config.settle_time
-    assert control.phase is Phase.RUN and not control.success
+    assert control.phase is Phase.RUN and not control.let_go
     for _ in range(20):  # 1 s at rest, near the threshold's edge
         state = ArmState(q=omx.HOME.copy(), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=now)
         control.command(state, LeverReading(angle, position, LeverSource.MEASURED, timestamp=now), goal, now)
         now += control.period
-    assert control.success
+    assert control.let_go
 
 
 def test_no_lever_reading_holds_ai_control_before_it_starts():

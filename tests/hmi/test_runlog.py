@@ -9,10 +9,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
-from hmi.report import FIGURES, load, report
-from hmi.runlog import TOPICS, read_log, recover
+from hmi.report import FIGURES, load, report, summary
+from hmi.runlog import OUTCOME_TOPIC, TOPICS, read_log, recover
 from mimir.session import SessionOptions, run_demo
-from models import lever
 
 WRITER = """
 import sys
@@ -40,24 +39,43 @@ while True:
 """
 
 
-def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(tmp_path):
-    summary = run_demo(SessionOptions(agent="expert", run_dir=tmp_path))
-    log = read_log(tmp_path / "run.mcap")
-    assert set(log) == set(TOPICS)
-    assert all(len(messages) == summary["ticks"] for messages in log.values())
-    assert log["/tick"][-1]["success"] is True
+@pytest.fixture(scope="module")
+def expert_demo(tmp_path_factory):
+    """One demo with the scripted expert: (its summary, its run folder)."""
+    folder = tmp_path_factory.mktemp("demo")
+    return run_demo(SessionOptions(agent="expert", run_dir=folder)), folder
+
+
+def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(expert_demo, tmp_path):
+    demo, run_dir = expert_demo
+    log = read_log(run_dir / "run.mcap")
+    assert set(log) == set(TOPICS) | {OUTCOME_TOPIC}
+    assert all(len(log[topic]) == demo["ticks"] for topic in TOPICS)
+    assert log["/tick"][-1]["let_go"] is True
+    [outcome] = log[OUTCOME_TOPIC]
+    assert outcome["success"] and outcome["judged_on"] == "the simulator's true lever angle"
     states = [m["state"] for m in log["/tick"]]
     assert "ai_control" in states and "tilt_down" in states
-    page = report(tmp_path / "run.mcap", tmp_path / "report")
+    page = report(run_dir / "run.mcap", tmp_path / "report")
     for name in FIGURES:
         figure = tmp_path / "report" / name
         assert figure.read_bytes()[:4] == b"\x89PNG" and figure.stat().st_size > 10_000
         assert name in page.read_text()
     facts = json.loads((tmp_path / "report" / "summary.json").read_text())
-    assert facts["ticks"] == summary["ticks"] and facts["success"]
-    # the report has the potentiometer's last reading, the summary the simulator's true angle
-    count = math.degrees(lever.raw_to_angle(1) - lever.raw_to_angle(0))
-    assert abs(facts["final_angle_deg"] - summary["final_angle_deg"]) <= count
+    # one summary: the demo's is the report's of the same log, plus the time it took and where the log is
+    assert facts == {k: v for k, v in demo.items() if k not in ("wall_time_s", "run_log")}
+    assert facts["success"] and facts["final_angle_deg"] == round(math.degrees(outcome["final_angle"]), 2)
+
+
+def test_a_log_cut_short_is_judged_by_the_same_rule_on_its_last_reading(expert_demo):
+    log = load(expert_demo[1] / "run.mcap")
+    log[OUTCOME_TOPIC] = []  # as a killed run leaves it
+    cut = summary(log)
+    last = [m["angle_measured"] for m in log["/lever"]][-1]
+    assert cut["judged_on"].startswith("the last lever reading")
+    assert cut["final_angle_deg"] == round(math.degrees(last), 2) and cut["success"]
+    log["/lever"][-1] = {**log["/lever"][-1], "angle_measured": log["/tick"][-1]["goal"] + 0.05}
+    assert not summary(log)["success"]  # 0.05 rad off the goal: outside the band
 
 
 def test_a_killed_writer_loses_at_most_the_tick_it_was_writing(tmp_path):

@@ -35,3 +35,17 @@ def test_a_negative_count_is_refused_naming_its_flag(capsys):
             main(argv)
         assert stopped.value.code == 2
         assert flag in capsys.readouterr().err
+
+
+def test_options_prints_a_recipe_of_every_default(tmp_path, capsys):
+    from agent.config import HerConfig
+    from mimir.recipe import her_config, lever_pull_options, read_recipe, training_settings
+    from sim.lever_pull import LeverPullConfig
+
+    assert main(["options"]) == 0
+    path = tmp_path / "defaults.toml"
+    path.write_text(capsys.readouterr().out)
+    recipe = read_recipe(path)
+    assert lever_pull_options(path) == {"config": LeverPullConfig(), "safety_filter": False}
+    assert her_config(recipe["her"], str(path)) == HerConfig()
+    assert training_settings(recipe) == training_settings({})

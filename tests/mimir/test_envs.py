@@ -4,7 +4,8 @@ import gymnasium
 import numpy as np
 import pytest
 
-from mimir.envs import ENV_ID, make_lever_pull, options_from_toml
+from mimir.envs import ENV_ID, make_lever_pull
+from mimir.recipe import lever_pull_options
 from models.errors import InvalidValue
 from sim.lever_pull import LeverPullEnv
 
@@ -51,7 +52,7 @@ def test_gymnasium_makes_the_composed_env_and_sim_alone_refuses_the_vision_sourc
 def test_a_config_file_may_ask_for_the_safety_filter(tmp_path):
     path = tmp_path / "recipe.toml"
     path.write_text("[lever_pull]\nsafety_filter = true\nhome_noise = 0.1\n")
-    options = options_from_toml(path)
+    options = lever_pull_options(path)
     assert options["safety_filter"] is True and options["config"].home_noise == 0.1
 
 

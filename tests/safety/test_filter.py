@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hmi.operator import FASTEST, OperatorRates, operator_command
 from models import ArmState, Command, CommandSource, LeverReading, LeverSource, lever, omx, task
 from safety import SafetyConfig, SafetyFilter
-from safety.commands import FASTEST, OperatorRates, operator_command
 from safety.filter import QP_SOLVERS, SOLVER_SLACK, agent_filter
 
 PERIOD = 0.05

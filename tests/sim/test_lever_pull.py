@@ -2,7 +2,6 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import sim
 from models import lever, omx
 from sim.lever_pull import LeverPullConfig, LeverPullEnv
 
@@ -174,17 +173,21 @@ def test_config_defaults_follow_the_thesis():
     assert cfg.max_episode_steps * cfg.control_period == pytest.approx(20.0)
 
 
-def test_the_documented_config_file_holds_the_defaults():
-    from pathlib import Path
+def test_a_config_written_as_toml_reads_back_the_same(tmp_path):
+    from models.config import to_toml
+    from sim.lever_sources import EstimateNoise
 
-    documented = LeverPullConfig.from_toml(Path(sim.__file__).parent / "lever_pull.toml")
-    assert documented == LeverPullConfig()
+    changed = LeverPullConfig(goal_range=(-1.0, 0.5), reward="dense", grip_lock_steps=10,
+                              estimate=EstimateNoise(dropout=0.1))
+    path = tmp_path / "changed.toml"
+    path.write_text(to_toml(changed, "lever_pull"))
+    assert LeverPullConfig.from_toml(path) == changed != LeverPullConfig()
 
 
 @pytest.mark.parametrize("text, message", [
     ("[lever_pull]\nreward = 'shaped'\n", "reward"),
     ("[lever_pull]\ngrip_chance = -1\n", "grip_chance"),
-    ("[lever_pull]\nspeed = 3\n", "unknown LeverPull option"),
+    ("[lever_pull]\nspeed = 3\n", "unknown \\[lever_pull\\] key"),
     ("[lever_pull.estimate]\nblur = 3\n", "unknown \\[lever_pull.estimate\\]"),
     ("[lever_pull\n", "not valid TOML"),
 ])

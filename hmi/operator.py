@@ -1,5 +1,5 @@
 """The operator's requests as a joint `Command`, so one filter serves them all (the agent's actions
-become commands through the task contract, models.task).
+become commands through the task contract, models.task). AI control's retreat moves the same way.
 
 The operator's task-space rates (thesis Table 4.2: r, beta, z, tilt) become joint increments through
 the kinematics (FABRIK inverse kinematics of the moved tool pose).
@@ -25,8 +25,6 @@ class OperatorRates:
     tilt: float = 0.0
 
 
-SERVO_SPEED = 4.8  # rad/s, the XM430's no-load speed in the ROBOTIS URDF (the filter's velocity limit too)
-
 # thesis Table 4.2, the fast states; height: up to 0.035 m per 0.6 s path time (FACTS §5, §7)
 FASTEST = OperatorRates(radius=0.0833, bearing=math.radians(19.10), height=0.035 / 0.6, tilt=math.radians(14.32))
 
@@ -47,7 +45,7 @@ def operator_command(q: np.ndarray, rates: OperatorRates, gripper: float, durati
                        tool[2] + rates.height * duration])
     solved = omx.inverse_kinematics(target, omx.tool_pitch(q) + rates.tilt * duration, seed=q)
     fastest = float(np.max(np.abs(solved - q))) / duration
-    if fastest > SERVO_SPEED:
+    if fastest > omx.SERVO_SPEED:
         raise omx.UnreachableError(f"the moved pose needs a joint at {fastest:.1f} rad/s, beyond the servos' "
-                                   f"{SERVO_SPEED} rad/s")
+                                   f"{omx.SERVO_SPEED} rad/s")
     return Command(dq=solved - q, gripper=gripper, source=CommandSource.OPERATOR, duration=duration)
