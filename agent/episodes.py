@@ -15,6 +15,7 @@ import multiprocessing.connection
 import os
 import pickle
 import traceback
+from concurrent.futures import ProcessPoolExecutor
 from typing import Callable
 
 import gymnasium as gym
@@ -41,6 +42,15 @@ def import_env_module(module: str | None) -> None:
             importlib.import_module(module)
         except ImportError as error:
             raise InvalidValue(f"cannot import the environment module {module!r} ({error})") from None
+
+
+def in_processes(function: Callable, jobs: list[tuple]) -> list:
+    """function(*job) for each job, each in a process of its own (here when there is one job)."""
+    if len(jobs) == 1:
+        return [function(*jobs[0])]
+    # fork: the workers inherit the imported env module, as the rollout workers do
+    with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("fork")) as pool:
+        return list(pool.map(function, *zip(*jobs)))
 
 
 def make_env(env_id: str, env_kwargs: dict):

@@ -1,4 +1,6 @@
-"""DDPG + HER (Hindsight Experience Replay), readable top to bottom.
+"""DDPG + HER (Hindsight Experience Replay): the normaliser, the networks, the replay of whole
+episodes with hindsight relabelling, and the agent that updates them. The update's arithmetic is
+compiled in agent.arrays; the torch modules hold the weights it works on, and are what a policy saves.
 
 Works on any gymnasium goal environment with dict observations ("observation", "achieved_goal",
 "desired_goal") and a vectorised `compute_reward(achieved_goal, desired_goal, info)`. The defaults
@@ -8,6 +10,8 @@ the transitions and handed back to `compute_reward` as arrays (LeverPull's dense
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -19,6 +23,15 @@ from agent.config import HerConfig
 from models.errors import InvalidValue
 
 NETWORKS = ("actor", "critic", "actor_target", "critic_target")
+
+
+class UpdateStats(NamedTuple):
+    """What one update reports."""
+
+    critic_loss: float
+    actor_loss: float
+    mean_q: float
+    demo_kept: float  # share of the batch's demonstration actions the Q-filter kept (0 without demonstrations)
 
 
 class Normalizer:
@@ -202,20 +215,20 @@ class DDPG:
                 "action": np.asarray(batch["action"], dtype=np.float32),
                 "return": _column(batch["return"]), "discount": _column(batch["discount"])}
 
-    def update(self, batch: dict, demo: dict | None = None) -> tuple[float, float, float, float]:
+    def update(self, batch: dict, demo: dict | None = None) -> UpdateStats:
         """One gradient step of critic and actor on the sampled `batch` (and the demonstration batch
-        `demo`, if any); (critic loss, actor loss, mean Q, share of demo actions the Q-filter kept)."""
+        `demo`, if any)."""
         if demo is not None:
             batch = {key: np.concatenate([batch[key], demo[key]]) for key in batch}
         return self.step(self.arrays(batch), 0 if demo is None else len(demo["obs"]))
 
-    def step(self, batch: dict[str, np.ndarray], demos: int = 0) -> tuple[float, float, float, float]:
+    def step(self, batch: dict[str, np.ndarray], demos: int = 0) -> UpdateStats:
         """`update` on a batch already made into arrays, its last `demos` rows demonstrations. Both
         losses see the networks as they stand; then both take their Adam step (agent.arrays)."""
         cfg, nets = self.config, self.layers
-        return ddpg_step(nets["actor"], nets["critic"], nets["actor_target"], nets["critic_target"],
-                         (self.adam["actor"], self.adam["critic"]), batch, demos, cfg.clip_return, cfg.action_l2,
-                         cfg.bc_weight)
+        return UpdateStats(*ddpg_step(nets["actor"], nets["critic"], nets["actor_target"], nets["critic_target"],
+                                      (self.adam["actor"], self.adam["critic"]), batch, demos, cfg.clip_return,
+                                      cfg.action_l2, cfg.bc_weight))
 
     def training_state(self) -> dict:
         """Everything a resumed run needs: the four networks, the optimisers, the normalizers' sums."""

@@ -70,6 +70,12 @@ class Policy:
                      self._obs_mean, self._obs_std, self._goal_mean, self._goal_std, self._clip_obs, self._clip_range)
         return action.reshape(*rows, -1)
 
+    def reset(self, observation: dict) -> None:
+        """A policy keeps nothing between steps (models.Agent)."""
+
+    def applied(self, action: np.ndarray) -> None:
+        """A policy keeps no joint targets of its own: what a filter let through changes nothing in it."""
+
     def check_env(self, env) -> None:
         """Refuse an environment whose observation layout is not the one the policy was trained on."""
         theirs, ours = observation_layout(env), self.meta["layout"]

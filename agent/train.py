@@ -1,16 +1,14 @@
-"""Training and evaluation: rollouts in worker processes (both cores, agent.episodes), updates, test epochs."""
+"""Training: episodes from rollout workers (both cores, agent.episodes, or Ray), the cycle's updates,
+a test epoch (agent.evaluation), the training state saved after each so a run resumes where it stopped."""
 
 from __future__ import annotations
 
 import copy
-import importlib
 import json
 import math
-import multiprocessing
 import time
 from collections import deque
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -18,188 +16,181 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from agent.demonstrations import demonstrations
 from agent.episodes import ProcessRollouts, explore, import_env_module, make_env, rollout
+from agent.evaluation import evaluate_agent
 from agent.her import DDPG, EpisodeBuffer, HerConfig
-from agent.policy import Policy, average, observation_layout, wilson_interval
+from agent.policy import Policy, average, observation_layout
 from models.errors import InvalidValue
 
 
-def load_expert(spec: str) -> Callable:
-    """MODULE:NAME of an expert class or factory: called with an env, it gives an object with
-    `reset(observation)` and `act(observation) -> action` (sim.expert:ScriptedExpert for LeverPull)."""
-    module, _, name = spec.partition(":")
-    try:
-        return getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError, ValueError) as error:
-        raise InvalidValue(f"cannot load the expert {spec!r} ({error}); give MODULE:NAME, "
-                         f"e.g. sim.expert:ScriptedExpert") from None
+@dataclass(frozen=True)
+class TrainOptions:
+    """What one training run is: the env, the settings, and how it is stored, stopped and spread out."""
+
+    env_id: str
+    config: HerConfig
+    env_kwargs: dict = field(default_factory=dict)
+    env_module: str | None = None  # the module that registers env_id, imported first
+    # the whole training state (networks, optimisers, normalizers, replay buffer, random state, history)
+    # is written here after every epoch; `resume` continues from it up to config.epochs in all
+    state_dir: Path | None = None
+    resume: bool = False
+    expert: str | None = None  # MODULE:NAME recording config.demo_episodes first (agent.demonstrations)
+    until: float | None = None  # stop after the first epoch whose test success reaches it
+    budget_s: float = math.inf  # stop after the first epoch that ends past this much training time
+    # the episodes (training and test) on this many Ray actors (agent.ray_rollouts) of the cluster at
+    # ray_address, this process only learning; 0: this machine's rollout workers
+    ray_workers: int = 0
+    ray_address: str | None = None
 
 
-def demonstrations(env_id: str, env_kwargs: dict, expert: str, episodes: int, seed: int,
-                   env_module: str | None = None, workers: int = 1) -> list[dict]:
-    """`episodes` successful episodes of the expert (MODULE:NAME, see load_expert), recorded as
-    `rollout` records them, in `workers` processes at once; failed attempts are dropped (at most as
-    many again are tried). Worker w tries the seeds seed + w, seed + w + workers, ...: the same
-    demonstrations however the processes are scheduled."""
-    load_expert(expert)  # a bad name is one error here, not one per worker
-    quotas = [len(range(w, episodes, workers)) for w in range(workers)]
-    jobs = [(env_id, env_kwargs, env_module, expert, quota, seed + w, workers) for w, quota in enumerate(quotas) if quota]
-    found = _in_processes(_record_demonstrations, jobs)
-    kept = [episode for worker in found for episode in worker[0]]
-    if len(kept) < episodes:
-        tried = sum(worker[1] for worker in found)
-        raise InvalidValue(f"the expert succeeded in {len(kept)} of {tried} episodes, fewer than the "
-                           f"{episodes} demonstrations asked for; ask for fewer or use a better expert")
-    return kept
-
-
-def _in_processes(function: Callable, jobs: list[tuple]) -> list:
-    """function(*job) for each job, each in a process of its own (here when there is one job)."""
-    if len(jobs) == 1:
-        return [function(*jobs[0])]
-    # fork: the workers inherit the imported env module, as the rollout workers do
-    with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("fork")) as pool:
-        return list(pool.map(function, *zip(*jobs)))
-
-
-def _record_demonstrations(env_id: str, env_kwargs: dict, env_module: str | None, expert: str, quota: int,
-                           first_seed: int, seed_step: int) -> tuple[list[dict], int]:
-    """(up to `quota` successful episodes, attempts made) of one worker. An expert is told the action
-    a safety filter let through (info["safety_applied"]), so its idea of the joint targets stays true."""
-    import_env_module(env_module)
-    env = make_env(env_id, env_kwargs)
-    demonstrator = load_expert(expert)(env)
-    single = lambda obs: {k: v[0] for k, v in obs.items()}  # noqa: E731
-
-    def applied(info: dict) -> None:
-        if "safety_applied" in info and hasattr(demonstrator, "applied"):
-            demonstrator.applied(info["safety_applied"])
-    kept, attempt = [], 0
-    try:
-        while len(kept) < quota and attempt < 2 * quota:
-            episode = rollout(env, lambda obs: np.asarray(demonstrator.act(single(obs)))[None],
-                              seed=first_seed + seed_step * attempt, start=lambda obs: demonstrator.reset(single(obs)),
-                              on_step=applied)
-            attempt += 1
-            if episode["success"][0]:
-                kept.append(episode)
-    finally:
-        env.close()
-    return kept, attempt
-
-
-def train(env_id: str, config: HerConfig, env_kwargs: dict | None = None, env_module: str | None = None,
-          progress: Callable[[dict], None] | None = None,
-          on_epoch: Callable[[Policy, list[dict]], None] | None = None,
-          state_dir: Path | None = None, resume: bool = False, expert: str | None = None,
-          until: float | None = None, budget_s: float = math.inf, ray_workers: int = 0,
-          ray_address: str | None = None) -> tuple[Policy, list[dict]]:
-    """Train DDPG + HER; `on_epoch(policy, history)` runs after every test epoch (the CLI saves a
-    checkpoint there, so a stopped run keeps its latest policy). With `state_dir`, the whole
-    training state (networks, optimisers, normalizers, replay buffer, random state, history) is
-    written there after every epoch; `resume` continues from it up to `config.epochs` in all.
-    With `config.demo_episodes`, `expert` (MODULE:NAME, see load_expert) records them first; they
-    are recorded again, identically, on resume. With `until`, training stops after the first epoch
-    whose test success reaches it; with `budget_s`, after the first epoch that ends
-    past that much training time. Each epoch's record counts the training env steps so far. With
-    `ray_workers`, the episodes (training and test) run on that many Ray actors (agent.ray_rollouts)
-    on the cluster at `ray_address` and this process only learns."""
+def train(options: TrainOptions, progress: Callable[[dict], None] | None = None,
+          on_epoch: Callable[[Policy, list[dict]], None] | None = None) -> tuple[Policy, list[dict]]:
+    """Train DDPG + HER; `progress(record)` after every cycle and epoch, `on_epoch(policy, history)`
+    after every test epoch (the CLI saves a checkpoint there, so a stopped run keeps its latest
+    policy). Demonstrations are recorded again, identically, on resume. Each epoch's record counts
+    the training env steps so far."""
     # these networks are small: one thread is faster than two fighting the env workers for the cores
     torch.set_num_threads(1)
-    env_kwargs = dict(env_kwargs or {})
-    import_env_module(env_module)
-    probe = make_env(env_id, env_kwargs)
+    config = options.config
+    import_env_module(options.env_module)
+    probe = make_env(options.env_id, options.env_kwargs)
     layout = observation_layout(probe)
-    compute_reward = probe.unwrapped.compute_reward
     dims = {"observation": layout["observation"], "goal": layout["desired_goal"], "action": layout["action"]}
-    rng = np.random.default_rng(config.seed)
-    agent = DDPG(dims, config)
-    demo_buffer, recording_began = None, time.perf_counter()
-    if config.demo_episodes:
-        if not expert:
-            raise InvalidValue("demo_episodes needs an expert (MODULE:NAME, e.g. sim.expert:ScriptedExpert)")
-        demos = demonstrations(env_id, env_kwargs, expert, config.demo_episodes,
-                               seed=10_000_000 + 1000 * config.seed, env_module=env_module, workers=config.num_envs)
-        demo_buffer = EpisodeBuffer(len(demos), demos[0]["action"].shape[1], dims, list(demos[0]["info"]))
-        for episode in demos:
-            demo_buffer.store(episode)
-            agent.obs_norm.update(episode["obs"])
+    run = _Run(options, DDPG(dims, config), dims, layout, probe.unwrapped.compute_reward)
+    recording_began = time.perf_counter()
+    demo_buffer = _demonstration_buffer(run)
     recording = time.perf_counter() - recording_began  # counted in the training time
-    demo_rows = 0 if demo_buffer is None else config.demo_batch_size  # the last rows of each batch
-    if ray_workers:
-        if config.overlap_rollouts:
-            raise InvalidValue("overlap_rollouts runs on this machine's rollout workers, not on Ray's: leave it off "
-                               "with --ray (--no-overlap-rollouts)")
-        if config.episodes_per_cycle % ray_workers or config.test_episodes % ray_workers:
-            raise InvalidValue(f"episodes_per_cycle ({config.episodes_per_cycle}) and test_episodes "
-                               f"({config.test_episodes}) must be multiples of --workers ({ray_workers})")
-        from agent.ray_rollouts import RayRollouts  # the optional extra: only this mode needs Ray
-
-        envs = RayRollouts(env_id, env_kwargs, env_module, ray_workers, ray_address)
-    elif config.num_envs > 1:
-        envs = ProcessRollouts(env_id, env_kwargs, env_module, config.num_envs)
-    else:
-        envs = make_env(env_id, env_kwargs)
-    snapshot = lambda actor=None: _policy(agent, env_id, env_module, env_kwargs, layout, history, expert, actor)  # noqa: E731
-    kept = EpochActors(config.average_epochs)
-    buffer = None
-    history: list[dict] = []
-    first_epoch = 0
-    if resume:
-        if state_dir is None or not (Path(state_dir) / "progress.json").exists():
-            raise InvalidValue(f"nothing to resume in {state_dir}: train with a state folder first")
-        buffer, history, first_epoch = _load_state(Path(state_dir), agent, rng, config, dims, kept)
-    began = time.perf_counter() - (history[-1]["elapsed"] if history else recording)
+    envs = _rollout_workers(options)
+    if options.resume:
+        run.resume()
+    began = time.perf_counter() - (run.history[-1]["elapsed"] if run.history else recording)
     try:
-        for epoch in range(first_epoch, config.epochs):
-            noise = config.noise_eps / (epoch + 1)
-            stats = []
-            ahead = False  # the workers are running this cycle's episodes already
-            for cycle in range(config.cycles):
-                running, ahead = ahead, config.overlap_rollouts and cycle + 1 < config.cycles  # none across a test
-                next_cycle = (snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng) if ahead else None
-                if running:
-                    episodes = envs.exchange(*next_cycle) if ahead else envs.receive()
-                else:
-                    episodes = list(_cycle_episodes(envs, agent, snapshot, config, noise, rng))
-                    if ahead:
-                        envs.send(*next_cycle)
-                for episode in episodes:
-                    if buffer is None:
-                        horizon = episode["action"].shape[1]
-                        buffer = EpisodeBuffer(config.buffer_episodes, horizon, dims, list(episode["info"]))
-                    buffer.store(episode)
-                    agent.obs_norm.update(episode["obs"])
-                    agent.goal_norm.update(np.concatenate([episode["goal"].reshape(-1, dims["goal"]),
-                                                           episode["achieved"].reshape(-1, dims["goal"])]))
-                batches, reward = _cycle_batches(agent, buffer, demo_buffer, config, compute_reward, rng)
-                for update, batch in enumerate(batches):
-                    stats.append(agent.step(batch, demo_rows) + (reward,))
-                    if _targets_due(update, config):
-                        agent.update_targets()
-                if progress:
-                    progress({**(history[-1] if history else {}), "epoch": epoch + 1, "cycle": cycle + 1,
-                              "elapsed": time.perf_counter() - began})
-            kept.keep(agent.actor)
-            tested = kept.policy(snapshot)
-            success = evaluate_agent(envs, tested, config.test_episodes, rng)
-            history.append({"epoch": epoch + 1, "test_success": success,
-                            "mean_reward": float(np.mean([s[4] for s in stats])),
-                            "mean_q": float(np.mean([s[2] for s in stats])),
-                            "demo_kept": float(np.mean([s[3] for s in stats])),
-                            "env_steps": (epoch + 1) * config.cycles * config.episodes_per_cycle * buffer.horizon,
-                            "elapsed": time.perf_counter() - began})
+        for epoch in range(run.first_epoch, config.epochs):
+            stats, rewards = _epoch(run, envs, demo_buffer, epoch, progress, began)
+            run.kept.keep(run.agent.actor)
+            success = evaluate_agent(envs, run.kept.policy(run.snapshot), config.test_episodes, run.rng)
+            run.history.append({"epoch": epoch + 1, "test_success": success,
+                                "mean_reward": float(np.mean(rewards)),
+                                "mean_q": float(np.mean([s.mean_q for s in stats])),
+                                "demo_kept": float(np.mean([s.demo_kept for s in stats])),
+                                "env_steps": (epoch + 1) * config.cycles * config.episodes_per_cycle * run.buffer.horizon,
+                                "elapsed": time.perf_counter() - began})
             if progress:
-                progress(history[-1])
-            if state_dir is not None:
-                _save_state(Path(state_dir), agent, buffer, rng, history, kept)
+                progress(run.history[-1])
+            if options.state_dir is not None:
+                _save_state(Path(options.state_dir), run.agent, run.buffer, run.rng, run.history, run.kept)
             if on_epoch:
-                on_epoch(kept.policy(snapshot), history)
-            if (until is not None and success >= until) or history[-1]["elapsed"] > budget_s:
+                on_epoch(run.kept.policy(run.snapshot), run.history)
+            if (options.until is not None and success >= options.until) or run.history[-1]["elapsed"] > options.budget_s:
                 break
     finally:
         envs.close()
-    return kept.policy(snapshot), history
+    return run.kept.policy(run.snapshot), run.history
+
+
+class _Run:
+    """A training run's state as it goes: the agent, its replay buffer, random state, kept actors, history."""
+
+    def __init__(self, options: TrainOptions, agent: DDPG, dims: dict, layout: dict, compute_reward):
+        self.options, self.agent, self.dims, self.layout = options, agent, dims, layout
+        self.compute_reward = compute_reward
+        self.rng = np.random.default_rng(options.config.seed)
+        self.kept = EpochActors(options.config.average_epochs)
+        self.buffer: EpisodeBuffer | None = None
+        self.history: list[dict] = []
+        self.first_epoch = 0
+
+    def snapshot(self, actor: torch.nn.Module | None = None) -> Policy:
+        options = self.options
+        return _policy(self.agent, options.env_id, options.env_module, options.env_kwargs, self.layout, self.history,
+                       options.expert, actor)
+
+    def resume(self) -> None:
+        folder = self.options.state_dir
+        if folder is None or not (Path(folder) / "progress.json").exists():
+            raise InvalidValue(f"nothing to resume in {folder}: train with a state folder first")
+        self.buffer, self.history, self.first_epoch = _load_state(Path(folder), self.agent, self.rng,
+                                                                  self.options.config, self.dims, self.kept)
+
+    def store(self, episode: dict) -> None:
+        """An episode into the replay buffer (made on the first, for its horizon) and the normalisers."""
+        if self.buffer is None:
+            self.buffer = EpisodeBuffer(self.options.config.buffer_episodes, episode["action"].shape[1], self.dims,
+                                        list(episode["info"]))
+        self.buffer.store(episode)
+        goal_size = self.dims["goal"]
+        self.agent.obs_norm.update(episode["obs"])
+        self.agent.goal_norm.update(np.concatenate([episode["goal"].reshape(-1, goal_size),
+                                                    episode["achieved"].reshape(-1, goal_size)]))
+
+
+def _demonstration_buffer(run: _Run) -> EpisodeBuffer | None:
+    """The expert's demonstrations in their own buffer (and in the observation normaliser), if asked for."""
+    options, config = run.options, run.options.config
+    if not config.demo_episodes:
+        return None
+    if not options.expert:
+        raise InvalidValue("demo_episodes needs an expert (MODULE:NAME, e.g. sim.expert:ScriptedExpert)")
+    demos = demonstrations(options.env_id, options.env_kwargs, options.expert, config.demo_episodes,
+                           seed=10_000_000 + 1000 * config.seed, env_module=options.env_module, workers=config.num_envs)
+    buffer = EpisodeBuffer(len(demos), demos[0]["action"].shape[1], run.dims, list(demos[0]["info"]))
+    for episode in demos:
+        buffer.store(episode)
+        run.agent.obs_norm.update(episode["obs"])
+    return buffer
+
+
+def _rollout_workers(options: TrainOptions):
+    """Where the episodes run: Ray actors, this machine's worker processes, or an env in this process."""
+    config = options.config
+    if options.ray_workers:
+        workers = options.ray_workers
+        if config.overlap_rollouts:
+            raise InvalidValue("overlap_rollouts runs on this machine's rollout workers, not on Ray's: leave it off "
+                               "with --ray (--no-overlap-rollouts)")
+        if config.episodes_per_cycle % workers or config.test_episodes % workers:
+            raise InvalidValue(f"episodes_per_cycle ({config.episodes_per_cycle}) and test_episodes "
+                               f"({config.test_episodes}) must be multiples of --workers ({workers})")
+        from agent.ray_rollouts import RayRollouts  # the optional extra: only this mode needs Ray
+
+        return RayRollouts(options.env_id, options.env_kwargs, options.env_module, workers, options.ray_address)
+    if config.num_envs > 1:
+        return ProcessRollouts(options.env_id, options.env_kwargs, options.env_module, config.num_envs)
+    return make_env(options.env_id, options.env_kwargs)
+
+
+def _epoch(run: _Run, envs, demo_buffer: EpisodeBuffer | None, epoch: int, progress, began: float):
+    """One epoch's cycles: episodes in, then the cycle's updates; (each update's stats, each cycle's
+    mean sampled reward). With overlapped rollouts the workers run the next cycle's episodes during
+    this cycle's updates, with the policy from before them (never across a test epoch)."""
+    config, agent, rng = run.options.config, run.agent, run.rng
+    noise = config.noise_eps / (epoch + 1)
+    demo_rows = 0 if demo_buffer is None else config.demo_batch_size  # the last rows of each batch
+    stats, rewards = [], []
+    ahead = False  # the workers are running this cycle's episodes already
+    for cycle in range(config.cycles):
+        running, ahead = ahead, config.overlap_rollouts and cycle + 1 < config.cycles
+        next_cycle = (run.snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng) if ahead else None
+        if running:
+            episodes = envs.exchange(*next_cycle) if ahead else envs.receive()
+        else:
+            episodes = list(_cycle_episodes(envs, agent, run.snapshot, config, noise, rng))
+            if ahead:
+                envs.send(*next_cycle)
+        for episode in episodes:
+            run.store(episode)
+        batches, reward = _cycle_batches(agent, run.buffer, demo_buffer, config, run.compute_reward, rng)
+        rewards.append(reward)
+        for update, batch in enumerate(batches):
+            stats.append(agent.step(batch, demo_rows))
+            if _targets_due(update, config):
+                agent.update_targets()
+        if progress:
+            progress({**(run.history[-1] if run.history else {}), "epoch": epoch + 1, "cycle": cycle + 1,
+                      "elapsed": time.perf_counter() - began})
+    return stats, rewards
 
 
 def _cycle_batches(agent: DDPG, buffer: EpisodeBuffer, demo_buffer: EpisodeBuffer | None, config: HerConfig,
@@ -297,62 +288,6 @@ def _cycle_episodes(envs, agent: DDPG, snapshot: Callable[[], Policy], config: H
         return
     for _ in range(config.episodes_per_cycle):
         yield rollout(envs, explore(agent, rng, noise, config.random_eps), seed=int(rng.integers(2 ** 31)))
-
-
-def evaluate_agent(envs, policy: Policy, episodes: int, rng: np.random.Generator) -> float:
-    """The policy's test success, without exploration, in the training's envs or rollout workers."""
-    if not isinstance(envs, gym.Env):
-        return float(np.mean([e["success"] for e in envs.episodes(policy, episodes, 0.0, 0.0, rng)]))
-    return float(np.mean([rollout(envs, explore(policy, rng), seed=int(rng.integers(2 ** 31)))["success"][0]
-                          for _ in range(episodes)]))
-
-
-def evaluate(policy: Policy, episodes: int, seed: int = 0, env_kwargs: dict | None = None,
-             env_module: str | None = None, workers: int = 1) -> dict:
-    """Success over `episodes` episodes of the policy's own environment (options may be overridden),
-    episode i from seed + i, in `workers` processes at once (the same figure however many). Only
-    `env_module` is imported, never a module the policy's file names: a file is data."""
-    import_env_module(env_module)
-    overrides = env_kwargs or {}
-    parts = [range(seed + w, seed + episodes, workers) for w in range(min(workers, episodes))]
-    successes = sum(_in_processes(_successes, [(policy, overrides, part) for part in parts]))
-    low, high = wilson_interval(successes, episodes)
-    return {"env_id": policy.env_id, "env_kwargs": policy_env_kwargs(policy, overrides), "episodes": episodes,
-            "successes": successes, "success_rate": successes / episodes, "ci95": [low, high], "seed": seed}
-
-
-def policy_env_kwargs(policy: Policy, overrides: dict | None = None) -> dict:
-    """The options of the environment the policy was trained in, `overrides` over them."""
-    return {**policy.meta.get("env_kwargs", {}), **(overrides or {})}
-
-
-def policy_env(policy: Policy, overrides: dict | None = None):
-    """The environment the policy was trained in (options may be overridden; its module imported),
-    checked against the policy's observation layout."""
-    env = make_env(policy.env_id, policy_env_kwargs(policy, overrides))
-    try:
-        policy.check_env(env)
-    except InvalidValue:
-        env.close()
-        raise
-    return env
-
-
-def _successes(policy: Policy, overrides: dict, seeds: range) -> int:
-    """How many of the episodes from these seeds the policy ends at its goal (its env module imported)."""
-    env = policy_env(policy, overrides)
-    successes = 0
-    try:
-        for seed in seeds:
-            obs, info = env.reset(seed=seed)
-            done = False
-            while not done:
-                obs, _, terminated, truncated, info = env.step(policy.act(obs))
-                done = terminated or truncated
-            successes += bool(info.get("is_success", False))
-    finally:
-        env.close()
-    return successes
 
 
 def plot_history(history: list[dict], path) -> None:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hmi.operator import FASTEST, OperatorRates, operator_command
-from models import ArmState, Command, CommandSource, LeverReading, omx, task
+from models import Agent, ArmState, Command, CommandSource, LeverReading, omx, task
 
 ALIGNED = 0.005  # m of |y_EF - y_lever| that counts as aligned
 PRECISION_RANGE = 0.05  # m: within this, align at the slow rate
@@ -85,7 +85,7 @@ class AiControl:
     """One tick at a time: `command(state, reading, goal, now) -> Command` (nominal; the loop filters
     it and reports the filtered one back with `applied`)."""
 
-    def __init__(self, agent, config: AiConfig | None = None):
+    def __init__(self, agent: Agent, config: AiConfig | None = None):
         self.agent = agent
         self.config = config or AiConfig()
         self.period = self.config.period
@@ -141,7 +141,7 @@ class AiControl:
 
     def applied(self, command: Command) -> None:
         """The filtered command that went to the arm, so the agent's idea of its targets stays true."""
-        if self._last_action is not None and hasattr(self.agent, "applied"):
+        if self._last_action is not None:
             self.agent.applied(task.command_to_action(command, float(self._last_action[0]), self.config.action_scale))
 
     # --- phases --------------------------------------------------------------------------------
@@ -182,8 +182,7 @@ class AiControl:
             self._enter(Phase.RUN, now)
             self._started = now
             self._settled.reset()
-            if hasattr(self.agent, "reset"):
-                self.agent.reset(self._observe(state, reading, goal))
+            self.agent.reset(self._observe(state, reading, goal))
             return self._run(state, reading, goal, now)
         rate = FASTEST.bearing * (SLOW_SHARE if error < PRECISION_RANGE else 1.0)
         step = float(np.clip(bearing - self._reference[0], -rate * self.period, rate * self.period))

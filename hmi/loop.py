@@ -81,12 +81,16 @@ class LoopSettings:
 class CooperationLoop:
     def __init__(self, arm: Arm, read_lever: Callable[[], LeverReading | None], ai: AiControl,
                  safety: SafetyFilter, agent_safety: SafetyFilter, clock: Callable[[], float],
-                 wait: Callable[[float], None], settings: LoopSettings | None = None, goal: float = 0.0):
+                 wait: Callable[[float], None], settings: LoopSettings | None = None, goal: float = 0.0,
+                 collisions: Callable[[], int] | None = None):
+        """`collisions`: how many of the arm's parts touch what they may not (a simulated rig knows; none
+        on the real one)."""
         if agent_safety.movable[0]:
             raise InvalidValue("the agent's safety filter must hold joint 1: SafetyFilter(movable=(False, True, True, True))")
         self.arm, self.read_lever, self.ai = arm, read_lever, ai
         self.safety, self.agent_safety = safety, agent_safety
         self.clock, self.wait = clock, wait
+        self.collisions = collisions or (lambda: 0)
         self.settings = settings or LoopSettings()
         self.fsm = StateMachine(self.settings.fsm)
         self.controller = MotionController(period=self.settings.period, gripper=arm.state().gripper)
@@ -137,7 +141,7 @@ class CooperationLoop:
             self.ai.applied(safe)
         tool = omx.forward_kinematics(arm.q)[:3, 3]
         self.wait(self.settings.period)
-        collisions = len(self.arm.collisions()) if hasattr(self.arm, "collisions") else 0
+        collisions = self.collisions()
         return Tick(time=now, state=state, gesture=gesture, zone=zone, nominal=nominal, safe=safe, report=report,
                     arm=arm, tool=tool, lever=reading, goal=self.goal,
                     ai_phase=self.ai.phase if state is State.AI_CONTROL else None, bulb=self.ai.bulb(now),

@@ -9,7 +9,7 @@ from typing import Callable
 
 import numpy as np
 
-from models import Arm, LeverReading, LeverSource, omx, scene
+from models import Arm, LeverReading, LeverSource, SimulatedArm, omx, scene
 from models.errors import InvalidValue
 
 
@@ -22,6 +22,7 @@ class Rig:
     lever_x: float  # m, the lever hinge's x (the filter's model needs it)
     view: Callable[[], np.ndarray | None]  # an image of the rig for the panel (the simulator's), or None
     close: Callable[[], None]
+    simulated: SimulatedArm | None = None  # the same arm, on the simulated rig: what only a simulator knows
 
 
 def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASURED.value) -> Rig:
@@ -38,7 +39,7 @@ def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASUR
         camera = LeverCameraLever()
         read_lever = lambda: camera.read(arm, None)  # noqa: E731
     return Rig(arm, read_lever, lambda: arm.time, arm.advance,
-               float(arm.lever_base[0]), lambda: arm.render(scene.OPERATOR_CAMERA, 320, 240), arm.close)
+               float(arm.lever_base[0]), lambda: arm.render(scene.OPERATOR_CAMERA, 320, 240), arm.close, simulated=arm)
 
 
 class Pacer:

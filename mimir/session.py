@@ -10,6 +10,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -64,9 +65,9 @@ class SessionOptions:
             raise InvalidValue(f"goal {self.goal_deg} deg is not a number; give degrees within the lever's range")
 
 
-def make_agent(model, choice: str, policy_path: Path | None):
-    """The policy (shipped or given), or the scripted expert (planning with the rig's MuJoCo
-    `model`); returns (agent, its name)."""
+def make_agent(planning_model: Callable[[], object], choice: str, policy_path: Path | None):
+    """The policy (shipped or given), or the scripted expert (planning on the MuJoCo model
+    `planning_model()` gives, asked for only when the expert is chosen); returns (agent, its name)."""
     from agent.policy import SHIPPED, Policy, policy_files
     from sim.expert import ScriptedExpert
 
@@ -79,21 +80,22 @@ def make_agent(model, choice: str, policy_path: Path | None):
     # trained without it leans on motions the filter forbids (swats the lever; seen failing 6/6)
     if choice == "policy" or (policy is not None and policy.meta.get("env_kwargs", {}).get("safety_filter")):
         return policy, f"policy {path}"
-    return ScriptedExpert(model=model, action_scale=task.ACTION_SCALE), "scripted expert"
+    return ScriptedExpert(model=planning_model(), action_scale=task.ACTION_SCALE), "scripted expert"
 
 
 def build_loop(rig: Rig, agent: str = "auto", policy: Path | None = None) -> tuple[CooperationLoop, str]:
     """The cooperation loop on a rig, with the operator's filter and the agent's (the one LeverPull
     trains through: joint 1 held, no faster than its action scale)."""
-    from sim.arm import SimArm
+    from sim.arm import rig_model
 
-    model = getattr(rig.arm, "model", None) or SimArm().model  # the expert plans on the rig's model
-    actor, agent_name = make_agent(model, agent, policy)
+    # the expert plans on the simulated rig's own model; on the real rig, on the model of the rig file
+    actor, agent_name = make_agent(lambda: rig.simulated.model if rig.simulated else rig_model(), agent, policy)
     settings = LoopSettings()
     safety = SafetyFilter(lever_base_x=rig.lever_x)
     agent_safety = agent_filter(rig.lever_x, task.ACTION_SCALE, settings.period)
+    collisions = (lambda: len(rig.simulated.collisions())) if rig.simulated else None
     loop = CooperationLoop(rig.arm, rig.read_lever, AiControl(actor), safety, agent_safety,
-                           clock=rig.clock, wait=rig.wait, settings=settings)
+                           clock=rig.clock, wait=rig.wait, settings=settings, collisions=collisions)
     return loop, agent_name
 
 
@@ -165,8 +167,8 @@ class Session:
 
     def _final_angle(self) -> tuple[float, str]:
         """The lever's true angle on the simulated rig; on the real one, its last reading."""
-        if hasattr(self.rig.arm, "lever_angle"):
-            return float(self.rig.arm.lever_angle()), "the simulator's true lever angle"
+        if self.rig.simulated is not None:
+            return float(self.rig.simulated.lever_angle()), "the simulator's true lever angle"
         readings = [t.lever.angle for t in self.ticks if t.lever is not None]
         return (readings[-1] if readings else math.nan), "the last lever reading"
 

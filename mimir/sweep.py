@@ -60,7 +60,7 @@ def trials(sweep: dict) -> list[dict]:
 def run_trial(trial: dict, training: dict, out: Path) -> dict:
     """One trial, resumed from its state if it has one; its summary. Runs in a Ray task."""
     from agent.policy import policy_files
-    from agent.train import plot_history, train
+    from agent.train import TrainOptions, plot_history, train
 
     policy_path = out / trial["name"]
     weights, meta = policy_files(policy_path)
@@ -74,8 +74,9 @@ def run_trial(trial: dict, training: dict, out: Path) -> dict:
         policy.save(policy_path)
         plot_history(history, weights.with_suffix(".png"))
 
-    _, history = train(training["env"], trial["config"], trial["env_kwargs"], training["env_module"], None, checkpoint,
-                       state_dir=state, resume=(state / "progress.json").exists(), expert=training["expert"])
+    options = TrainOptions(training["env"], trial["config"], trial["env_kwargs"], training["env_module"], state_dir=state,
+                           resume=(state / "progress.json").exists(), expert=training["expert"])
+    _, history = train(options, on_epoch=checkpoint)
     return summarise(trial["name"], history)
 
 

@@ -40,6 +40,31 @@ class Arm(Protocol):
     def close(self) -> None: ...
 
 
+class SimulatedArm(Arm, Protocol):
+    """An arm in a simulator, which knows what no real rig can tell."""
+
+    model: object  # the MuJoCo model it simulates, which a planner (the scripted expert) plans on
+
+    def lever_angle(self) -> float:
+        """The lever's true angle (rad)."""
+
+    def collisions(self) -> list:
+        """The arm's parts touching what they may not, now."""
+
+
+class Agent(Protocol):
+    """What acts on the task's observations: a trained policy, the scripted expert, a benchmark's
+    stream. `reset(observation)` as an episode (or AI control's run) starts, `act(observation)` each
+    step, and `applied(action)` with the action a safety filter let through in its place: an agent
+    that keeps its own idea of the joint targets follows it, one that does not ignores it."""
+
+    def reset(self, observation: dict) -> None: ...
+
+    def act(self, observation: dict) -> np.ndarray: ...
+
+    def applied(self, action: np.ndarray) -> None: ...
+
+
 class LeverSource(str, enum.Enum):
     MEASURED = "measured"
     ESTIMATED = "estimated"

@@ -41,11 +41,16 @@ class _Profile:
         return self.start + (self.goal - self.start) * trapezoid_share((now - self.begin) / self.duration)
 
 
+def rig_model() -> mujoco.MjModel:
+    """The rig's MuJoCo model (models/rig.xml), for planning on it without simulating it."""
+    return mujoco.MjModel.from_xml_path(str(scene.RIG_XML))
+
+
 class SimArm:
     """The arm and lever in MuJoCo. Implements `models.Arm`; adds lever, contacts and cameras."""
 
     def __init__(self, lever_base_x: float | None = None):
-        self.model = mujoco.MjModel.from_xml_path(str(scene.RIG_XML))
+        self.model = rig_model()
         self.data = mujoco.MjData(self.model)
         self._arm_qpos = np.array([self.model.joint(n).qposadr[0] for n in scene.ARM_JOINTS])
         self._arm_dof = np.array([self.model.joint(n).dofadr[0] for n in scene.ARM_JOINTS])

@@ -20,7 +20,7 @@ import numpy as np
 
 from agent.episodes import import_env_module, make_env
 from agent.her import HerConfig
-from agent.train import train
+from agent.train import TrainOptions, train
 from models.errors import InvalidValue
 
 LEARNERS = ("mimir", "sb3")
@@ -30,8 +30,8 @@ def run_ours(env_id: str, env_kwargs: dict, env_module: str | None, config: HerC
              expert: str | None = None, progress: Callable[[str], None] | None = None,
              budget_s: float = math.inf) -> dict:
     began = time.perf_counter()
-    _, history = train(env_id, config, env_kwargs, env_module, expert=expert, until=target, budget_s=budget_s,
-                       on_epoch=lambda _, h: progress and progress(_epoch_line("mimir", h[-1])))
+    options = TrainOptions(env_id, config, env_kwargs, env_module, expert=expert, until=target, budget_s=budget_s)
+    _, history = train(options, on_epoch=lambda _, h: progress and progress(_epoch_line("mimir", h[-1])))
     return _result(history, target, time.perf_counter() - began)
 
 

@@ -19,10 +19,10 @@ from mimir.recipe import ENV_ID, ENV_MODULE
 
 
 def _throughput(config: HerConfig, env_kwargs: dict, workers: int) -> dict:
-    from agent.train import train
+    from agent.train import TrainOptions, train
 
     began = time.perf_counter()
-    policy, history = train(ENV_ID, config, env_kwargs, ENV_MODULE, ray_workers=workers)
+    policy, history = train(TrainOptions(ENV_ID, config, env_kwargs, ENV_MODULE, ray_workers=workers))
     record = history[-1]
     return {"workers": workers, "env_steps": record["env_steps"], "seconds": record["elapsed"],
             "env_steps_per_s": record["env_steps"] / record["elapsed"], "with_start_up_s": time.perf_counter() - began,

@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 
 from hmi.operator import FASTEST, OperatorRates, operator_command
-from models import omx, task
+from models import Agent, omx, task
 from safety.filter import SafetyConfig
 from safety.model import SafetyModel
 from safety.wrapper import SafetyFilterWrapper
@@ -29,40 +29,44 @@ SLOWEST_KEPT = 10  # slowest filter calls the report names
 
 @dataclass
 class Stream:
-    """A source of actions for one episode: `reset(env, obs)`, then `act(obs)`."""
+    """A source of actions for one episode: `make(env, rng)` gives its agent (models.Agent)."""
 
     name: str
-    make: Callable[[LeverPullEnv, np.random.Generator], Callable[[dict], np.ndarray]]
+    make: Callable[[LeverPullEnv, np.random.Generator], Agent]
     steps: int | None = None  # None: the env's episode length
     env_options: dict = field(default_factory=dict)  # LeverPull options, e.g. the lever source
 
 
-def _expert(env, rng):
-    expert = ScriptedExpert(env)
-    started = []
+class Acting:
+    """An agent of a function of the observation alone: nothing to reset, nothing to follow."""
 
-    def act(obs):
-        if not started:
-            expert.reset(obs)
-            started.append(True)
-        return expert.act(obs)
-    act.applied = expert.applied
-    return act
+    def __init__(self, act: Callable[[dict], np.ndarray]):
+        self.act = act
+
+    def reset(self, observation: dict) -> None:
+        pass
+
+    def applied(self, action: np.ndarray) -> None:
+        pass
+
+
+def _expert(env, rng):
+    return ScriptedExpert(env)
 
 
 def _policy(path: Path):
     from agent.policy import Policy
 
     policy = Policy.load(path)
-    return lambda env, rng: policy.act
+    return lambda env, rng: policy
 
 
 def _random(env, rng):
-    return lambda obs: rng.uniform(-1.0, 1.0, 4).astype(np.float32)
+    return Acting(lambda obs: rng.uniform(-1.0, 1.0, 4).astype(np.float32))
 
 
 def _constant(action):
-    return lambda env, rng: (lambda obs: np.asarray(action, dtype=np.float32))
+    return lambda env, rng: Acting(lambda obs: np.asarray(action, dtype=np.float32))
 
 
 def _toward(position, pitch):
@@ -74,7 +78,7 @@ def _toward(position, pitch):
             q = np.array([0.0, *obs["observation"][1:4]])
             return np.array([0.0, *np.clip((goal[1:] - q[1:]) / env.unwrapped.config.action_scale * 3, -1, 1)],
                             dtype=np.float32)
-        return act
+        return Acting(act)
     return make
 
 
@@ -105,7 +109,7 @@ def _operator(env, rng):
         except omx.UnreachableError:
             return np.zeros(4, dtype=np.float32)  # the motion controller refuses: hold
         return task.command_to_action(command, 0.0, env.unwrapped.config.action_scale)
-    return act
+    return Acting(act)
 
 
 def streams(policy: Path | None = None) -> list[Stream]:
@@ -138,21 +142,21 @@ def run_episode(stream: Stream, filtered: bool, seed: int, solver: str = SafetyC
     if filtered:
         env = SafetyFilterWrapper(env, solver)
     obs, info = env.reset(seed=seed)
-    act = stream.make(env, rng)
+    agent = stream.make(env, rng)
+    agent.reset(obs)
     arm = env.unwrapped.arm
     measure = SafetyModel(float(arm.lever_base[0]), influence=0.3)
     record = {"collision_steps": 0, "limit_violations": 0, "min_clearance": math.inf, "deltas": [],
               "backup_used": 0, "infeasible": 0, "latency": [], "step_time": []}
     truncated = False
     while not truncated:
-        action = np.asarray(act(obs), dtype=np.float32)
+        action = np.asarray(agent.act(obs), dtype=np.float32)
         began = time.perf_counter()
         obs, _, _, truncated, info = env.step(action)
         record["step_time"].append(time.perf_counter() - began)
         if filtered:
             report = env.report
-            if hasattr(act, "applied"):
-                act.applied(env.applied)
+            agent.applied(env.applied)
             record["deltas"].append(report.delta_norm)
             record["backup_used"] += report.backup_used
             record["infeasible"] += report.infeasible

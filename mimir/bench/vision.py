@@ -183,8 +183,8 @@ def _agent_on(source: str, policy):
             expert.reset(obs)
             return expert.act
         return env, expert_for
+    from agent.evaluation import policy_env
     from agent.policy import Policy
-    from agent.train import policy_env
     from mimir.envs import ENV_ID  # registers LeverPull
 
     loaded = Policy.load(policy)

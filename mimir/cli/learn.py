@@ -62,7 +62,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from agent.train import plot_history, train
+    from agent.train import TrainOptions, plot_history, train
 
     config = resolve(args).her
     budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
@@ -83,10 +83,10 @@ def _train(args: argparse.Namespace) -> int:
     state_dir = Path(str(args.out) + ".state")
     if config.demo_episodes:  # minutes of expert episodes before the first cycle: say so
         print(f"recording {config.demo_episodes} demonstrations of {args.expert} ...", file=sys.stderr, flush=True)
-    policy, history = train(args.env, config, args.env_kwargs, args.env_module, progress, checkpoint,
-                            state_dir=state_dir, resume=args.resume, expert=args.expert, until=args.until,
-                            budget_s=budget_s, ray_workers=args.workers if args.ray is not None else 0,
-                            ray_address=args.ray or None)
+    options = TrainOptions(args.env, config, args.env_kwargs, args.env_module, state_dir=state_dir, resume=args.resume,
+                           expert=args.expert, until=args.until, budget_s=budget_s,
+                           ray_workers=args.workers if args.ray is not None else 0, ray_address=args.ray or None)
+    policy, history = train(options, progress, checkpoint)
     print(file=sys.stderr)
     policy.meta["recipe"] = args.recipe_settings
     weights, meta = policy.save(args.out)
@@ -113,8 +113,8 @@ def _average(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from agent.evaluation import evaluate
     from agent.policy import Policy
-    from agent.train import evaluate
 
     policy = Policy.load(args.policy)
     overrides = env_options(args.env_option)

@@ -57,6 +57,9 @@ class StraightToGoal:
         offset = observation["desired_goal"] - observation["observation"]
         return np.clip(offset / 0.2, -1.0, 1.0)
 
+    def applied(self, action):
+        pass
+
 
 class StandStill(StraightToGoal):
     """An expert that never gets there."""

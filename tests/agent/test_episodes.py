@@ -12,14 +12,14 @@ import point_env  # noqa: E402, F401 - registers test/PointReach-v0
 
 from agent.episodes import ProcessRollouts, make_env, rollout, run_episodes  # noqa: E402
 from agent.her import HerConfig  # noqa: E402
-from agent.train import train  # noqa: E402
+from agent.train import TrainOptions, train  # noqa: E402
 from models.errors import InvalidValue  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def point_policy():
     config = HerConfig(epochs=1, cycles=1, batches=1, num_envs=1, test_episodes=1, buffer_episodes=10, seed=2)
-    policy, _ = train("test/PointReach-v0", config, env_module="point_env")
+    policy, _ = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
     return policy
 
 
@@ -105,7 +105,7 @@ def _training_events(monkeypatch, overlap: bool) -> list[str]:
         monkeypatch.setattr(owner, attribute, logged)
     config = HerConfig(epochs=1, cycles=3, batches=2, batch_size=16, num_envs=2, episodes_per_cycle=2,
                        test_episodes=2, buffer_episodes=20, seed=1, overlap_rollouts=overlap)
-    train("test/PointReach-v0", config, env_module="point_env")
+    train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
     return events
 
 
@@ -123,7 +123,7 @@ def test_overlapped_rollouts_run_the_next_cycle_while_the_learner_updates(monkey
 def test_training_with_overlapped_rollouts_still_learns():
     config = HerConfig(epochs=5, cycles=10, batches=30, batch_size=64, num_envs=2, episodes_per_cycle=2,
                        test_episodes=20, buffer_episodes=500, seed=5, overlap_rollouts=True)
-    _, history = train("test/PointReach-v0", config, env_module="point_env")
+    _, history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
     assert history[-1]["test_success"] >= 0.7
 
 

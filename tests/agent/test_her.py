@@ -9,9 +9,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # point_env, the tests' own goal environment
 
+from agent.evaluation import evaluate  # noqa: E402
 from agent.her import DDPG, NETWORKS, EpisodeBuffer, HerConfig, Normalizer  # noqa: E402
 from agent.policy import Policy, wilson_interval  # noqa: E402
-from agent.train import evaluate, train  # noqa: E402
+from agent.train import TrainOptions, train  # noqa: E402
 from sim.lever_pull import LeverPullEnv  # noqa: E402
 
 
@@ -104,8 +105,8 @@ def test_targets_are_clipped_to_the_return_range():
 def test_training_improves_on_a_generic_goal_environment(tmp_path):
     config = HerConfig(epochs=5, cycles=10, batches=30, batch_size=64, num_envs=1, episodes_per_cycle=2,
                        test_episodes=20, buffer_episodes=500, seed=7)
-    policy, history = train("test/PointReach-v0", config, env_module="point_env")
-    _, barely = train("test/PointReach-v0", replace(config, epochs=1, cycles=1, batches=1), env_module="point_env")
+    policy, history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
+    _, barely = train(TrainOptions("test/PointReach-v0", replace(config, epochs=1, cycles=1, batches=1), env_module="point_env"))
     # the last two epochs' mean: one epoch's 20 test episodes swing by 0.1-0.2 with the run's
     # floating-point arithmetic, which differs between machines
     late = np.mean([h["test_success"] for h in history[-2:]])
@@ -122,7 +123,7 @@ def test_training_improves_on_a_generic_goal_environment(tmp_path):
 
 def test_a_policy_refuses_an_environment_with_another_layout(tmp_path):
     config = HerConfig(epochs=1, cycles=1, batches=1, num_envs=1, test_episodes=1, buffer_episodes=10)
-    policy, _ = train("test/PointReach-v0", config, env_module="point_env")
+    policy, _ = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
     with pytest.raises(ValueError, match="observation: policy 2, environment 10"):
         policy.check_env(LeverPullEnv())
 
@@ -142,23 +143,23 @@ def test_wilson_interval():
 def test_a_resumed_run_continues_exactly_where_it_stopped(tmp_path, average_epochs):
     config = HerConfig(epochs=4, cycles=3, batches=5, num_envs=1, episodes_per_cycle=1, test_episodes=3,
                        buffer_episodes=50, seed=3, average_epochs=average_epochs)
-    straight, straight_history = train("test/PointReach-v0", config, env_module="point_env")
+    straight, straight_history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
     from dataclasses import replace
 
-    train("test/PointReach-v0", replace(config, epochs=2), env_module="point_env", state_dir=tmp_path / "state")
-    resumed, resumed_history = train("test/PointReach-v0", config, env_module="point_env",
-                                     state_dir=tmp_path / "state", resume=True)
+    train(TrainOptions("test/PointReach-v0", replace(config, epochs=2), env_module="point_env", state_dir=tmp_path / "state"))
+    resumed, resumed_history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env",
+                                                  state_dir=tmp_path / "state", resume=True))
     assert [h["test_success"] for h in resumed_history] == [h["test_success"] for h in straight_history]
     assert [h["epoch"] for h in resumed_history] == [1, 2, 3, 4]
     for a, b in zip(straight.actor.parameters(), resumed.actor.parameters()):
         assert torch.allclose(a, b, atol=1e-6)
     with pytest.raises(ValueError, match="nothing to resume"):
-        train("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "empty", resume=True)
+        train(TrainOptions("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "empty", resume=True))
     saved = torch.load(tmp_path / "state" / "agent.pt", weights_only=True)
     saved.pop("adam")  # as a state of torch's optimisers has it
     torch.save(saved, tmp_path / "state" / "agent.pt")
     with pytest.raises(ValueError, match="holds torch's optimisers"):
-        train("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "state", resume=True)
+        train(TrainOptions("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "state", resume=True))
 
 
 def _linear_in_action(critic: torch.nn.Module, inputs: int, slope: float) -> None:
@@ -199,7 +200,7 @@ def test_the_actor_imitates_demonstrations_only_where_the_critic_rates_them_high
 
 
 def test_demonstrations_keep_only_the_experts_successes():
-    from agent.train import demonstrations
+    from agent.demonstrations import demonstrations
 
     demos = demonstrations("test/PointReach-v0", {}, "point_env:StraightToGoal", episodes=5, seed=3)
     assert len(demos) == 5 and all(d["success"][0] == 1.0 for d in demos)
@@ -209,7 +210,7 @@ def test_demonstrations_keep_only_the_experts_successes():
 
 
 def test_demonstrations_in_two_processes_are_the_same_however_they_run():
-    from agent.train import demonstrations
+    from agent.demonstrations import demonstrations
 
     runs = [demonstrations("test/PointReach-v0", {}, "point_env:StraightToGoal", episodes=5, seed=3,
                            env_module="point_env", workers=2) for _ in range(2)]
@@ -224,13 +225,13 @@ def test_demonstrations_in_two_processes_are_the_same_however_they_run():
 def test_training_with_demonstrations_records_the_expert(tmp_path):
     config = HerConfig(epochs=1, cycles=3, batches=5, batch_size=32, num_envs=1, test_episodes=4,
                        buffer_episodes=50, demo_episodes=4, demo_batch_size=16, seed=2)
-    policy, history = train("test/PointReach-v0", config, env_module="point_env", expert="point_env:StraightToGoal")
+    policy, history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env", expert="point_env:StraightToGoal"))
     assert policy.meta["expert"] == "point_env:StraightToGoal" and policy.meta["config"]["demo_episodes"] == 4
     assert 0.0 <= history[-1]["demo_kept"] <= 1.0
     with pytest.raises(ValueError, match="demo_episodes needs an expert"):
-        train("test/PointReach-v0", config, env_module="point_env")
+        train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
     with pytest.raises(ValueError, match="cannot load the expert 'point_env:Nobody'"):
-        train("test/PointReach-v0", config, env_module="point_env", expert="point_env:Nobody")
+        train(TrainOptions("test/PointReach-v0", config, env_module="point_env", expert="point_env:Nobody"))
 
 
 def test_bench_agent_runs_both_learners_to_the_target_on_a_generic_env():
@@ -459,3 +460,27 @@ def test_the_numpy_update_gives_the_weights_autograd_and_torchs_adam_give(demos)
             torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-6)
     moved = sum(float((a - b).abs().sum()) for a, b in zip(agent.actor.state_dict().values(), nets[2].state_dict().values()))
     assert moved > 0.01  # the actor did learn away from its targets
+
+
+def test_the_torch_and_the_compiled_forward_passes_of_the_actor_agree():
+    """The learner acts through torch (DDPG.act), a saved policy through agent.arrays.act."""
+    config = HerConfig(hidden=32, layers=3, seed=5)
+    agent = DDPG({"observation": 10, "goal": 1, "action": 4}, config)
+    rng = np.random.default_rng(0)
+    agent.obs_norm.update(rng.normal(2.0, 3.0, (500, 10)))
+    agent.goal_norm.update(rng.normal(-1.0, 0.5, (500, 1)))
+    with torch.no_grad():
+        for parameter in agent.actor.parameters():  # weights large enough to drive tanh out of its linear part
+            parameter.normal_(0.0, 0.5)
+    normalizers = {"obs_mean": agent.obs_norm.mean, "obs_std": agent.obs_norm.std,
+                   "goal_mean": agent.goal_norm.mean, "goal_std": agent.goal_norm.std}
+    policy = Policy(copy.deepcopy(agent.actor), normalizers, {"clip_obs": config.clip_obs, "clip_range": config.clip_range})
+    obs, goal = rng.normal(2.0, 10.0, (256, 10)), rng.normal(-1.0, 2.0, (256, 1))
+    compiled = policy.act({"observation": obs, "desired_goal": goal})
+    inputs = np.concatenate([agent.obs_norm(obs), agent.goal_norm(goal)], axis=-1)
+    with torch.no_grad():  # the same arithmetic in the same precision: the two passes are one function
+        in_float64 = copy.deepcopy(agent.actor).double()(torch.from_numpy(inputs)).numpy()
+    assert np.abs(in_float64).max() > 0.99 and np.abs(in_float64).min() < 0.5  # saturated and linear actions
+    np.testing.assert_allclose(compiled, in_float64, atol=1e-6, rtol=0)
+    # the learner's own pass runs in float32: its rounding, at these large weights, stays below 1e-4
+    np.testing.assert_allclose(compiled, agent.act(obs, goal), atol=1e-4, rtol=0)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agent.her import HerConfig
-from agent.train import train
+from agent.train import TrainOptions, train
 
 TINY = HerConfig(epochs=1, cycles=3, batches=2, batch_size=16, test_episodes=2, hidden=16, layers=1, seed=3)
 ENV_KWARGS = {"max_episode_steps": 10}
@@ -48,7 +48,7 @@ def test_training_on_ray_workers_goes_on_when_one_is_killed(local_ray):
 
     import mimir.envs  # noqa: F401  registers the env in this process; the workers import it themselves
 
-    policy, history = train("mimir/LeverPull-v0", TINY, ENV_KWARGS, "mimir.envs", progress, ray_workers=2)
+    policy, history = train(TrainOptions("mimir/LeverPull-v0", TINY, ENV_KWARGS, "mimir.envs", ray_workers=2), progress=progress)
     assert killed and len(history) == 1
     assert history[0]["env_steps"] == TINY.cycles * TINY.episodes_per_cycle * ENV_KWARGS["max_episode_steps"]
     assert 0.0 <= history[0]["test_success"] <= 1.0 and np.isfinite(history[0]["mean_q"])
@@ -63,7 +63,7 @@ def test_episodes_that_the_workers_cannot_share_evenly_are_refused():
     odd = HerConfig(epochs=1, cycles=1, episodes_per_cycle=3, num_envs=1, batches=1, test_episodes=2, hidden=8,
                     layers=1)
     with pytest.raises(InvalidValue, match="multiples of --workers"):
-        train("mimir/LeverPull-v0", odd, ENV_KWARGS, "mimir.envs", ray_workers=2)
+        train(TrainOptions("mimir/LeverPull-v0", odd, ENV_KWARGS, "mimir.envs", ray_workers=2))
 
 
 def test_a_sweep_trains_every_trial_on_ray_and_a_second_run_reads_the_done_ones_back(local_ray, tmp_path):

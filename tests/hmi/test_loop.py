@@ -25,6 +25,9 @@ class Recorder:
         self.acted += 1
         return np.array([0.0, 0.5, 0.0, 0.0])
 
+    def reset(self, obs):
+        pass
+
     def applied(self, action):
         self.applied_actions.append(action)
 
@@ -37,7 +40,8 @@ def make_loop(agent):
     safety = SafetyFilter(lever_base_x=x)
     agent_safety = SafetyFilter(lever_base_x=x, movable=(False, True, True, True))
     loop = CooperationLoop(arm, lambda: arm.lever_reading(LeverSource.MEASURED), AiControl(agent), safety,
-                           agent_safety, clock=lambda: arm.time, wait=arm.advance, goal=math.radians(-45))
+                           agent_safety, clock=lambda: arm.time, wait=arm.advance, goal=math.radians(-45),
+                           collisions=lambda: len(arm.collisions()))
     return arm, loop
 
 
@@ -230,11 +234,18 @@ def test_handover_bench_reports_each_pose(tmp_path):
 
 def test_auto_takes_only_a_policy_trained_through_the_safety_filter(untrained_policy):
     from mimir.session import make_agent
-    from sim.arm import SimArm
+    from sim.arm import rig_model
+
+    asked = []
+
+    def model():
+        asked.append(True)
+        return rig_model()
 
     plain, filtered = untrained_policy("plain", {}), untrained_policy("filtered", {"safety_filter": True})
-    model = SimArm().model
-    assert make_agent(model, "auto", plain)[1] == "scripted expert"
     assert make_agent(model, "auto", filtered)[1].startswith("policy")
     assert make_agent(model, "policy", plain)[1].startswith("policy")
+    assert not asked  # a policy needs no model of the rig: the real rig builds none
+    assert make_agent(model, "auto", plain)[1] == "scripted expert"
     assert make_agent(model, "expert", filtered)[1] == "scripted expert"
+    assert len(asked) == 2

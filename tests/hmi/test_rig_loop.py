@@ -65,3 +65,17 @@ def test_the_panel_runs_on_the_emulated_arm(tmp_path):
         assert path.read_bytes()[:4] == b"\x89PNG"
     finally:
         bus.close()
+
+
+def test_the_real_rig_builds_no_simulator(rig, monkeypatch):
+    import sim.arm
+
+    def refused(*_, **__):
+        raise AssertionError("a simulated arm was built on the real rig")
+
+    monkeypatch.setattr(sim.arm.SimArm, "__init__", refused)
+    _, made = rig
+    for agent in ("auto", "policy", "expert"):  # the expert plans on the rig file's model, simulating nothing
+        loop, name = build_loop(made, agent=agent)
+        assert name.startswith("policy") == (agent != "expert")
+    assert loop.collisions() == 0  # a real rig has no simulator to count contacts with

@@ -23,8 +23,14 @@ from safety.filter import SafetyFilter
 from sim.arm import SimArm
 
 class Idle:
+    def reset(self, obs):
+        pass
+
     def act(self, obs):
         return [0.0, 0.0, 0.0, 0.0]
+
+    def applied(self, action):
+        pass
 
 arm = SimArm()
 arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)

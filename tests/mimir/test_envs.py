@@ -57,7 +57,7 @@ def test_a_config_file_may_ask_for_the_safety_filter(tmp_path):
 
 
 def test_the_scripted_expert_records_demonstrations_through_the_filter_by_the_applied_action():
-    from agent.train import demonstrations
+    from agent.demonstrations import demonstrations
 
     env = make_lever_pull(safety_filter=True, max_episode_steps=5)
     env.reset(seed=1)
