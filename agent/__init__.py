@@ -1,4 +1,6 @@
-"""DDPG + HER in torch: networks, normalizer, replay with hindsight relabelling, training, `Policy`."""
+"""DDPG + HER on any gymnasium goal environment: the normaliser, the networks (torch modules holding
+the weights) and replay with hindsight relabelling (her), their update compiled with numba (arrays),
+rollout workers (episodes, ray_rollouts), training (train), demonstrations, evaluation and `Policy`."""
 
 from agent.her import DDPG, EpisodeBuffer, HerConfig, Normalizer
 from agent.policy import Policy, wilson_interval

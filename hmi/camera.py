@@ -14,10 +14,12 @@ from typing import Callable
 
 import numpy as np
 
+from models import scene
 from models.errors import DeviceFault
 
-# focal length of the operator camera as a share of the image width (D435 RGB: fx 954.3 px at 1920)
-OPERATOR_FOCAL_SHARE = 954.318 / 1920.0
+# focal length of the operator camera (a D435's colour stream) as a share of the image width
+OPERATOR_FOCAL_SHARE = scene.D435_FOCAL / scene.D435_SIZE[0]
+OPERATOR_IMAGE = (640, 480)  # px the operator camera delivers
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
 
@@ -88,7 +90,7 @@ class ImageFolder:
 class RealSense:
     """A D435's colour stream with depth aligned to it (pyrealsense2)."""
 
-    def __init__(self, width: int = 640, height: int = 480, fps: int = 30, mirror: bool = False,
+    def __init__(self, width: int = OPERATOR_IMAGE[0], height: int = OPERATOR_IMAGE[1], fps: int = 30, mirror: bool = False,
                  clock: Callable[[], float] = time.monotonic):
         try:
             import pyrealsense2 as rs

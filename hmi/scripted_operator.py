@@ -14,12 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from hmi.ai import Phase
+from hmi.camera import OPERATOR_IMAGE
 from hmi.hand import Gesture
 from hmi.loop import CooperationLoop, HandFrame
 from hmi.synthetic import POSES, HandPose, landmarks
 from hmi.zones import Zone, zone_centre
 
-CAMERA_SIZE = (640, 480)
+CAMERA_SIZE = OPERATOR_IMAGE  # the scripted operator's frames, as the operator camera's
 JITTER = 0.0007  # normalized image units (about half a pixel at 640 x 480) of frame-to-frame landmark wobble
 
 

@@ -43,7 +43,6 @@ POSES = {
     Gesture.TILT_UP: HandPose((False, True, True, True, True), lean=-TILT_LEAN),
     Gesture.TILT_DOWN: HandPose((False, True, True, True, True), lean=TILT_LEAN),
 }
-NO_GESTURE = HandPose((False, True, True, False, False))  # victory: no gesture
 
 
 def _finger(name: str, extended: bool) -> np.ndarray:

@@ -14,7 +14,9 @@ import math
 
 import numpy as np
 
-ORIGINAL_HEIGHT = 1080.0
+from models import scene
+
+ORIGINAL_HEIGHT = float(scene.D435_SIZE[1])  # px: the original's operator image
 CENTRE_BELOW = (1180.0 - ORIGINAL_HEIGHT) / ORIGINAL_HEIGHT  # circle centre below the bottom edge
 INNER_RADIUS = 375.0 / ORIGINAL_HEIGHT
 OUTER_RADIUS = 800.0 / ORIGINAL_HEIGHT

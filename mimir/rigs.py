@@ -11,6 +11,7 @@ import numpy as np
 
 from models import Arm, LeverReading, LeverSource, SimulatedArm, omx, scene
 from models.errors import InvalidValue
+from rig.control_table import BAUDRATE
 
 
 @dataclass
@@ -27,11 +28,11 @@ class Rig:
 
 def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASURED.value) -> Rig:
     """The simulated rig; its lever read by the potentiometer or, `lever_source` "vision", by the lever camera."""
-    from sim.arm import SimArm
+    from sim.arm import RESET_REST, SimArm
 
     arm = SimArm(lever_base_x=lever_x)
     arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
-    arm.advance(0.3)
+    arm.advance(RESET_REST)
     read_lever = lambda: arm.lever_reading(LeverSource.MEASURED)  # noqa: E731
     if lever_source == LeverSource.VISION.value:
         from mimir.sim_vision import LeverCameraLever
@@ -55,7 +56,7 @@ class Pacer:
         time.sleep(max(0.0, self._next - now))
 
 
-def omx_rig(port: str, baudrate: int = 1_000_000, lever_port: int | None = None,
+def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
             lever_x: float | None = None, lever_bind: str = "0.0.0.0", lever_allow: tuple[str, ...] = (),
             key=None, insecure: bool = False) -> Rig:
     """The real arm on `port`, the lever potentiometer heard on UDP `lever_bind`:`lever_port` (from

@@ -20,6 +20,7 @@ from hmi.runlog import RunLog
 from mimir.rigs import Rig, open_rig
 from models import LeverSource, task
 from models.errors import InvalidValue, check_fields
+from rig.control_table import BAUDRATE
 from safety.filter import SafetyFilter, agent_filter
 
 AGENTS = ("auto", "policy", "expert")  # who acts in AI control
@@ -32,7 +33,7 @@ class SessionOptions:
 
     rig: str = "sim"  # "sim" or "omx" (the real arm)
     port: str | None = None  # the real arm's serial port
-    baudrate: int = 1_000_000
+    baudrate: int = BAUDRATE
     lever_port: int | None = None  # UDP port the lever sensor sends to (default: the link's)
     lever_bind: str = "0.0.0.0"  # the address the lever link listens on
     lever_allow: tuple[str, ...] = ()  # the lever sensor's addresses (none: any sender with the key)

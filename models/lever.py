@@ -25,6 +25,7 @@ RAW_HIGH, ANGLE_HIGH = 917, math.radians(98.0)
 RAD_PER_COUNT = (ANGLE_HIGH - ANGLE_LOW) / (RAW_HIGH - RAW_LOW)  # about 0.24 degrees
 
 LEVER_RANGE = 1.57  # rad either way (models/rig.xml's hinge range)
+GOAL_RANGE = (-1.2, 1.2)  # rad: the lever angles the task uses, goals and camera views alike (the expert reaches them)
 HANDLE_LENGTH = float(scene.site_offset("lever_tip")[1][2])  # m from the hinge to the handle's tip
 
 GRASP_HEIGHT = 0.078  # m along the handle from the hinge where the gripper takes it

@@ -32,6 +32,11 @@ HINGE_MARKER_GEOM = "aruco_5"  # the marker it reads, on the handle
 CALIBRATION_MARKER_GEOM = "aruco_6"  # the marker on the lever base it is located by
 
 LEVER_BASE_X_RANGE = (0.23, 0.28)  # m, where the lever base may stand (thesis §3.5)
+# the RealSense D435's colour intrinsics on the original rig (FACTS §4): image size, focal length and
+# principal point in pixels
+D435_SIZE = (1920, 1080)
+D435_FOCAL = 954.318
+D435_CENTRE = (961.893, 534.266)
 
 
 class Touches(str, enum.Enum):

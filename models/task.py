@@ -43,8 +43,6 @@ START_MARGIN = 0.02
 
 OBSERVATION_NAMES = ("gripper", "joint2", "joint3", "joint4", "lever_angle", "lever_dx", "lever_dz",
                      "joint2_lead", "joint3_lead", "joint4_lead")
-LEVER_ANGLE = OBSERVATION_NAMES.index("lever_angle")
-ACTION_NAMES = ("gripper", "joint2", "joint3", "joint4")
 REWARDS = ("sparse", "dense")
 
 

@@ -1,7 +1,4 @@
-"""The real hardware: the Dynamixel driver of the OpenManipulator-X, its bus emulator for tests, and
-the lever potentiometer link."""
-
-from rig.dynamixel import DynamixelArm, DynamixelError, survey
-from rig.lever_link import LeverReceiver, LeverSender, Mcp3001, decode_mcp3001
-
-__all__ = ["DynamixelArm", "DynamixelError", "LeverReceiver", "LeverSender", "Mcp3001", "decode_mcp3001", "survey"]
+"""The real hardware: the Dynamixel driver of the OpenManipulator-X (dynamixel.py) and its control
+table, a bus emulator speaking the same protocol for tests and benchmarks, and the lever
+potentiometer link (lever_link.py). Importing the package imports none of them, so the lever sensor's
+side runs without the arm's driver."""

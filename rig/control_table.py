@@ -1,6 +1,7 @@
 """The XM430-W350's control table (FACTS §2): addresses and the values Mimir writes, one home for
 the driver and the bus emulator."""
 
+BAUDRATE = 1_000_000  # the OMX's bus speed (Baud Rate value 3)
 MODEL_XM430_W350 = 1020
 FIRMWARE = 52
 

@@ -35,7 +35,6 @@ ALL_IDS = JOINT_IDS + (GRIPPER_ID,)
 RAD_PER_TICK = 0.0015339808
 CENTRE_TICK = 2048
 RPM_PER_UNIT = 0.229
-MA_PER_UNIT = 2.69
 POSITION_MODE, CURRENT_BASED_POSITION = 3, 5
 GRIPPER_GOAL_CURRENT = 200
 GRIPPER_CLOSED, GRIPPER_OPEN = (-0.010, 0.92), (0.019, -1.52)  # (finger m, servo rad)
@@ -90,7 +89,7 @@ class ServoInfo:
 
 
 class DynamixelArm:
-    def __init__(self, port: str = "/dev/ttyUSB0", baudrate: int = 1_000_000, torque_off_on_close: bool = False):
+    def __init__(self, port: str = "/dev/ttyUSB0", baudrate: int = table.BAUDRATE, torque_off_on_close: bool = False):
         from dynamixel_sdk import GroupSyncWrite, PacketHandler, PortHandler
 
         self.torque_off_on_close = torque_off_on_close
@@ -287,7 +286,7 @@ class DynamixelArm:
             raise DynamixelError(f"the arm is stopped after a fault: {self.faulted}")
 
 
-def survey(port: str, baudrate: int = 1_000_000) -> tuple[list[ServoInfo], list[int]]:
+def survey(port: str, baudrate: int = table.BAUDRATE) -> tuple[list[ServoInfo], list[int]]:
     """What answers on the bus: (servo details, missing IDs). Touches nothing but reads."""
     from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 

@@ -119,14 +119,6 @@ def decode_mcp3001(data: bytes | list[int]) -> int:
     return raw
 
 
-def encode_mcp3001(raw: int) -> bytes:
-    """What the ADC puts on the wire for `raw` (the two unknown bits read as 1): for fake devices."""
-    if not 0 <= raw < 2 ** ADC_BITS:
-        raise InvalidValue(f"raw count {raw} is outside 10 bits")
-    b1, b2, b3 = raw >> 1 & 1, raw >> 2 & 1, raw >> 3 & 1
-    return bytes([0xC0 | raw >> 5, (raw & 0x1F) << 3 | b1 << 2 | b2 << 1 | b3])
-
-
 class Mcp3001:
     """The ADC behind an spidev-like object (`xfer2(list) -> list`)."""
 

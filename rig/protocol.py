@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 HEADER = bytes([0xFF, 0xFF, 0xFD, 0x00])
-BROADCAST = 0xFE
 
 PING, READ, WRITE, REBOOT, STATUS, SYNC_READ, SYNC_WRITE = 0x01, 0x02, 0x03, 0x08, 0x55, 0x82, 0x83
 # status error byte: bit 7 = a hardware error is pending; low bits: the instruction's error

@@ -41,6 +41,9 @@ class _Profile:
         return self.start + (self.goal - self.start) * trapezoid_share((now - self.begin) / self.duration)
 
 
+RESET_REST = 0.3  # s a rig rests after it is reset, so what follows starts still
+
+
 def rig_model() -> mujoco.MjModel:
     """The rig's MuJoCo model (models/rig.xml), for planning on it without simulating it."""
     return mujoco.MjModel.from_xml_path(str(scene.RIG_XML))
@@ -230,6 +233,3 @@ class SimArm:
             return renderer.render()
         finally:
             self.model.cam_fovy[cam] = fovy
-
-    def camera_vertical_fov(self, camera: str = scene.EE_CAMERA) -> float:
-        return math.radians(float(self.model.cam(camera).fovy[0]))

@@ -23,12 +23,11 @@ from gymnasium import spaces
 from models import AGENT_LEVER_SOURCES, LeverReading, LeverSource, omx, scene, task
 from models.config import from_table, read_toml
 from models.errors import InvalidValue, check_fields
-from models.lever import CLAMPED_FINGERS, LEVER_RANGE
-from sim.arm import SimArm
+from models.lever import CLAMPED_FINGERS, GOAL_RANGE, LEVER_RANGE
+from sim.arm import RESET_REST, SimArm
 from sim.grasp import GraspPlanner, perpendicular_pitch
 from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, MeasuredLever
 
-SETTLE_TIME = 0.3  # s the rig rests after a reset, so episodes start still
 START_DRAWS = 100  # draws of a start from home before it falls back to home itself
 
 
@@ -46,7 +45,7 @@ class LeverPullConfig:
     grip_lock_steps: int = 75
     home_noise: float = task.HOME_NOISE
     lever_base_x_range: tuple[float, float] = scene.LEVER_BASE_X_RANGE
-    goal_range: tuple[float, float] = (-1.2, 1.2)  # rad: the scripted expert reaches these
+    goal_range: tuple[float, float] = GOAL_RANGE
     min_goal_change: float = 0.1  # rad between the starting angle and the goal
     reward: str = "sparse"
     lever_source: str = LeverSource.MEASURED.value  # what the agent sees the lever by (AGENT_LEVER_SOURCES)
@@ -171,7 +170,7 @@ class LeverPullEnv(gym.Env):
         self.arm.reset(q, fingers, start_angle)
         self._gripper_target = omx.GRIPPER_RANGE[0] if start_on_lever else omx.GRIPPER_RANGE[1]
         self.arm.grip(self._gripper_target)
-        self.arm.advance(SETTLE_TIME)
+        self.arm.advance(RESET_REST)
         self._target = self.arm.state().q.copy()
         self._target[0] = 0.0
         self._gripper_locked_until = cfg.grip_lock_steps if start_on_lever else 0

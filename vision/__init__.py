@@ -1,4 +1,5 @@
-"""The lever's pose from the end-effector camera (ArUco + PnP), and the camera's calibration."""
+"""The lever's pose from cameras (ArUco + PnP): the end-effector camera (estimator), the fixed lever
+camera (lever_camera), and their calibration."""
 
 from vision.estimator import Intrinsics, LeverEstimator
 

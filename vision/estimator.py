@@ -46,8 +46,9 @@ class Intrinsics:
     @classmethod
     def d435(cls, width: int = 1920, height: int = 1080) -> "Intrinsics":
         """The original rig's D435 colour intrinsics (FACTS §4, at 1920x1080), scaled."""
-        sx, sy = width / 1920.0, height / 1080.0
-        return cls(954.318 * sx, 954.318 * sy, 961.893 * sx, 534.266 * sy, width, height)
+        sx, sy = width / scene.D435_SIZE[0], height / scene.D435_SIZE[1]
+        f, (cx, cy) = scene.D435_FOCAL, scene.D435_CENTRE
+        return cls(f * sx, f * sy, cx * sx, cy * sy, width, height)
 
     @classmethod
     def simulated(cls, width: int = 640, height: int = 480, camera: str = scene.EE_CAMERA) -> "Intrinsics":

@@ -154,7 +154,7 @@ def _time_frames(session: Session, tracker: HandTracker, frames: int, rng: np.ra
 
     loop.wait = timed_wait
     parts = {"mediapipe": [], "hand_model": [], "loop": [], "filter": []}
-    base = rng.integers(40, 200, size=(480, 640, 3), dtype=np.uint8)
+    base = rng.integers(40, 200, size=(CAMERA_SIZE[1], CAMERA_SIZE[0], 3), dtype=np.uint8)
     for i, frame in enumerate(session.scripted_frames()):
         if i >= frames:
             break
@@ -177,7 +177,7 @@ def _time_frames(session: Session, tracker: HandTracker, frames: int, rng: np.ra
     total = ms["mediapipe"] + ms["loop"]
     return {
         "frames": len(total),
-        "image_size": [640, 480],
+        "image_size": list(CAMERA_SIZE),
         "agent": session.agent_name,
         "run_log": str(session.log_path),
         "total_ms": {"p50": float(np.percentile(total, 50)), "p95": float(np.percentile(total, 95))},
@@ -214,6 +214,7 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
     from hmi.zones import Zone, zone_centre
     from models import omx, task
     from safety.model import SafetyModel
+    from sim.arm import RESET_REST
 
     rng = np.random.default_rng(seed)
     run_dir = run_dir or default_run_dir("bench-handover")
@@ -235,7 +236,7 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
             arm, loop = session.rig.arm, session.loop
             agent_name = session.agent_name
             arm.reset(q, omx.GRIPPER_RANGE[1], 0.0)
-            arm.advance(0.3)
+            arm.advance(RESET_REST)
             loop.set_goal(goal)
             collisions = 0
             for _ in range(int(60 / loop.settings.period)):

@@ -45,7 +45,7 @@ def benchmark(frames: int = 300, seed: int = 0) -> dict:
     base_light = arm.model.light_diffuse.copy()
     records = []
     while len(records) < frames:
-        angle = float(rng.uniform(-1.2, 1.2))
+        angle = float(rng.uniform(*lever.GOAL_RANGE))
         distance = place_in_view(arm, rng, matrix, angle, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), tries=200)
         if distance is None:
             continue

@@ -8,6 +8,7 @@ import time
 
 from mimir.cli.common import path, positive_float
 from models.errors import InvalidValue
+from rig.control_table import BAUDRATE
 
 
 def _address(text: str, default_host: str) -> tuple[str, int]:
@@ -97,7 +98,7 @@ def add_commands(commands) -> None:
     rig_parts = rig_cmd.add_subparsers(dest="part", required=True)
     check = rig_parts.add_parser("check", help="what is on the Dynamixel bus, and its health")
     check.add_argument("--port", default="/dev/ttyUSB0")
-    check.add_argument("--baudrate", type=int, default=1_000_000)
+    check.add_argument("--baudrate", type=int, default=BAUDRATE)
     check.set_defaults(run=_rig_check)
 
     lever_sensor = commands.add_parser("lever-sensor", help="the lever potentiometer link")

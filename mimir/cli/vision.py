@@ -37,7 +37,7 @@ def _locate_lever_camera(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from models import scene
+    from models import lever, scene
     from vision.estimator import Intrinsics, rotation_between
     from vision.lever_camera import calibrate_camera_pose, model_camera_pose
 
@@ -52,7 +52,7 @@ def _locate_lever_camera(args: argparse.Namespace) -> int:
     else:
         from mimir.sim_vision import lever_camera_views
 
-        angles = np.random.default_rng(args.seed).uniform(-1.2, 1.2, args.sim_views)
+        angles = np.random.default_rng(args.seed).uniform(*lever.GOAL_RANGE, args.sim_views)
         views = lever_camera_views(list(angles), args.lever_x)
     hinge = scene.lever_base_position()
     hinge[0] = args.lever_x

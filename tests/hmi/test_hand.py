@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 from hmi.hand import FINGERS, Gesture, Hand, Thresholds, classify, finger_angles, finger_bends, finger_states, thumb_spread
-from hmi.synthetic import NO_GESTURE, POSES, landmarks
+from hmi.synthetic import POSES, HandPose, landmarks
 from hmi.zones import Zone, zone_centre, zone_of
+
+NO_GESTURE = HandPose((False, True, True, False, False))  # victory: no gesture
 
 
 @pytest.mark.parametrize("name, gesture", [

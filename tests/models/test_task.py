@@ -15,7 +15,7 @@ def test_the_observation_has_the_named_layout():
     assert named["gripper"] == 0.01 and named["joint3"] == -0.2 and named["lever_angle"] == -0.4
     assert named["lever_dx"] == pytest.approx(0.05) and named["lever_dz"] == pytest.approx(-0.06)
     assert named["joint2_lead"] == pytest.approx(0.05) and named["joint4_lead"] == pytest.approx(-0.1)
-    assert obs["achieved_goal"][0] == obs["observation"][task.LEVER_ANGLE] and obs["desired_goal"][0] == 0.3
+    assert obs["achieved_goal"][0] == named["lever_angle"] and obs["desired_goal"][0] == 0.3
 
 
 def test_an_action_and_its_command_map_both_ways_with_joint_one_held():

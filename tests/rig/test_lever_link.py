@@ -11,6 +11,7 @@ import pytest
 from models import lever
 from models.errors import InvalidValue
 from rig.lever_link import (
+    ADC_BITS,
     DATAGRAM_SIZE,
     Datagram,
     LeverReceiver,
@@ -19,9 +20,16 @@ from rig.lever_link import (
     decode_datagram,
     decode_mcp3001,
     encode_datagram,
-    encode_mcp3001,
     load_key,
 )
+
+
+def encode_mcp3001(raw: int) -> bytes:
+    """What the ADC puts on the wire for `raw` (the two unknown bits read as 1): the fake SPI device's side."""
+    if not 0 <= raw < 2 ** ADC_BITS:
+        raise ValueError(f"raw count {raw} is outside 10 bits")
+    b1, b2, b3 = raw >> 1 & 1, raw >> 2 & 1, raw >> 3 & 1
+    return bytes([0xC0 | raw >> 5, (raw & 0x1F) << 3 | b1 << 2 | b2 << 1 | b3])
 
 
 class FakeSpi:
