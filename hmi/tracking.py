@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from hmi.hand import Hand
-from models.errors import InvalidValue
+from models.errors import DeviceFault, InvalidValue
 
 CONFIDENCE = 0.5  # detection and tracking confidence (FACTS §5)
 
@@ -24,7 +24,11 @@ class HandTracker:
         self._tracking = False  # the video mode had a hand on the last frame
 
     def _open(self, still: bool):
-        import mediapipe as mp
+        try:
+            import mediapipe as mp
+        except ImportError:
+            raise DeviceFault("hand tracking needs MediaPipe, the project's optional extra camera: run the command "
+                              "through ./dev, or install it with .venv/bin/pip install -e '.[camera]'") from None
 
         return mp.solutions.hands.Hands(static_image_mode=still, max_num_hands=1,
                                         min_detection_confidence=self.confidence,
