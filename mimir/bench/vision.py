@@ -246,7 +246,7 @@ def summarise(records: list[dict]) -> dict:
 
 def fit_noise(found: list[dict], frames: int) -> dict:
     """LeverPull's `estimated` source fitted to these errors: spread per reading, the mean as bias,
-    the missed frames as dropout (sim/lever_pull.toml's [lever_pull.estimate])."""
+    the missed frames as dropout (a recipe's [lever_pull.estimate] table)."""
     if not found:
         return {}
     angle = np.array([r["angle_err"] for r in found])
