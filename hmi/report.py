@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from hmi.loop import state_name, visited
-from hmi.runlog import OUTCOME_TOPIC, TOPICS, read_log
+from hmi.runlog import OUTCOME_TOPIC, SCENE_TOPIC, TOPICS, read_log
 from models import omx, task
 from models.errors import InvalidValue
+from models.workspace import EMPTY, Obstacle, Workspace, scene_from_table
 
 FIGURES = {
     "path_3d.png": "End-effector path and the lever tip's path in 3D, coloured by time (Fig. 5.5)",
@@ -50,7 +51,17 @@ def load(path: Path) -> dict:
     outcome = log.get(OUTCOME_TOPIC, [])
     if outcome and not (isinstance(outcome[-1], dict) and set(OUTCOME_FIELDS) <= set(outcome[-1])):
         raise InvalidValue(f"{path} is not a mimir run log: its {OUTCOME_TOPIC} record lacks {', '.join(OUTCOME_FIELDS)}")
-    return {**{topic: log[topic][:ticks] for topic in TOPICS}, OUTCOME_TOPIC: outcome[-1:]}
+    return {**{topic: log[topic][:ticks] for topic in TOPICS}, OUTCOME_TOPIC: outcome[-1:],
+            SCENE_TOPIC: _workspace(log.get(SCENE_TOPIC, []), path)}
+
+
+def _workspace(records: list, path: Path) -> Workspace:
+    """The obstacles a log's /scene record names (a log written before there were scenes has none)."""
+    if not records:
+        return EMPTY
+    if not isinstance(records[0], dict):
+        raise InvalidValue(f"{path} is not a mimir run log: its {SCENE_TOPIC} record is not a table")
+    return scene_from_table(records[0], f"{path} {SCENE_TOPIC}")
 
 
 OUTCOME_FIELDS = ("final_angle", "judged_on", "goal", "success")
@@ -86,11 +97,32 @@ def summary(log: dict) -> dict:
         "interventions": int(sum(s["intervened"] for s in safety)),
         "backup_used": int(sum(s["backup_used"] for s in safety)),
         "min_clearance_m": round(float(np.nanmin(clearance)), 4) if np.any(np.isfinite(clearance)) else None,
+        "obstacles": [o.name for o in log[SCENE_TOPIC].obstacles],
         "ticks": len(ticks),
         "duration_s": round(ticks[-1]["time"] - ticks[0]["time"] + task.CONTROL_PERIOD, 2),
         "filter_ms_p50": round(float(np.nanpercentile(solve_ms, 50)), 3),
         "filter_ms_p99": round(float(np.nanpercentile(solve_ms, 99)), 3),
     }
+
+
+def outline(obstacle: Obstacle) -> list[np.ndarray]:
+    """Polylines (each (N, 3), world) that draw an obstacle: a box's edges; a cylinder's or a
+    capsule's end circles and four sides; a sphere's three great circles."""
+    pose, half = obstacle.pose(), np.array(obstacle.half)
+    to_world = lambda points: points @ pose[:3, :3].T + pose[:3, 3]  # noqa: E731
+    turn = np.linspace(0.0, 2.0 * np.pi, 33)
+    circle = np.column_stack([np.cos(turn), np.sin(turn), np.zeros_like(turn)])
+    if obstacle.shape == "box":
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * half
+        edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+        return [to_world(corners[[a, b]]) for a, b in edges]
+    if obstacle.shape == "sphere":
+        return [to_world(obstacle.radius * circle[:, axes]) for axes in ([0, 1, 2], [0, 2, 1], [2, 0, 1])]
+    r, h = obstacle.radius, half[2]
+    ends = [to_world(r * circle + [0.0, 0.0, z]) for z in (-h, h)]
+    sides = [to_world(np.array([[r * np.cos(a), r * np.sin(a), -h], [r * np.cos(a), r * np.sin(a), h]]))
+             for a in np.linspace(0.0, 1.5 * np.pi, 4)]
+    return ends + sides
 
 
 def draw(log: dict, out: Path) -> list[Path]:
@@ -116,6 +148,10 @@ def draw(log: dict, out: Path) -> list[Path]:
     ax = fig.add_subplot(projection="3d")
     path = ax.scatter(tool[:, 0], tool[:, 1], tool[:, 2], c=t, cmap="viridis", s=4, label="end effector")
     ax.scatter(tip[:, 0], tip[:, 1], tip[:, 2], c=t, cmap="autumn", s=4, label="lever tip")
+    for obstacle in log[SCENE_TOPIC].obstacles:
+        for line in outline(obstacle):
+            ax.plot(*line.T, color="tab:gray", linewidth=0.8)
+        ax.text(*obstacle.center, obstacle.name, fontsize=7, color="dimgray")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")

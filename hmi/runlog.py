@@ -1,6 +1,7 @@
 """The run log: every tick of the cooperation loop as MCAP records with JSON-schema messages, one
-topic per kind of record, which Foxglove opens as it is (File > Open local file). As the run ends, one
-`/outcome` record: the lever's final angle, the goal and the task's verdict on them (models.task).
+topic per kind of record, which Foxglove opens as it is (File > Open local file). First one `/scene`
+record, the obstacles the run stood among (as their scene file has them); as the run ends one
+`/outcome` record, the lever's final angle, the goal and the task's verdict on them (models.task).
 
 The writer writes unchunked and uncompressed and flushes after every tick, so a killed process
 loses at most the tick it was writing; `read_log` reads a log with or without its footer and
@@ -43,6 +44,8 @@ TOPICS = {
     "/lever": {"angle_measured": _NUMBER, "position_measured": _VECTOR, "angle_estimated": _NUMBER,
                "position_estimated": _VECTOR, "tip": _VECTOR, "age": _NUMBER},
 }
+SCENE_TOPIC = "/scene"  # once, first: the obstacles the run stood among, as their scene file has them
+SCENE = {"lever_x": _NUMBER, "obstacle": {"type": "array", "items": {"type": "object"}}}
 OUTCOME_TOPIC = "/outcome"
 OUTCOME = {"time": _NUMBER, "final_angle": _NUMBER, "judged_on": _TEXT, "goal": _NUMBER, "success": _FLAG,
            "agent": _TEXT}
@@ -93,7 +96,8 @@ def tick_messages(tick: Tick, let_go: bool, estimate=None) -> dict[str, dict]:
 
 
 class RunLog:
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, scene: dict | None = None):
+        """`scene`: the workspace's obstacles (models.workspace.Workspace.table), written first."""
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -104,13 +108,14 @@ class RunLog:
         self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE)
         self._writer.start(profile="", library="mimir")
         self._channels = {}
-        for topic, properties in {**TOPICS, OUTCOME_TOPIC: OUTCOME}.items():
+        for topic, properties in {**TOPICS, SCENE_TOPIC: SCENE, OUTCOME_TOPIC: OUTCOME}.items():
             schema = {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties}
             schema_id = self._writer.register_schema(topic.strip("/").replace("/", "."), "jsonschema",
                                                      json.dumps(schema).encode())
             self._channels[topic] = self._writer.register_channel(topic, "json", schema_id)
-        self._file.flush()
         self._sequence = 0
+        self._add(SCENE_TOPIC, {"lever_x": None, "obstacle": [], **(scene or {})}, 0)
+        self._file.flush()
 
     def write(self, tick: Tick, let_go: bool = False, estimate=None) -> None:
         """One tick; `let_go`: AI control has let go of a lever settled at its goal."""

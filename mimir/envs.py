@@ -11,12 +11,14 @@ import gymnasium
 from mimir.recipe import ENV_ID
 from models import LeverSource
 from models.errors import InvalidValue
+from models.workspace import Workspace
 from sim.lever_pull import LeverPullConfig, LeverPullEnv
 
 
 def make_lever_pull(config: LeverPullConfig | None = None, render_mode: str | None = None,
-                    safety_filter: bool = False, **options) -> gymnasium.Env:
-    """LeverPull with `options` over `config`; `safety_filter`: every action through the agent's filter."""
+                    safety_filter: bool = False, workspace: Workspace | None = None, **options) -> gymnasium.Env:
+    """LeverPull with `options` over `config`; `safety_filter`: every action through the agent's filter;
+    `workspace`: the obstacles, instead of the config's scene file's."""
     if not isinstance(safety_filter, bool):
         raise InvalidValue(f"safety_filter must be true or false, got {safety_filter!r}")
     config = (config or LeverPullConfig()).with_overrides(**options)
@@ -29,7 +31,7 @@ def make_lever_pull(config: LeverPullConfig | None = None, render_mode: str | No
         from mimir.sim_vision import VisionLever
 
         sensor = VisionLever()
-    env = LeverPullEnv(config, render_mode=render_mode, sensor=sensor)
+    env = LeverPullEnv(config, render_mode=render_mode, sensor=sensor, workspace=workspace)
     if safety_filter:
         from safety.wrapper import SafetyFilterWrapper  # Drake: only this option needs it
 

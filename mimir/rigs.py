@@ -11,6 +11,7 @@ import numpy as np
 
 from models import Arm, LeverReading, LeverSource, SimulatedArm, omx, scene
 from models.errors import InvalidValue
+from models.workspace import EMPTY, Workspace
 from rig.control_table import BAUDRATE
 
 
@@ -24,13 +25,16 @@ class Rig:
     view: Callable[[], np.ndarray | None]  # an image of the rig for the panel (the simulator's), or None
     close: Callable[[], None]
     simulated: SimulatedArm | None = None  # the same arm, on the simulated rig: what only a simulator knows
+    workspace: Workspace = EMPTY  # the obstacles standing around it
 
 
-def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASURED.value) -> Rig:
-    """The simulated rig; its lever read by the potentiometer or, `lever_source` "vision", by the lever camera."""
+def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASURED.value,
+            workspace: Workspace = EMPTY) -> Rig:
+    """The simulated rig among the workspace's obstacles; its lever read by the potentiometer or,
+    `lever_source` "vision", by the lever camera."""
     from sim.arm import RESET_REST, SimArm
 
-    arm = SimArm(lever_base_x=lever_x)
+    arm = SimArm(lever_base_x=lever_x, workspace=workspace)
     arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
     arm.advance(RESET_REST)
     read_lever = lambda: arm.lever_reading(LeverSource.MEASURED)  # noqa: E731
@@ -40,7 +44,8 @@ def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASUR
         camera = LeverCameraLever()
         read_lever = lambda: camera.read(arm, None)  # noqa: E731
     return Rig(arm, read_lever, lambda: arm.time, arm.advance,
-               float(arm.lever_base[0]), lambda: arm.render(scene.OPERATOR_CAMERA, 320, 240), arm.close, simulated=arm)
+               float(arm.lever_base[0]), lambda: arm.render(scene.OPERATOR_CAMERA, 320, 240), arm.close, simulated=arm,
+               workspace=workspace)
 
 
 class Pacer:
@@ -58,7 +63,7 @@ class Pacer:
 
 def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
             lever_x: float | None = None, lever_bind: str = "0.0.0.0", lever_allow: tuple[str, ...] = (),
-            key=None, insecure: bool = False) -> Rig:
+            key=None, insecure: bool = False, workspace: Workspace = EMPTY) -> Rig:
     """The real arm on `port`, the lever potentiometer heard on UDP `lever_bind`:`lever_port` (from
     `lever_allow` only, if given; authenticated by `key`). The potentiometer gives the angle only;
     the hinge's position is where the rig's lever stands (`lever_x`)."""
@@ -85,17 +90,20 @@ def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
         receiver.close()
         arm.close()
 
-    return Rig(arm, read_lever, time.monotonic, Pacer(), float(hinge[0]), lambda: None, close)
+    return Rig(arm, read_lever, time.monotonic, Pacer(), float(hinge[0]), lambda: None, close, workspace=workspace)
 
 
 def open_rig(options) -> Rig:
     """The rig a session's options (mimir.session.SessionOptions) name: "sim", the simulated rig;
-    "omx", the real arm."""
+    "omx", the real arm; among the obstacles of the options' scene, checked before the arm is touched."""
+    from mimir import scenes
+
+    workspace, lever_x = scenes.load(options.scene, options.lever_x)
     if options.rig == "omx":
         if not options.port:
             raise InvalidValue("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
-        return omx_rig(options.port, options.baudrate, options.lever_port, options.lever_x, options.lever_bind,
-                       options.lever_allow, options.key, options.insecure)
+        return omx_rig(options.port, options.baudrate, options.lever_port, lever_x, options.lever_bind,
+                       options.lever_allow, options.key, options.insecure, workspace)
     if options.rig != "sim":
         raise InvalidValue(f"rig {options.rig!r} is not 'sim' or 'omx'")
-    return sim_rig(options.lever_x, options.lever_source)
+    return sim_rig(lever_x, options.lever_source, workspace)

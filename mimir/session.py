@@ -40,6 +40,7 @@ class SessionOptions:
     key: Path | None = None  # the lever link's shared key (mimir lever-sensor keygen)
     insecure: bool = False  # take unauthenticated lever readings from off this machine
     lever_x: float | None = None  # m, the lever hinge's x on the rig
+    scene: Path | None = None  # the obstacles standing around the rig (a scene file, models.workspace)
     lever_source: str = LeverSource.MEASURED.value  # what the loop reads the lever by: the potentiometer or the lever camera
     agent: str = "auto"
     policy: Path | None = None  # a saved policy instead of the shipped one
@@ -90,10 +91,11 @@ def build_loop(rig: Rig, agent: str = "auto", policy: Path | None = None) -> tup
     from sim.arm import rig_model
 
     # the expert plans on the simulated rig's own model; on the real rig, on the model of the rig file
-    actor, agent_name = make_agent(lambda: rig.simulated.model if rig.simulated else rig_model(), agent, policy)
+    actor, agent_name = make_agent(lambda: rig.simulated.model if rig.simulated else rig_model(rig.workspace), agent,
+                                   policy)
     settings = LoopSettings()
-    safety = SafetyFilter(lever_base_x=rig.lever_x)
-    agent_safety = agent_filter(rig.lever_x, task.ACTION_SCALE, settings.period)
+    safety = SafetyFilter(lever_base_x=rig.lever_x, workspace=rig.workspace)
+    agent_safety = agent_filter(rig.lever_x, task.ACTION_SCALE, settings.period, workspace=rig.workspace)
     collisions = (lambda: len(rig.simulated.collisions())) if rig.simulated else None
     loop = CooperationLoop(rig.arm, rig.read_lever, AiControl(actor), safety, agent_safety,
                            clock=rig.clock, wait=rig.wait, settings=settings, collisions=collisions)
@@ -120,7 +122,7 @@ class Session:
         try:
             self.loop, self.agent_name = build_loop(self.rig, options.agent, options.policy)
             self.loop.set_goal(math.radians(options.goal_deg))
-            self.log = RunLog(self.log_path)
+            self.log = RunLog(self.log_path, self.rig.workspace.table())
         except BaseException:
             self.rig.close()
             raise

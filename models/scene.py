@@ -46,6 +46,7 @@ class Touches(str, enum.Enum):
     PLATFORM = "platform"
     LEVER_HOUSING = "lever_housing"
     LEVER_HANDLE = "lever_handle"
+    OBSTACLE = "obstacle"  # one the user's scene declares (models.workspace)
     SELF = "self"
 
 

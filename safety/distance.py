@@ -34,12 +34,12 @@ def geometry_poses(body_poses, body_of, in_body):
 
 
 @compiled
-def pair_distances(poses, half, radius, first, second, influence):
+def pair_distances(poses, half, radius, drake_only, first, second, influence):
     """The candidate pairs (first[p], second[p], rows of `poses`, `half`, `radius`) within `influence`
     (m): their indices into the candidates, signed distances, and per pair as Drake gives them the
     closest point of its first geometry in that geometry's frame, of its second in its own, and the
     unit normal from the second to the first in the world (K, 3, 3); and whether the cores overlap
-    (then the distance and points are not worked out)."""
+    or a geometry is `drake_only` (then the distance and points are not worked out: Drake's to give)."""
     count = first.shape[0]
     kept = np.empty(count, dtype=np.int64)
     distance = np.empty(count)
@@ -57,7 +57,8 @@ def pair_distances(poses, half, radius, first, second, influence):
         if ((poses[a, 0, 3] - poses[b, 0, 3]) ** 2 + (poses[a, 1, 3] - poses[b, 1, 3]) ** 2
                 + (poses[a, 2, 3] - poses[b, 2, 3]) ** 2 > reach * reach):
             continue
-        if not _core_closest_points(poses[a], half[a], poses[b], half[b], scratch, weights):
+        if drake_only[a] or drake_only[b] or not _core_closest_points(poses[a], half[a], poses[b], half[b], scratch,
+                                                                      weights):
             kept[found], distance[found], overlap[found] = p, -np.inf, True
             found += 1
             continue

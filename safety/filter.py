@@ -55,6 +55,7 @@ import scipy.sparse as sparse
 
 from models import ArmState, Command, LeverReading, omx, scene, task
 from models.errors import InvalidValue, check_fields
+from models.workspace import EMPTY, Workspace
 from safety import kernels
 from safety.model import Clearances, SafetyModel
 
@@ -129,9 +130,10 @@ class SafetyReport:
 
 class SafetyFilter:
     def __init__(self, config: SafetyConfig | None = None, lever_base_x: float | None = None,
-                 movable: tuple[bool, bool, bool, bool] = (True, True, True, True)):
+                 movable: tuple[bool, bool, bool, bool] = (True, True, True, True), workspace: Workspace = EMPTY):
+        """`workspace`: the obstacles every part of the arm keeps d_safe from, as from the floor."""
         self.config = config or SafetyConfig()
-        self.model = SafetyModel(lever_base_x, influence=self.config.influence)
+        self.model = SafetyModel(lever_base_x, influence=self.config.influence, workspace=workspace)
         self.movable = np.array(movable, dtype=bool)
         self.active = np.flatnonzero(self.movable)  # the QP's variables are these joints only
         self._speed = np.where(self.movable, self.config.velocity_limit, 0.0)  # rad/s, held joints 0
@@ -310,11 +312,11 @@ def _solve_daqp(layout: "_Layout", problem: "_Problem", nominal: np.ndarray) -> 
 
 
 def agent_filter(lever_base_x: float, action_scale: float = task.ACTION_SCALE, period: float = task.CONTROL_PERIOD,
-                 solver: str = SafetyConfig.solver) -> SafetyFilter:
+                 solver: str = SafetyConfig.solver, workspace: Workspace = EMPTY) -> SafetyFilter:
     """The filter for LeverPull's agent: joint 1 held, and no faster than the env moves its joint
     targets (action_scale a step), so the env's targets stay the set points the filter certified."""
     config = SafetyConfig(velocity_limit=min(omx.SERVO_SPEED, action_scale / period), solver=solver)
-    return SafetyFilter(config, lever_base_x=lever_base_x, movable=(False, True, True, True))
+    return SafetyFilter(config, lever_base_x=lever_base_x, movable=(False, True, True, True), workspace=workspace)
 
 
 def filter_agent_action(guard: SafetyFilter, state: ArmState, action: np.ndarray, reading: LeverReading,

@@ -1,6 +1,8 @@
 """The safety filter's picture of the rig: Drake's MultibodyPlant + SceneGraph from models/rig.xml.
 
-The plant is built once per process (Drake's way: one diagram, a context per user). The lever
+The plant is built once per process and workspace (Drake's way: one diagram, a context per user);
+the workspace's obstacles (models.workspace) stand welded to the world in it, kept clear of every
+part of the arm as the floor is. The lever
 base, welded to the world in the MJCF file, stands on a prismatic joint along X here, so moving the
 lever to another position on the rig sets a position in the context, not a new plant. `clearances(q)` gives the
 signed distance of every arm geometry pair within the influence distance and its gradient with
@@ -22,14 +24,15 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from pydrake.geometry import Box, Capsule, CollisionFilterDeclaration, GeometrySet, Role
-from pydrake.math import RigidTransform
+from pydrake.geometry import Box, Capsule, CollisionFilterDeclaration, Cylinder, GeometrySet, Role, Sphere
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, CoulombFriction
 from pydrake.multibody.tree import FixedOffsetFrame, JacobianWrtVariable, PrismaticJoint
 from pydrake.systems.framework import DiagramBuilder
 
 from models import omx, scene
+from models.workspace import EMPTY, Obstacle, Workspace
 from safety import distance, kernels
 
 
@@ -82,14 +85,18 @@ KEPT_APART_BY = 0.025
 LEVER_BASE_JOINT = "lever_base_x"  # the prismatic joint the lever base stands on here
 
 
-@lru_cache(maxsize=1)
-def _rig_diagram():
-    """(diagram, plant, scene graph) of models/rig.xml, with the lever base free to slide along X
-    from where the file puts it; built once per process."""
+@lru_cache(maxsize=2)  # a benchmark over random scenes builds one after another: keep few
+def _rig_diagram(workspace: Workspace = EMPTY):
+    """(diagram, plant, scene graph) of models/rig.xml with the workspace's obstacles, the lever base
+    free to slide along X from where the file puts it; built once per process and workspace."""
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
     with scene.quiet_drake_parser():
         Parser(plant).AddModels(str(scene.RIG_XML))
+    for obstacle in workspace.obstacles:
+        plant.RegisterCollisionGeometry(plant.world_body(), RigidTransform(RotationMatrix(obstacle.rotation()),
+                                                                           np.array(obstacle.center)),
+                                        _drake_shape(obstacle), obstacle.geom_name, CoulombFriction(1.0, 1.0))
     base = plant.GetBodyByName(scene.LEVER_BASE_BODY)
     weld = next(plant.get_joint(index) for index in plant.GetJointIndices()
                 if plant.get_joint(index).child_body().index() == base.index())
@@ -107,10 +114,20 @@ def _short(name: str) -> str:
     return name.split("::")[-1]
 
 
+def _drake_shape(obstacle: Obstacle):
+    rx, ry, hz = obstacle.half
+    if obstacle.shape == "box":
+        return Box(2 * rx, 2 * ry, 2 * hz)
+    if obstacle.shape == "sphere":
+        return Sphere(rx)
+    return (Cylinder if obstacle.shape == "cylinder" else Capsule)(rx, 2 * hz)
+
+
 class SafetyModel:
-    def __init__(self, lever_base_x: float | None = None, influence: float = 0.12):
+    def __init__(self, lever_base_x: float | None = None, influence: float = 0.12, workspace: Workspace = EMPTY):
         self.influence = influence
-        self.diagram, self.plant, self.scene_graph = _rig_diagram()
+        self.workspace = workspace
+        self.diagram, self.plant, self.scene_graph = _rig_diagram(workspace)
         self.context = self.diagram.CreateDefaultContext()
         self.plant_context = self.plant.GetMyContextFromRoot(self.context)
         self._arm_index = [self.plant.GetJointByName(n).position_start() for n in scene.ARM_JOINTS]
@@ -140,7 +157,8 @@ class SafetyModel:
         self._slot = np.array([slot_of_body.get(body.index(), -1) for body in bodies])
         poses = [inspector.GetPoseInFrame(geometry) for geometry in ids]
         self._in_body = np.array([pose.GetAsMatrix4() for pose in poses])  # (geometries, 4, 4)
-        self._half, self._radius = _shapes([inspector.GetShape(geometry) for geometry in ids], self._names)
+        self._half, self._radius, self._drake_only = _shapes([inspector.GetShape(geometry) for geometry in ids],
+                                                             self._names)
         self._place_bodies(bodies, slot_of_body)
         by_name = dict(zip(self._names, ids))
         gripper = [by_name[n] for n in scene.GRIPPER_GEOMS]
@@ -253,11 +271,14 @@ class SafetyModel:
             self.set_arm(q)
         body_poses = self._body_poses()
         poses = distance.geometry_poses(body_poses, self._posed_by, self._in_body)
-        kept, distances, witnesses, overlap = distance.pair_distances(poses, self._half, self._radius, self._first,
-                                                                      self._second, self.influence)
+        kept, distances, witnesses, overlap = distance.pair_distances(poses, self._half, self._radius, self._drake_only,
+                                                                      self._first, self._second, self.influence)
         a, b = self._first[kept], self._second[kept]
         for row in np.flatnonzero(overlap):
             distances[row], witnesses[row] = self._drake_pair(a[row], b[row])
+        if overlap.any():  # Drake measured some pairs that may lie beyond the influence distance
+            near = distances <= self.influence
+            a, b, distances, witnesses = a[near], b[near], distances[near], witnesses[near]
         if nearest is not None:
             order = np.argsort(distances, kind="stable")[:nearest]
             a, b, distances, witnesses = a[order], b[order], distances[order], witnesses[order]
@@ -301,16 +322,23 @@ class SafetyModel:
         return np.nan_to_num(gradient)
 
 
-def _shapes(shapes: list, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """Half sizes (G, 3) and radii (G,) of the geometries for safety.distance: a box's half width,
-    depth and height; a capsule's (0, 0, half its length) about its Z axis, and its radius."""
-    half, radius = np.zeros((len(shapes), 3)), np.zeros(len(shapes))
+def _shapes(shapes: list, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Half sizes (G, 3), radii (G,) and Drake-only flags (G,) of the geometries for safety.distance: a
+    box's half width, depth and height; a capsule's (0, 0, half its length) about its Z axis, and its
+    radius; a sphere's (0, 0, 0) and its radius. A cylinder has no core GJK here measures: its pairs
+    go to Drake, its half sizes (r, r, half its length) bounding it."""
+    half, radius, drake_only = np.zeros((len(shapes), 3)), np.zeros(len(shapes)), np.zeros(len(shapes), dtype=bool)
     for row, (shape, name) in enumerate(zip(shapes, names)):
         if isinstance(shape, Box):
             half[row] = np.array([shape.width(), shape.depth(), shape.height()]) / 2
         elif isinstance(shape, Capsule):
             half[row, 2], radius[row] = shape.length() / 2, shape.radius()
+        elif isinstance(shape, Sphere):
+            radius[row] = shape.radius()
+        elif isinstance(shape, Cylinder):
+            half[row] = shape.radius(), shape.radius(), shape.length() / 2
+            drake_only[row] = True
         else:
-            raise ValueError(f"collision geometry {name} in {scene.RIG_XML.name} is a {type(shape).__name__}: "
-                             f"the safety model measures boxes and capsules; make it one of those")
-    return half, radius
+            raise ValueError(f"collision geometry {name} is a {type(shape).__name__}: the safety model measures "
+                             f"boxes, capsules, spheres and cylinders; make it one of those")
+    return half, radius, drake_only

@@ -3,9 +3,10 @@ the cooperation loop: a policy trained so learns motions the filter lets through
 
 The wrapper needs of the env it wraps (duck-typed, so safety imports no simulator): `arm` with
 `state()` and `lever_base`, `config` with `action_scale` and `control_period`, `lever_reading` (the
-lever as the agent saw it last, with its uncertainty) and `joint_targets` (where the arm is being
-sent). One filter serves every episode; a reset moves its lever to the episode's. Each step's
-info["safety_applied"] is the action as filtered (a scripted expert steers by it).
+lever as the agent saw it last, with its uncertainty), `joint_targets` (where the arm is being
+sent) and `workspace` (the obstacles standing in it). One filter serves every episode; a reset
+moves its lever to the episode's. Each step's info["safety_applied"] is the action as filtered (a
+scripted expert steers by it).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ class SafetyFilterWrapper(gym.Wrapper):
         super().__init__(env)
         rig = env.unwrapped
         self.guard = agent_filter(float(rig.arm.lever_base[0]), rig.config.action_scale, rig.config.control_period,
-                                  solver)
+                                  solver, rig.workspace)
         self.applied: np.ndarray | None = None  # the last action as filtered, sent to the env
         self.report: SafetyReport | None = None  # and what the filter said of it
 

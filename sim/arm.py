@@ -16,6 +16,7 @@ import numpy as np
 from models import ArmState, LeverReading, LeverSource, lever, omx, scene
 from models.errors import InvalidValue
 from models.profile import trapezoid_share
+from models.workspace import EMPTY, OBSTACLE_PREFIX, Obstacle, Workspace
 
 SERVO_UPDATE = 0.01  # s: the profile's set point is updated at the servos' 100 Hz
 
@@ -44,16 +45,39 @@ class _Profile:
 RESET_REST = 0.3  # s a rig rests after it is reset, so what follows starts still
 
 
-def rig_model() -> mujoco.MjModel:
-    """The rig's MuJoCo model (models/rig.xml), for planning on it without simulating it."""
-    return mujoco.MjModel.from_xml_path(str(scene.RIG_XML))
+OBSTACLE_RGBA = (0.62, 0.55, 0.47, 1.0)
+MUJOCO_SHAPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+                 "sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE}
+SWEEP_STEPS = 315  # lever angles the sweep is checked at: 0.01 rad apart, 1.2 mm at the handle's tip
+
+
+def rig_model(workspace: Workspace = EMPTY) -> mujoco.MjModel:
+    """The rig's MuJoCo model (models/rig.xml) with the workspace's obstacles standing in it, for
+    simulating, rendering or planning on."""
+    spec = mujoco.MjSpec.from_file(str(scene.RIG_XML))
+    for obstacle in workspace.obstacles:
+        _add_obstacle(spec, obstacle)
+    return spec.compile()
+
+
+def _add_obstacle(spec: mujoco.MjSpec, obstacle: Obstacle) -> None:
+    geom = spec.worldbody.add_geom()
+    geom.name, geom.type = obstacle.geom_name, MUJOCO_SHAPES[obstacle.shape]
+    # MuJoCo's sizes: a box's half extents; a cylinder's and a capsule's radius and half length; a sphere's radius
+    geom.size = list(obstacle.half) if obstacle.shape == "box" else [obstacle.half[0], obstacle.half[2], 0.0]
+    geom.pos = list(obstacle.center)
+    quaternion = np.zeros(4)
+    mujoco.mju_mat2Quat(quaternion, obstacle.rotation().flatten())
+    geom.quat = list(quaternion)
+    geom.rgba = list(OBSTACLE_RGBA)
 
 
 class SimArm:
     """The arm and lever in MuJoCo. Implements `models.Arm`; adds lever, contacts and cameras."""
 
-    def __init__(self, lever_base_x: float | None = None):
-        self.model = rig_model()
+    def __init__(self, lever_base_x: float | None = None, workspace: Workspace = EMPTY):
+        self.workspace = workspace
+        self.model = rig_model(workspace)
         self.data = mujoco.MjData(self.model)
         self._arm_qpos = np.array([self.model.joint(n).qposadr[0] for n in scene.ARM_JOINTS])
         self._arm_dof = np.array([self.model.joint(n).dofadr[0] for n in scene.ARM_JOINTS])
@@ -66,6 +90,7 @@ class SimArm:
         self._tool_site = self.model.site(scene.TOOL_SITE).id
         self._hinge_site = self.model.site("lever_hinge").id
         self._substeps_per_update = max(1, round(SERVO_UPDATE / self.model.opt.timestep))
+        self._obstacle_geoms = {o.geom_name for o in workspace.obstacles}
         self._geom_kind = self._classify_geoms()
         self._profile: _Profile | None = None
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
@@ -176,6 +201,8 @@ class SimArm:
                 kinds[g] = (name, None)  # None: part of the arm
             elif name in scene.SCENE_GEOMS:
                 kinds[g] = (name, scene.SCENE_GEOMS[name])
+            elif name in self._obstacle_geoms:
+                kinds[g] = (name, scene.Touches.OBSTACLE)
         return kinds
 
     def contacts(self) -> list[Contact]:
@@ -233,3 +260,60 @@ class SimArm:
             return renderer.render()
         finally:
             self.model.cam_fovy[cam] = fovy
+
+
+def obstacles_in_the_way(workspace: Workspace, lever_xs: list[float]) -> list[str]:
+    """What each obstacle that may not stand where it does overlaps: the arm at home (its start pose,
+    gripper open) or the lever's sweep (its handle and dial over the hinge's whole range) with the
+    lever at each of `lever_xs`. Standing on the floor or against the lever's housing is fine."""
+    if not workspace.obstacles:
+        return []
+    arm = SimArm(workspace=workspace)
+    kinds = arm._geom_kind
+    lever_body = arm.model.jnt_bodyid[arm.model.joint(scene.LEVER_JOINT).id]
+    problems: dict[str, str] = {}
+
+    def look(against_lever: bool) -> None:
+        mujoco.mj_forward(arm.model, arm.data)
+        for i in range(arm.data.ncon):
+            contact = arm.data.contact[i]
+            if contact.dist >= 0:
+                continue
+            for mine, other in ((contact.geom1, contact.geom2), (contact.geom2, contact.geom1)):
+                name, touches = kinds.get(mine, ("", None))
+                if touches is not scene.Touches.OBSTACLE or name in problems:
+                    continue
+                other_name, other_kind = kinds.get(other, (arm.model.geom(other).name, "?"))
+                obstacle = name.removeprefix(OBSTACLE_PREFIX)
+                if other_kind is None and not against_lever:
+                    problems[name] = f"obstacle {obstacle!r} overlaps the arm at its start pose ({other_name})"
+                elif against_lever and arm.model.geom_bodyid[other] == lever_body:
+                    problems[name] = f"obstacle {obstacle!r} stands in the lever's sweep ({other_name})"
+
+    for x in lever_xs:
+        arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0, lever_base_x=x)
+        look(against_lever=False)
+        for angle in np.linspace(-lever.LEVER_RANGE, lever.LEVER_RANGE, SWEEP_STEPS):
+            arm.data.qpos[arm._lever_qpos] = angle
+            look(against_lever=True)
+    arm.close()
+    return [problems[o.geom_name] for o in workspace.obstacles if o.geom_name in problems]
+
+
+def check_workspace(workspace: Workspace, lever_xs: list[float]) -> None:
+    """Refuse a workspace with an obstacle in the way (obstacles_in_the_way), in one line."""
+    problems = obstacles_in_the_way(workspace, lever_xs)
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise InvalidValue(f"{workspace.source or 'scene'}: {problems[0]}{more}; move or shrink it")
+
+
+def clearance_at_home(obstacle: Obstacle) -> float:
+    """m between the obstacle and the nearest part of the arm at home (gripper open); 0.2 at most."""
+    arm = SimArm(workspace=Workspace((obstacle,)))
+    mine = arm.model.geom(obstacle.geom_name).id
+    parts = [g for g, (_, touches) in arm._geom_kind.items() if touches is None]
+    fromto = np.zeros(6)
+    nearest = min(mujoco.mj_geomDistance(arm.model, arm.data, mine, g, 0.2, fromto) for g in parts)
+    arm.close()
+    return float(nearest)

@@ -24,7 +24,8 @@ from models import AGENT_LEVER_SOURCES, LeverReading, LeverSource, omx, scene, t
 from models.config import from_table, read_toml
 from models.errors import InvalidValue, check_fields
 from models.lever import CLAMPED_FINGERS, GOAL_RANGE, LEVER_RANGE
-from sim.arm import RESET_REST, SimArm
+from models.workspace import EMPTY, Workspace, read_scene
+from sim.arm import RESET_REST, SimArm, check_workspace
 from sim.grasp import GraspPlanner, perpendicular_pitch
 from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, MeasuredLever
 
@@ -50,6 +51,7 @@ class LeverPullConfig:
     reward: str = "sparse"
     lever_source: str = LeverSource.MEASURED.value  # what the agent sees the lever by (AGENT_LEVER_SOURCES)
     estimate: EstimateNoise = field(default_factory=EstimateNoise)  # how the `estimated` source errs
+    scene: str = ""  # a scene file of obstacles (models.workspace); "": the rig as models/rig.xml has it
 
     def __post_init__(self) -> None:
         check_fields(self, "LeverPull option")
@@ -116,8 +118,14 @@ class LeverPullEnv(gym.Env):
     observation_names = task.OBSERVATION_NAMES
 
     def __init__(self, config: LeverPullConfig | None = None, render_mode: str | None = None,
-                 sensor: LeverSensor | None = None, **overrides):
+                 sensor: LeverSensor | None = None, workspace: Workspace | None = None, **overrides):
+        """`workspace`: the obstacles, instead of those of the config's scene file."""
         self.config = (config or LeverPullConfig()).with_overrides(**overrides)
+        self.workspace = workspace if workspace is not None else (
+            read_scene(self.config.scene) if self.config.scene else EMPTY)
+        self._lever_x_range = ((self.workspace.lever_x, self.workspace.lever_x) if self.workspace.lever_x is not None
+                               else self.config.lever_base_x_range)
+        check_workspace(self.workspace, list(np.linspace(*self._lever_x_range, 6)))
         self.sensor = sensor or lever_sensor(self.config)
         if self.sensor.name != self.config.lever_source:
             raise InvalidValue(f"the env was handed the {self.sensor.name!r} lever source but its config names "
@@ -125,7 +133,7 @@ class LeverPullEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise InvalidValue(f"render_mode {render_mode!r} is not supported; use 'rgb_array' or None")
         self.render_mode = render_mode
-        self.arm = SimArm()
+        self.arm = SimArm(workspace=self.workspace)
         self.grasps = GraspPlanner(self.arm.model)
         self.observation_space = spaces.Dict({
             "observation": _box(len(self.observation_names), 10.0),  # metres and radians: all far inside
@@ -148,7 +156,7 @@ class LeverPullEnv(gym.Env):
         options = dict(options or {})
         cfg = self.config
         rng = self.np_random
-        base_x = float(options.pop("lever_base_x", rng.uniform(*cfg.lever_base_x_range)))
+        base_x = float(options.pop("lever_base_x", rng.uniform(*self._lever_x_range)))
         start_angle = float(options.pop("lever_angle", rng.uniform(*cfg.goal_range)))
         goal = options.pop("goal", None)
         start_on_lever = options.pop("start_on_lever", None)

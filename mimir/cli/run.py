@@ -20,6 +20,7 @@ SESSION_HELP = {
     "key": "the lever link's shared key file (mimir lever-sensor keygen); needed off loopback",
     "insecure": "take unauthenticated lever readings from off this machine",
     "lever_x": "the lever hinge's x in metres, within [0.23, 0.28]",
+    "scene": "a scene file of the obstacles around the rig (TOML; models/scenes/ has two, docs/rig.md says how)",
     "lever_source": "what the loop reads the lever by: the potentiometer, or the fixed lever camera (simulated rig)",
     "agent": "who acts in AI control: the policy (models/policies/lever_pull, or --policy), the scripted "
              "expert, or auto: the policy if it was trained through the safety filter, else the expert",

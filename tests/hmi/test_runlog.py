@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
 from hmi.report import FIGURES, load, report, summary
-from hmi.runlog import OUTCOME_TOPIC, TOPICS, read_log, recover
+from hmi.runlog import OUTCOME_TOPIC, SCENE_TOPIC, TOPICS, read_log, recover
 from mimir.session import SessionOptions, run_demo
 
 WRITER = """
@@ -55,7 +55,8 @@ def expert_demo(tmp_path_factory):
 def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(expert_demo, tmp_path):
     demo, run_dir = expert_demo
     log = read_log(run_dir / "run.mcap")
-    assert set(log) == set(TOPICS) | {OUTCOME_TOPIC}
+    assert set(log) == set(TOPICS) | {OUTCOME_TOPIC, SCENE_TOPIC}
+    assert log[SCENE_TOPIC] == [{"lever_x": None, "obstacle": []}]  # the rig as it is: no scene
     assert all(len(log[topic]) == demo["ticks"] for topic in TOPICS)
     assert log["/tick"][-1]["let_go"] is True
     [outcome] = log[OUTCOME_TOPIC]

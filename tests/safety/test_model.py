@@ -10,6 +10,11 @@ from safety.model import KEPT_APART_BY, KEPT_APART_BY_LIMITS, SafetyModel
 STEP = 1e-6  # rad, for central differences
 
 
+def shapes(model, poses):
+    """The model's poses and shape arrays, as distance.pair_distances takes them first."""
+    return poses, model._half, model._radius, model._drake_only
+
+
 @pytest.fixture(scope="module")
 def model():
     return SafetyModel(influence=0.3)
@@ -83,7 +88,7 @@ def test_every_pair_s_distance_and_closest_points_are_those_found_by_alternating
     the normal. (Drake's own query is no reference: it puts some box pairs up to 27 mm too far.)"""
     gaps, reference, apart = [], [], []
     for poses in _random_states(model, 40, seed=11):
-        kept, signed, witnesses, overlap = distance.pair_distances(poses, model._half, model._radius, model._first,
+        kept, signed, witnesses, overlap = distance.pair_distances(*shapes(model, poses), model._first,
                                                                    model._second, np.inf)
         assert len(kept) == len(model._first)  # no influence distance: every pair
         a, b = model._first[~overlap], model._second[~overlap]
@@ -103,8 +108,8 @@ def test_every_pair_s_distance_and_closest_points_are_those_found_by_alternating
 
 def test_pairs_within_the_influence_distance_are_kept_and_only_those(model):
     for poses in _random_states(model, 20, seed=12):
-        every = distance.pair_distances(poses, model._half, model._radius, model._first, model._second, np.inf)
-        near = distance.pair_distances(poses, model._half, model._radius, model._first, model._second,
+        every = distance.pair_distances(*shapes(model, poses), model._first, model._second, np.inf)
+        near = distance.pair_distances(*shapes(model, poses), model._first, model._second,
                                        model.influence)
         within = every[0][(every[1] <= model.influence) | every[3]]
         assert np.array_equal(near[0], within)
@@ -114,7 +119,7 @@ def test_pairs_within_the_influence_distance_are_kept_and_only_those(model):
 def test_where_the_cores_overlap_the_model_gives_drakes_signed_distance_and_normal(model):
     asked = 0
     for poses in _random_states(model, 60, seed=13):
-        kept, _, _, overlap = distance.pair_distances(poses, model._half, model._radius, model._first, model._second,
+        kept, _, _, overlap = distance.pair_distances(*shapes(model, poses), model._first, model._second,
                                                       model.influence)
         to_drake = set(zip(model._first[kept[overlap]], model._second[kept[overlap]]))
         found = model.clearances()
@@ -214,7 +219,7 @@ def test_the_pairs_left_to_the_joint_limits_stay_apart_over_all_of_them(model):
     def apart(pair, joints, values):  # the pair is measured though the model's pair list leaves it out
         positions[joints] = values
         poses = distance.geometry_poses(kernels.body_poses(positions, *model._chain), model._posed_by, model._in_body)
-        _, signed, _, overlap = distance.pair_distances(poses, model._half, model._radius, np.array([rows[pair[0]]]),
+        _, signed, _, overlap = distance.pair_distances(*shapes(model, poses), np.array([rows[pair[0]]]),
                                                         np.array([rows[pair[1]]]), np.inf)
         return -np.inf if overlap[0] else signed[0]
 
