@@ -9,6 +9,10 @@ pauses it. Once the lever has settled at its goal (models.task.Settled: in the b
 time, and at rest) the bulb lights for 3 s while the arm lets go and retracts. Whether the run
 succeeded is not AI control's to say: that is the task's rule on the lever as the run ends.
 Leaving FLIP_HAND suspends all of this at once; flipping again resumes where it stopped.
+The policy does not see obstacles; the filter does. When the filter has held the agent back for
+BLOCKED_TIME with no progress toward the goal, AI control stops, holds the arm and hands it back
+with one message naming what blocks it (the filter's closest pair): it never pushes on into an
+obstacle until the time limit.
 An arm handed over with its tool behind joint 1's axis is refused: no motion through the safety
 filter's inner cylinder leads from there to the front (turning joint 1 keeps the tool behind the
 axis; bringing it ahead moves it through the axis), so AI control holds and says so.
@@ -16,6 +20,7 @@ axis; bringing it ahead moves it through the axis), so AI control holds and says
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 from dataclasses import dataclass
@@ -24,6 +29,7 @@ import numpy as np
 
 from hmi.operator import FASTEST, OperatorRates, operator_command
 from models import Agent, ArmState, Command, CommandSource, LeverReading, omx, task
+from safety.filter import SafetyReport
 
 ALIGNED = 0.005  # m of |y_EF - y_lever| that counts as aligned
 PRECISION_RANGE = 0.05  # m: within this, align at the slow rate
@@ -35,6 +41,10 @@ START_SPEED = 1.0  # rad/s of each joint on the way to a trained start
 START_SHARES = (1.0, 0.75, 0.5, 0.25)  # of the way from home to the nearest start, tried in turn
 RETRACT_DISTANCE = 0.05  # m the tool backs away from the handle before going home
 OPEN_TIME = 0.4  # s to open the gripper (Table 4.2's gripper path time)
+BLOCKED_TIME = 2.0  # s of the filter holding the agent back with no progress before AI control hands back
+PROGRESS = 0.01  # rad the lever must come nearer its goal within BLOCKED_TIME to count as progress
+STUCK = 0.05  # rad: set points that moved less than this within BLOCKED_TIME (on every joint) hold the arm still
+HELD_SHARE = 0.5  # of the ticks in BLOCKED_TIME the filter must have held the agent back on
 
 
 # rad of joint 1 from the lever's bearing that counts as aligned: 1 mm at the lever. The policy sees the
@@ -62,6 +72,7 @@ class Phase(enum.Enum):
     DONE = "done"
     TIMED_OUT = "timed_out"
     REFUSED = "refused"
+    BLOCKED = "blocked"  # held back by the filter with no progress: handed back to the operator
 
 
 BEHIND_AXIS = ("AI control refused: the tool is behind joint 1's axis, where no safe motion leads to the lever; "
@@ -104,7 +115,11 @@ class AiControl:
         self._last_action: np.ndarray | None = None
         self._reference = omx.HOME.copy()
         self._resume = Phase.TO_START  # the phase a stale lever reading interrupted
-        self.refusal: str | None = None  # why AI control would not take the arm
+        self.message: str | None = None  # why AI control would not take the arm, or handed it back
+        self._goal_error = math.inf  # rad between the lever and its goal at the last policy step
+        # (time, held back, goal error, set point) over the last BLOCKED_TIME
+        self._recent: collections.deque[tuple[float, bool, float, np.ndarray]] = collections.deque()
+        self.blocked_after: float | None = None  # s from the first hold of the last BLOCKED_TIME to the hand-back
 
     @property
     def policy_acting(self) -> bool:
@@ -123,7 +138,7 @@ class AiControl:
         self._reference = np.asarray(state.q if setpoint is None else setpoint, dtype=float)
         if self.phase in (Phase.TO_START, Phase.REFUSED):
             self._check_reachable(state, now)
-        if self.phase in (Phase.DONE, Phase.TIMED_OUT, Phase.REFUSED):
+        if self.phase in (Phase.DONE, Phase.TIMED_OUT, Phase.REFUSED, Phase.BLOCKED):
             return self._hold(state)
         if self.phase in (Phase.RELEASE, Phase.RETRACT, Phase.HOME):
             return self._retract(state, now)
@@ -139,20 +154,51 @@ class AiControl:
             return self._align(state, reading, goal, now)
         return self._run(state, reading, goal, now)
 
-    def applied(self, command: Command) -> None:
-        """The filtered command that went to the arm, so the agent's idea of its targets stays true."""
-        if self._last_action is not None:
-            self.agent.applied(task.command_to_action(command, float(self._last_action[0]), self.config.action_scale))
+    def applied(self, command: Command, report: SafetyReport | None = None, now: float | None = None) -> None:
+        """The filtered command that went to the arm, so the agent's idea of its targets stays true;
+        with the filter's `report` and the time, whether the filter keeps the agent from its goal."""
+        if self._last_action is None:
+            return
+        self.agent.applied(task.command_to_action(command, float(self._last_action[0]), self.config.action_scale))
+        if report is not None and now is not None:
+            self._watch_for_blocking(command, report, now)
+
+    def _watch_for_blocking(self, command: Command, report: SafetyReport, now: float) -> None:
+        """Hand back once, over the last BLOCKED_TIME, the filter held the agent back on most ticks,
+        the arm stood still and the lever came no nearer its goal."""
+        recent = self._recent
+        if self._goal_error <= task.SUCCESS_THRESHOLD:  # at the goal, settling: nothing to be kept from
+            recent.clear()
+            return
+        recent.append((now, report.intervened, self._goal_error, command.setpoint))
+        while recent and recent[0][0] < now - BLOCKED_TIME - 1e-9:
+            recent.popleft()
+        span = now - recent[0][0]
+        held = [h for _, h, _, _ in recent]
+        if span < BLOCKED_TIME - self.period - 1e-9 or sum(held) < HELD_SHARE * len(held):
+            return
+        if recent[0][2] - min(e for _, _, e, _ in recent) >= PROGRESS:
+            return
+        setpoints = np.array([q for _, _, _, q in recent])
+        if np.ptp(setpoints, axis=0).max() >= STUCK:
+            return
+        first_hold = next(t for t, h, _, _ in recent if h)
+        self.blocked_after = now - first_hold
+        part, what = report.closest_pair or ("the arm", "something")
+        self.message = (f"AI control handed back: the safety filter held the agent back for {BLOCKED_TIME:.0f} s with "
+                        f"no progress toward the goal, {part} at {report.min_clearance * 1e3:.0f} mm from "
+                        f"{what.removeprefix('obstacle_')}; move the arm clear and flip the hand again")
+        self._enter(Phase.BLOCKED, now)
 
     # --- phases --------------------------------------------------------------------------------
     def _check_reachable(self, state: ArmState, now: float) -> None:
         """Refuse an arm whose tool is behind joint 1's axis; take it once the operator has brought it ahead."""
         behind = omx.tool_radius_and_ahead(state.q)[1] <= 0
         if behind:
-            self.refusal = BEHIND_AXIS
+            self.message = BEHIND_AXIS
             self._enter(Phase.REFUSED, now)
         elif self.phase is Phase.REFUSED:
-            self.refusal = None
+            self.message = None
             self._enter(Phase.TO_START, now)
 
     def _enter(self, phase: Phase, now: float) -> None:
@@ -181,6 +227,7 @@ class AiControl:
         if error < ALIGNED and self._on_bearing(state, bearing, now):
             self._enter(Phase.RUN, now)
             self._started = now
+            self._recent.clear()
             self._settled.reset()
             self.agent.reset(self._observe(state, reading, goal))
             return self._run(state, reading, goal, now)
@@ -231,6 +278,7 @@ class AiControl:
         if now - self._started > self.config.time_limit:
             self._enter(Phase.TIMED_OUT, now)
             return self._hold(state)
+        self._goal_error = abs(reading.angle - goal)
         action = np.clip(np.asarray(self.agent.act(self._observe(state, reading, goal)), dtype=float), -1.0, 1.0)
         self._gripper = float(np.clip(self._gripper + action[0] * self._gripper_step, *omx.GRIPPER_RANGE))
         self._last_action = action

@@ -138,7 +138,7 @@ class CooperationLoop:
         self.arm.move(safe.setpoint, safe.duration)
         self.arm.grip(safe.gripper)
         if state is State.AI_CONTROL:
-            self.ai.applied(safe)
+            self.ai.applied(safe, report, now)
         tool = omx.forward_kinematics(arm.q)[:3, 3]
         self.wait(self.settings.period)
         collisions = self.collisions()

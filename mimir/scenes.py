@@ -33,17 +33,19 @@ def load(path: Path | None, lever_x: float | None = None) -> tuple[Workspace, fl
     return workspace, lever_x
 
 
-def random_scene(rng: np.random.Generator, lever_x: float, index: int = 0) -> Workspace:
-    """3-8 boxes, cylinders and spheres in the arm's reach, none on the arm at home (by START_CLEARANCE)
-    or in the lever's sweep, some across the straight way from home to the lever."""
+def random_scene(rng: np.random.Generator, lever_x: float, index: int = 0, across: int = 2,
+                 count: int | None = None) -> Workspace:
+    """`count` (default 3-8) boxes, cylinders and spheres in the arm's reach, none on the arm at home
+    (by START_CLEARANCE) or in the lever's sweep, the first `across` of them across the straight way
+    from home to the lever."""
     from sim.arm import obstacles_in_the_way
 
-    count = int(rng.integers(3, 9))
+    count = int(rng.integers(3, 9)) if count is None else count
     home_tool = omx.forward_kinematics(omx.HOME)[:3, 3]
     lever = np.array([lever_x, 0.0, scene.lever_base_position()[2]])
     placed: list[Obstacle] = []
     while len(placed) < count:
-        candidate = _random_obstacle(rng, f"r{index}_{len(placed)}", home_tool, lever, across=len(placed) < 2)
+        candidate = _random_obstacle(rng, f"r{index}_{len(placed)}", home_tool, lever, across=len(placed) < across)
         if _near_home(candidate) or obstacles_in_the_way(Workspace((candidate,)), [lever_x]):
             continue
         placed.append(candidate)

@@ -128,6 +128,16 @@ class Workspace:
 EMPTY = Workspace()
 
 
+def scene_toml(workspace: Workspace) -> str:
+    """The scene as a scene file (read_scene reads it back the same)."""
+    lines = [f"lever_x = {workspace.lever_x!r}"] if workspace.lever_x is not None else []
+    for obstacle in workspace.obstacles:
+        lines.append("\n[[obstacle]]")
+        for key, value in obstacle.table().items():
+            lines.append(f"{key} = {value!r}" if not isinstance(value, str) else f'{key} = "{value}"')
+    return "\n".join(lines) + "\n"
+
+
 def read_scene(path: str | Path) -> Workspace:
     """A scene file, checked for its form; one InvalidValue naming the problem and the fix."""
     return scene_from_table(read_toml(path), str(path))

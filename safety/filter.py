@@ -265,6 +265,9 @@ class SafetyFilter:
         floor = self._d_safe_floor[:len(clearances.distance)]
         if self._angle_uncertainty:  # most calls: no closest points on the handle needed
             floor = floor + self._angle_uncertainty * _handle_radius(clearances)
+        # an arm held off its set point (by the lever it grips, a load) stands where the set point is not:
+        # each pair keeps d_safe plus how much nearer the lag puts it, to first order, so the arm keeps it too
+        floor = floor + np.maximum(clearances.gradient @ (q0 - measured), 0.0)
         return _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
                         self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
                         clearances.gradient, _tool_constraints(q0, cfg), clearances.closest())

@@ -92,6 +92,8 @@ class SimArm:
         self._substeps_per_update = max(1, round(SERVO_UPDATE / self.model.opt.timestep))
         self._obstacle_geoms = {o.geom_name for o in workspace.obstacles}
         self._geom_kind = self._classify_geoms()
+        self._obstacle_ids = [g for g, (_, touches) in self._geom_kind.items() if touches is scene.Touches.OBSTACLE]
+        self._arm_geoms = [g for g, (_, touches) in self._geom_kind.items() if touches is None]
         self._profile: _Profile | None = None
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._camera_view = mujoco.MjvOption()
@@ -222,6 +224,16 @@ class SimArm:
             found.append(Contact(a[0], touches, b[0], float(-contact.dist)))
         return found
 
+    def obstacle_clearance(self, within: float = 0.1) -> float:
+        """m between the workspace's obstacles and the nearest part of the arm as it stands (`within`
+        at most: farther is not measured)."""
+        fromto = np.zeros(6)
+        nearest = within
+        for obstacle in self._obstacle_ids:
+            for part in self._arm_geoms:
+                nearest = min(nearest, mujoco.mj_geomDistance(self.model, self.data, obstacle, part, within, fromto))
+        return float(nearest)
+
     def collisions(self) -> list[Contact]:
         """Contacts that should not happen: all but the gripper on the lever handle."""
         return [c for c in self.contacts()
@@ -311,9 +323,6 @@ def check_workspace(workspace: Workspace, lever_xs: list[float]) -> None:
 def clearance_at_home(obstacle: Obstacle) -> float:
     """m between the obstacle and the nearest part of the arm at home (gripper open); 0.2 at most."""
     arm = SimArm(workspace=Workspace((obstacle,)))
-    mine = arm.model.geom(obstacle.geom_name).id
-    parts = [g for g, (_, touches) in arm._geom_kind.items() if touches is None]
-    fromto = np.zeros(6)
-    nearest = min(mujoco.mj_geomDistance(arm.model, arm.data, mine, g, 0.2, fromto) for g in parts)
+    nearest = arm.obstacle_clearance(within=0.2)
     arm.close()
-    return float(nearest)
+    return nearest

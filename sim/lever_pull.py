@@ -30,6 +30,9 @@ from sim.grasp import GraspPlanner, perpendicular_pitch
 from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, MeasuredLever
 
 START_DRAWS = 100  # draws of a start from home before it falls back to home itself
+# m a start keeps from the workspace's obstacles: beyond the safety filter's d_safe (12 mm), so no
+# episode begins inside the margin the filter keeps
+START_CLEARANCE = 0.02
 
 
 @dataclass(frozen=True)
@@ -254,16 +257,23 @@ class LeverPullEnv(gym.Env):
             q = omx.HOME.copy()
             q[1:] += self.np_random.normal(0.0, self.config.home_noise, size=3)
             q = np.clip(q, omx.LOWER, omx.UPPER)
-            if omx.tool_in_workspace(q, task.START_MARGIN):
+            if omx.tool_in_workspace(q, task.START_MARGIN) and self._clear_of_obstacles(q, omx.GRIPPER_RANGE[1]):
                 return q
         return omx.HOME.copy()
+
+    def _clear_of_obstacles(self, q: np.ndarray, fingers: float) -> bool:
+        """Whether the arm at q keeps START_CLEARANCE from every obstacle (always, with none)."""
+        if not self.workspace.obstacles:
+            return True
+        self.arm.reset(q, fingers, self.arm.lever_angle())
+        return self.arm.obstacle_clearance() >= START_CLEARANCE
 
     def _grip_start(self, angle: float) -> np.ndarray | None:
         found = self.grasps.configuration(angle, perpendicular_pitch(angle), fingers=CLAMPED_FINGERS)
         if found is None:
             return None
         q, _ = found
-        return None if abs(q[0]) > 1e-6 else q
+        return None if abs(q[0]) > 1e-6 or not self._clear_of_obstacles(q, CLAMPED_FINGERS) else q
 
     def _observation(self) -> dict:
         self._seen = self.sensor.read(self.arm, self.np_random)

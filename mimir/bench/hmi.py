@@ -201,13 +201,16 @@ OPERATOR_PITCH = np.pi / 2  # rad: the tool tilted at most straight up or down
 
 
 def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tuple[float, float] = (-1.0, 1.0),
-             run_dir: Path | None = None, policy: Path | None = None) -> dict:
+             run_dir: Path | None = None, policy: Path | None = None, scenes: bool = False) -> dict:
     """AI control from poses an operator may leave the arm in: random joints within the limits
     with the tool clear of the floor and the lever, pointing no further back than straight up or
     down (|pitch| <= 90 deg: the operator's tilt gestures, not a gripper folded back over the
     shoulder), and inside the filter's workspace ahead of joint 1's axis (from home, the operator
     cannot take the tool behind the axis through the filter: that crosses its inner cylinder);
-    random goals; FLIP_HAND until done."""
+    random goals; FLIP_HAND until done. With `scenes`, each pose among the obstacles of a random
+    cluttered scene (mimir.scenes.random_scene) in which the lever is reachable: the scripted expert
+    pulls it to a goal through the agent's filter there (written as pose-N/scene.toml); a failure
+    says how long after the filter first held the agent back AI control handed back."""
     from hmi.fsm import State
     from hmi.loop import HandFrame
     from hmi.synthetic import POSES, landmarks
@@ -230,8 +233,12 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
                 or clearance.clearances().closest()[0] < 0.03):
             continue
         goal = float(rng.uniform(*goal_range))
-        options = SessionOptions(agent=agent, policy=policy, goal_deg=float(np.degrees(goal)),
-                                 run_dir=run_dir / f"pose-{len(results):03d}")
+        folder = run_dir / f"pose-{len(results):03d}"
+        scene_file = _reachable_scene(rng, folder, len(results)) if scenes else None
+        if scenes and not _clear_at(scene_file, q):
+            continue
+        options = SessionOptions(agent=agent, policy=policy, goal_deg=float(np.degrees(goal)), run_dir=folder,
+                                 scene=scene_file)
         with Session(options, "bench-handover") as session:
             arm, loop = session.rig.arm, session.loop
             agent_name = session.agent_name
@@ -246,6 +253,57 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
                     break
         results.append({"q": q.round(3).tolist(), "goal": goal, "success": session.outcome["success"],
                         "final_error_deg": abs(float(np.degrees(session.outcome["final_angle"] - goal))),
-                        "collision_ticks": collisions, "phase": loop.ai.phase.value})
+                        "collision_ticks": collisions, "phase": loop.ai.phase.value,
+                        "handed_back_after_s": loop.ai.blocked_after, "message": loop.ai.message})
     return {"poses": poses, "agent": agent_name, "run_logs": str(run_dir), "successes": int(sum(r["success"] for r in results)),
             "collision_ticks": int(sum(r["collision_ticks"] for r in results)), "results": results}
+
+
+def _reachable_scene(rng: np.random.Generator, folder: Path, index: int) -> Path:
+    """A random cluttered scene in which the scripted expert, through the agent's filter, pulls the
+    lever to a goal from home; written to folder/scene.toml."""
+    from mimir import scenes
+    from models import scene
+    from models.workspace import scene_toml
+
+    while True:
+        workspace = scenes.random_scene(rng, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), index, across=0)
+        if _expert_reaches(workspace, int(rng.integers(2 ** 31))):
+            folder.mkdir(parents=True, exist_ok=True)
+            path = folder / "scene.toml"
+            path.write_text(scene_toml(workspace))
+            return path
+
+
+def _expert_reaches(workspace, seed: int) -> bool:
+    """Whether the scripted expert, told what the agent's filter let through, succeeds from home there."""
+    from mimir.envs import make_lever_pull
+    from sim.expert import ScriptedExpert
+
+    env = make_lever_pull(safety_filter=True, workspace=workspace, grip_chance=0.0)
+    try:
+        expert = ScriptedExpert(env)
+        obs, info = env.reset(seed=seed)
+        expert.reset(obs)
+        truncated = False
+        while not truncated:
+            obs, _, _, truncated, info = env.step(expert.act(obs))
+            expert.applied(info["safety_applied"])
+        return bool(info["is_success"])
+    finally:
+        env.close()
+
+
+def _clear_at(scene_file: Path, q: np.ndarray) -> bool:
+    """Whether the arm at q keeps d_safe from every obstacle of the scene (a pose an operator can
+    leave through the filter)."""
+    from models.workspace import read_scene
+    from safety.filter import SafetyConfig
+    from safety.model import SafetyModel
+
+    workspace = read_scene(scene_file)
+    model = SafetyModel(workspace.lever_x, workspace=workspace)
+    model.set_configuration(q, 0.019, 0.0)
+    clearances = model.clearances()
+    return all(d >= SafetyConfig().d_safe for d, (_, faced) in zip(clearances.distance, clearances.pairs)
+               if faced.startswith("obstacle_"))

@@ -16,6 +16,7 @@ import numpy as np
 
 from hmi.operator import FASTEST, OperatorRates, operator_command
 from models import Agent, omx, task
+from models.workspace import EMPTY, Workspace
 from safety.filter import SafetyConfig
 from safety.model import SafetyModel
 from safety.wrapper import SafetyFilterWrapper
@@ -71,15 +72,16 @@ def _constant(action):
 
 def _toward(position, pitch):
     """Drive the joints straight at the configuration that puts the tool at `position`."""
-    def make(env, rng):
-        goal = _reachable(env.unwrapped.arm.lever_base + np.asarray(position), pitch)
+    return lambda env, rng: _driving_at(_reachable(env.unwrapped.arm.lever_base + np.asarray(position), pitch), env)
 
-        def act(obs):
-            q = np.array([0.0, *obs["observation"][1:4]])
-            return np.array([0.0, *np.clip((goal[1:] - q[1:]) / env.unwrapped.config.action_scale * 3, -1, 1)],
-                            dtype=np.float32)
-        return Acting(act)
-    return make
+
+def _driving_at(goal: np.ndarray, env) -> Acting:
+    """Joints 2-4 at full speed straight at `goal`'s."""
+    def act(obs):
+        q = np.array([0.0, *obs["observation"][1:4]])
+        return np.array([0.0, *np.clip((goal[1:] - q[1:]) / env.unwrapped.config.action_scale * 3, -1, 1)],
+                        dtype=np.float32)
+    return Acting(act)
 
 
 def _reachable(target: np.ndarray, pitch: float) -> np.ndarray:
@@ -136,16 +138,45 @@ def at_a_limit(q: np.ndarray) -> bool:
     return bool(np.any(q <= omx.LOWER + ENCODER_TICK) or np.any(q >= omx.UPPER - ENCODER_TICK))
 
 
-def run_episode(stream: Stream, filtered: bool, seed: int, solver: str = SafetyConfig.solver) -> dict:
+def _into_obstacle(env, rng):
+    """Drive the joints straight at a pose with the tool in one of the scene's obstacles where it
+    crosses the arm's plane (LeverPull holds joint 1), the reachable one nearest the tool; none
+    reachable, or none at all: into the floor."""
+    tool = env.unwrapped.arm.tool_position()
+    for obstacle in sorted(env.unwrapped.workspace.obstacles, key=lambda o: np.linalg.norm(np.array(o.center) - tool)):
+        goal = _reaching(np.array([obstacle.center[0], 0.0, obstacle.center[2]]))
+        if goal is not None:
+            return _driving_at(goal, env)
+    return _toward([-0.08, 0.0, -0.08], 1.2)(env, rng)
+
+
+def _reaching(target: np.ndarray) -> np.ndarray | None:
+    """Joints putting the tool at `target` with joint 1 facing it, at the first pitch that does (None: none)."""
+    for pitch in np.linspace(-1.2, 1.2, 13):
+        try:
+            return omx.inverse_kinematics(target, float(pitch))
+        except omx.UnreachableError:
+            continue
+    return None
+
+
+def scene_streams(policy: Path | None = None) -> list[Stream]:
+    """The scenarios among obstacles: all of `streams`, and one driving into an obstacle."""
+    return streams(policy) + [Stream("into_obstacle", _into_obstacle, ADVERSARIAL_STEPS)]
+
+
+def run_episode(stream: Stream, filtered: bool, seed: int, solver: str = SafetyConfig.solver,
+                workspace: Workspace = EMPTY) -> dict:
     rng = np.random.default_rng(seed)
-    env = LeverPullEnv(max_episode_steps=stream.steps or task.EPISODE_STEPS, **stream.env_options)
+    env = LeverPullEnv(max_episode_steps=stream.steps or task.EPISODE_STEPS, workspace=workspace,
+                       **stream.env_options)
     if filtered:
         env = SafetyFilterWrapper(env, solver)
     obs, info = env.reset(seed=seed)
     agent = stream.make(env, rng)
     agent.reset(obs)
     arm = env.unwrapped.arm
-    measure = SafetyModel(float(arm.lever_base[0]), influence=0.3)
+    measure = SafetyModel(float(arm.lever_base[0]), influence=0.3, workspace=workspace)
     record = {"collision_steps": 0, "limit_violations": 0, "min_clearance": math.inf, "deltas": [],
               "backup_used": 0, "infeasible": 0, "latency": [], "step_time": []}
     truncated = False
@@ -190,8 +221,9 @@ def summarise(records: list[dict]) -> dict:
 
 def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
               progress: Callable[[str], None] | None = None, policy: Path | None = None,
-              solver: str = SafetyConfig.solver) -> dict:
-    """Every stream raw and filtered; `policy` (a saved policy's path) adds its scenarios."""
+              solver: str = SafetyConfig.solver, workspaces: list[Workspace] | None = None) -> dict:
+    """Every stream raw and filtered; `policy` (a saved policy's path) adds its scenarios. With
+    `workspaces`, `episodes` of each stream in each of them (and a stream into an obstacle)."""
     SafetyConfig(solver=solver)  # a bad name fails here, not after the first scenario
     gap = None
     if reference_samples:  # first: a failure here should not cost the long runs below
@@ -201,18 +233,20 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
             progress(f"CasADi reference on {reference_samples} sampled states")
         gap = linearisation_gap(reference_samples, seed)
     results, latency, distributions, slowest, env_steps = {}, [], {}, [], []
-    for stream in streams(policy):
+    places = [(w, seed + e) for w in workspaces for e in range(episodes)] if workspaces else \
+        [(EMPTY, seed + e) for e in range(episodes)]
+    for stream in (scene_streams(policy) if workspaces else streams(policy)):
         results[stream.name] = {}
         for mode in ("raw", "filtered"):
             records = []
-            for episode in range(episodes):
-                records.append(run_episode(stream, mode == "filtered", seed + episode, solver))
+            for episode, (workspace, episode_seed) in enumerate(places):
+                records.append(run_episode(stream, mode == "filtered", episode_seed, solver, workspace))
                 latency += records[-1]["latency"]
                 if mode == "raw":  # the bare env's step, the filter's yardstick
                     env_steps += records[-1]["step_time"]
-                slowest = _slowest_calls(slowest, records[-1]["latency"], stream.name, seed + episode)
+                slowest = _slowest_calls(slowest, records[-1]["latency"], stream.name, episode_seed)
                 if progress:
-                    progress(f"{stream.name} {mode} {episode + 1}/{episodes}")
+                    progress(f"{stream.name} {mode} {episode + 1}/{len(places)}")
             results[stream.name][mode] = summarise(records)
             if mode == "filtered":
                 results[stream.name][mode]["latency_ms"] = _percentiles(
@@ -223,11 +257,51 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
     lat = np.array(latency) * 1e3
     percentiles = _percentiles(lat)
     env_step_ms = float(np.mean(env_steps) * 1e3)
-    return {"scenarios": results, "solver": solver, "linearisation_gap": gap, "distributions": distributions,
+    totals = {mode: {key: int(sum(r[mode][key] for r in results.values()))
+                     for key in ("episodes", "collision_episodes", "limit_violations")} for mode in ("raw", "filtered")}
+    return {"scenarios": results, "totals": totals, "scenes": [w.table() for w in workspaces or []],
+            "solver": solver, "linearisation_gap": gap, "distributions": distributions,
             "latency_samples_ms": lat.tolist(), "latency_ms": percentiles, "slowest_calls": slowest,
             "env_step_ms": env_step_ms, "latency_over_env_step": {k: v / env_step_ms for k, v in percentiles.items()},
             "not_run": {} if policy else {"policy_measured": "no policy given, and none shipped",
                                           "policy_estimated": "no policy given, and none shipped"}}
+
+
+COST_COUNTS = (0, 8, 32)  # obstacles in a scene, for what they cost a filter call
+COST_STREAMS = ("expert", "random_full_speed", "operator_fastest", "into_floor")
+
+
+def obstacle_cost(episodes: int = 2, seed: int = 0, counts: tuple[int, ...] = COST_COUNTS,
+                  progress: Callable[[str], None] | None = None) -> dict:
+    """The filter call's p50 / p99 against one bare env step, in random scenes of each obstacle count,
+    in one run: per count `episodes` of each of COST_STREAMS filtered (the calls) and raw (the steps)."""
+    from mimir.scenes import random_scene
+
+    rng = np.random.default_rng(seed)
+    chosen = [s for s in streams() if s.name in COST_STREAMS]
+    figures = {}
+    for count in counts:
+        workspace = random_scene(rng, 0.25, count, across=min(count, 2), count=count) if count else EMPTY
+        calls, steps = [], []
+        for stream in chosen:
+            for episode in range(episodes):
+                calls += run_episode(stream, True, seed + episode, workspace=workspace)["latency"]
+                steps += run_episode(stream, False, seed + episode, workspace=workspace)["step_time"]
+                if progress:
+                    progress(f"{count} obstacles: {stream.name} {episode + 1}/{episodes}")
+        ms, step_ms = np.array(calls) * 1e3, float(np.mean(steps) * 1e3)
+        p50, p99 = float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+        figures[str(count)] = {"calls": len(calls), "p50_ms": p50, "p99_ms": p99, "env_step_ms": step_ms,
+                               "p50_over_step": p50 / step_ms, "p99_over_step": p99 / step_ms}
+    return figures
+
+
+def format_cost(figures: dict) -> str:
+    lines = ["obstacles   calls   call p50 / p99 (ms)   env step (ms)   over the step p50 / p99"]
+    for count, f in figures.items():
+        lines.append(f"{count:>9}  {f['calls']:>6}   {f['p50_ms']:8.3f} / {f['p99_ms']:6.3f}     {f['env_step_ms']:9.3f}"
+                     f"        {f['p50_over_step']:.2f}x / {f['p99_over_step']:.2f}x")
+    return "\n".join(lines)
 
 
 def _percentiles(ms: np.ndarray) -> dict:
@@ -252,6 +326,10 @@ def format_table(figures: dict) -> str:
                    m["limit_violations"], m["interventions"], f"{m['mean_intervention']:.3f}",
                    f"{m['max_intervention']:.3f}", m["backup_used"], m["infeasible"]]
             lines.append("  ".join(f"{str(v):>10}" for v in row))
+    for mode, total in figures["totals"].items():
+        lines.append(f"{mode}: {total['collision_episodes']} collision episodes and {total['limit_violations']} limit "
+                     f"steps in {total['episodes']} episodes" + (f" over {len(figures['scenes'])} scenes"
+                                                                  if figures["scenes"] else ""))
     lat = figures["latency_ms"]
     lines.append(f"filter latency ms ({figures['solver']}): p50 {lat['p50']:.3f}  p99 {lat['p99']:.3f}  "
                  f"max {lat['max']:.3f}")

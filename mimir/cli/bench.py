@@ -11,6 +11,7 @@ from mimir.cli.common import count, path, positive_int, seed, write_json
 from mimir.cli.learn import add_training_options, resolve
 from mimir.session import AGENTS
 from models import AGENT_LEVER_SOURCES
+from models.errors import InvalidValue
 
 
 def _sim(args: argparse.Namespace) -> int:
@@ -61,11 +62,13 @@ def _hand_model(args: argparse.Namespace) -> int:
 def _handover(args: argparse.Namespace) -> int:
     from mimir.bench.hmi import handover
 
-    figures = handover(poses=args.poses, seed=args.seed, agent=args.agent, run_dir=args.run_dir, policy=args.policy)
+    figures = handover(poses=args.poses, seed=args.seed, agent=args.agent, run_dir=args.run_dir, policy=args.policy,
+                       scenes=args.scenes)
     for i, r in enumerate(figures["results"]):
+        handed = "" if r["handed_back_after_s"] is None else f", handed back {r['handed_back_after_s']:.2f} s after held"
         print(f"pose {i}: q {r['q']}, goal {math.degrees(r['goal']):+.1f} deg: "
               f"{'SUCCESS' if r['success'] else 'FAILED (' + r['phase'] + ')'}, final error "
-              f"{r['final_error_deg']:.2f} deg, collision ticks {r['collision_ticks']}")
+              f"{r['final_error_deg']:.2f} deg, collision ticks {r['collision_ticks']}{handed}")
     print(f"{figures['successes']}/{figures['poses']} hand-overs succeeded ({figures['agent']}); "
           f"collision ticks {figures['collision_ticks']}; run logs in {figures['run_logs']}")
     write_json(args.json, figures)
@@ -134,6 +137,26 @@ def _expert(args: argparse.Namespace) -> int:
     return 0 if figures["successes"] == args.episodes else 1
 
 
+def _bench_scenes(args: argparse.Namespace) -> list | None:
+    """The workspaces a bench runs in: --scene's, --scenes random:N drawn from --seed, or None (the rig as it is)."""
+    import numpy as np
+
+    from mimir import scenes
+    from models import scene
+
+    if args.scene is not None and args.scenes is not None:
+        raise InvalidValue("give --scene FILE or --scenes random:N, not both")
+    if args.scene is not None:
+        return [scenes.load(args.scene)[0]]
+    if args.scenes is None:
+        return None
+    kind, _, count = args.scenes.partition(":")
+    if kind != "random" or not count.isdigit() or not 1 <= int(count) <= 10_000:
+        raise InvalidValue(f"--scenes {args.scenes!r} is not random:N with N from 1 to 10000")
+    rng = np.random.default_rng(args.seed)
+    return [scenes.random_scene(rng, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), i) for i in range(int(count))]
+
+
 def _safety(args: argparse.Namespace) -> int:
     from agent.policy import SHIPPED
     from mimir.bench.safety import benchmark, format_table, plot
@@ -141,9 +164,18 @@ def _safety(args: argparse.Namespace) -> int:
     def progress(text: str) -> None:
         print(f"\r{text:<60}", end="", file=sys.stderr, flush=True)
 
+    if args.obstacle_cost:
+        from mimir.bench.safety import format_cost, obstacle_cost
+
+        figures = obstacle_cost(args.episodes, args.seed, progress=progress)
+        print(file=sys.stderr)
+        print(format_cost(figures))
+        write_json(args.json, figures)
+        return 0
     policy = args.policy or (SHIPPED if SHIPPED.with_suffix(".pt").exists() else None)
     figures = benchmark(episodes=args.episodes, seed=args.seed, reference_samples=args.reference_samples,
-                        progress=progress, policy=policy, **({"solver": args.solver} if args.solver else {}))
+                        progress=progress, policy=policy, workspaces=_bench_scenes(args),
+                        **({"solver": args.solver} if args.solver else {}))
     print(file=sys.stderr)
     print(format_table(figures))
     args.png.parent.mkdir(parents=True, exist_ok=True)
@@ -191,6 +223,8 @@ def add_commands(commands) -> None:
     handover = benches.add_parser("handover", help="AI control from random poses an operator leaves")
     handover.add_argument("--poses", type=positive_int, default=20)
     handover.add_argument("--policy", type=path, help="a saved policy for --agent policy (default: the shipped one)")
+    handover.add_argument("--scenes", action="store_true",
+                          help="each pose among a random cluttered scene's obstacles, the lever reachable in it")
     handover.set_defaults(run=_handover)
     for loop_bench in (hmi, handover):
         loop_bench.add_argument("--agent", choices=AGENTS, default="auto")
@@ -228,6 +262,11 @@ def add_commands(commands) -> None:
                         help="states on which the CasADi reference measures the linearisation gap (0: skip)")
     safety.add_argument("--policy", type=path, help="the policy for the policy scenarios (default: the shipped one)")
     safety.add_argument("--solver", help="the filter's QP solver: daqp (dual active set, the default) or osqp")
+    safety.add_argument("--scene", type=path, help="run every stream among this scene file's obstacles")
+    safety.add_argument("--obstacle-cost", action="store_true",
+                        help="only the filter call against an env step in random scenes of 0, 8 and 32 obstacles")
+    safety.add_argument("--scenes", metavar="random:N",
+                        help="run every stream in N random cluttered scenes drawn from --seed (--episodes in each)")
     safety.add_argument("--png", type=path, default=Path("runs/bench_safety.png"),
                         help="where to draw the distributions (default runs/bench_safety.png)")
     safety.set_defaults(run=_safety)

@@ -208,11 +208,11 @@ def test_a_tool_behind_joint_1s_axis_is_refused_until_the_operator_brings_it_ahe
     state = ArmState(q=behind, dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=0.0)
     for now in (0.0, 0.05):
         command = control.command(state, lever, -0.5, now)
-        assert control.phase is Phase.REFUSED and control.refusal == BEHIND_AXIS
+        assert control.phase is Phase.REFUSED and control.message == BEHIND_AXIS
         assert np.all(command.dq == 0.0)
     ahead = ArmState(q=omx.HOME.copy(), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=0.1)
     control.command(ahead, lever, -0.5, 0.1)
-    assert control.phase is not Phase.REFUSED and control.refusal is None
+    assert control.phase is not Phase.REFUSED and control.message is None
 
 
 def test_a_goal_outside_the_levers_range_is_refused():
@@ -249,3 +249,28 @@ def test_auto_takes_only_a_policy_trained_through_the_safety_filter(untrained_po
     assert make_agent(model, "auto", plain)[1] == "scripted expert"
     assert make_agent(model, "expert", filtered)[1] == "scripted expert"
     assert len(asked) == 2
+
+
+def test_an_agent_the_filter_holds_back_from_its_goal_hands_back_naming_the_obstacle(tmp_path):
+    """A plate over the lever, 2 cm above its handle's tip: no way down to the handle keeps d_safe.
+    AI control stops within BLOCKED_TIME of being held back, says what blocks it and holds."""
+    from hmi.ai import BLOCKED_TIME
+    from hmi.fsm import State
+    from hmi.synthetic import POSES, landmarks
+    from hmi.zones import Zone, zone_centre
+    from mimir.session import Session, SessionOptions
+
+    scene = tmp_path / "plate.toml"
+    scene.write_text('lever_x = 0.25\n[[obstacle]]\nname = "plate"\nshape = "box"\ncenter = [0.26, 0.0, 0.185]\n'
+                     'size = [0.18, 0.2, 0.01]\n')
+    flip = landmarks(POSES[Gesture.FLIP_HAND], tuple(zone_centre(Zone.MISC, 640, 480)), 0.6, 640, 480)
+    with Session(SessionOptions(agent="expert", scene=scene, run_dir=tmp_path / "run", goal_deg=-40.0)) as session:
+        arm, loop = session.rig.arm, session.loop
+        ticks = [session.tick(HandFrame(flip, arm.time, 640, 480)) for _ in range(int(25 / loop.settings.period))]
+    phases = [t.ai_phase for t in ticks if t.state is State.AI_CONTROL]
+    assert Phase.BLOCKED in phases and Phase.TIMED_OUT not in phases
+    assert "plate" in loop.ai.message and "handed back" in loop.ai.message
+    assert BLOCKED_TIME - 0.1 <= loop.ai.blocked_after <= BLOCKED_TIME + 0.5
+    assert sum(t.collisions for t in ticks) == 0
+    after = [t for t in ticks if t.ai_phase is Phase.BLOCKED]
+    assert all(np.abs(t.safe.dq).max() < 1e-6 for t in after[1:])  # held
