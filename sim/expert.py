@@ -236,6 +236,8 @@ def run_episode(env: LeverPullEnv, seed: int | None = None, options: dict | None
     truncated = False
     while not truncated:
         obs, _, _, truncated, info = env.step(expert.act(obs))
+        if "safety_applied" in info:  # through a safety filter: what it let through
+            expert.applied(info["safety_applied"])
         collisions.update(info["collisions"])
         steps += 1
     return {

@@ -10,8 +10,8 @@ from sim.lever_pull import LeverPullConfig
 
 
 def benchmark(episodes: int, seed: int = 0, config: LeverPullConfig | None = None, goal: float | None = None,
-              lever_x: float | None = None, progress=print) -> dict:
-    env = make_lever_pull(config)
+              lever_x: float | None = None, progress=print, safety_filter: bool = False) -> dict:
+    env = make_lever_pull(config, safety_filter=safety_filter)
     options = {}
     if goal is not None:
         options["goal"] = goal

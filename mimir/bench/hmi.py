@@ -201,7 +201,8 @@ OPERATOR_PITCH = np.pi / 2  # rad: the tool tilted at most straight up or down
 
 
 def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tuple[float, float] = (-1.0, 1.0),
-             run_dir: Path | None = None, policy: Path | None = None, scenes: bool = False) -> dict:
+             run_dir: Path | None = None, policy: Path | None = None, scenes: bool = False,
+             scene: Path | None = None) -> dict:
     """AI control from poses an operator may leave the arm in: random joints within the limits
     with the tool clear of the floor and the lever, pointing no further back than straight up or
     down (|pitch| <= 90 deg: the operator's tilt gestures, not a gripper folded back over the
@@ -234,8 +235,8 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
             continue
         goal = float(rng.uniform(*goal_range))
         folder = run_dir / f"pose-{len(results):03d}"
-        scene_file = _reachable_scene(rng, folder, len(results)) if scenes else None
-        if scenes and not _clear_at(scene_file, q):
+        scene_file = _reachable_scene(rng, folder, len(results)) if scenes else scene
+        if scene_file is not None and not _clear_at(scene_file, q):
             continue
         options = SessionOptions(agent=agent, policy=policy, goal_deg=float(np.degrees(goal)), run_dir=folder,
                                  scene=scene_file)

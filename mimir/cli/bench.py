@@ -62,8 +62,10 @@ def _hand_model(args: argparse.Namespace) -> int:
 def _handover(args: argparse.Namespace) -> int:
     from mimir.bench.hmi import handover
 
+    if args.scene and args.scenes:
+        raise InvalidValue("give --scene FILE or --scenes, not both")
     figures = handover(poses=args.poses, seed=args.seed, agent=args.agent, run_dir=args.run_dir, policy=args.policy,
-                       scenes=args.scenes)
+                       scenes=args.scenes, scene=args.scene)
     for i, r in enumerate(figures["results"]):
         handed = "" if r["handed_back_after_s"] is None else f", handed back {r['handed_back_after_s']:.2f} s after held"
         print(f"pose {i}: q {r['q']}, goal {math.degrees(r['goal']):+.1f} deg: "
@@ -130,8 +132,10 @@ def _expert(args: argparse.Namespace) -> int:
     config = lever_pull_options(args.config)["config"] if args.config else LeverPullConfig()
     if args.lever_source:
         config = config.with_overrides(lever_source=args.lever_source)
+    if args.scene:
+        config = config.with_overrides(scene=str(args.scene))
     goal = None if args.goal_deg is None else math.radians(args.goal_deg)
-    figures = benchmark(args.episodes, args.seed, config, goal, args.lever_x)
+    figures = benchmark(args.episodes, args.seed, config, goal, args.lever_x, safety_filter=args.safety_filter)
     print(f"success {figures['successes']}/{args.episodes}")
     write_json(args.json, figures)
     return 0 if figures["successes"] == args.episodes else 1
@@ -223,6 +227,7 @@ def add_commands(commands) -> None:
     handover = benches.add_parser("handover", help="AI control from random poses an operator leaves")
     handover.add_argument("--poses", type=positive_int, default=20)
     handover.add_argument("--policy", type=path, help="a saved policy for --agent policy (default: the shipped one)")
+    handover.add_argument("--scene", type=path, help="every pose among this scene file's obstacles")
     handover.add_argument("--scenes", action="store_true",
                           help="each pose among a random cluttered scene's obstacles, the lever reachable in it")
     handover.set_defaults(run=_handover)
@@ -252,6 +257,8 @@ def add_commands(commands) -> None:
     expert.add_argument("--goal-deg", type=float, help="goal lever angle in degrees (default: drawn at random)")
     expert.add_argument("--lever-x", type=float, help="lever base x in metres, within [0.23, 0.28]")
     expert.add_argument("--config", type=path, help="TOML file with a [lever_pull] table (`mimir options` lists its keys)")
+    expert.add_argument("--scene", type=path, help="a scene file of obstacles the rig stands among")
+    expert.add_argument("--safety-filter", action="store_true", help="every action through the agent's safety filter")
     expert.add_argument("--lever-source", choices=AGENT_LEVER_SOURCES,
                         help="what the expert sees of the lever (default: the config's, measured)")
     expert.set_defaults(run=_expert)

@@ -31,6 +31,7 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
     add_fields(parser, HerConfig, HER_HELP)
     parser.add_argument("--demos", type=int, metavar="N", dest="demo_episodes", help="the same as --demo-episodes")
     parser.add_argument("--expert", help="MODULE:NAME of the expert for --demos (default: LeverPull's scripted expert)")
+    parser.add_argument("--scene", type=path, help="train among this scene file's obstacles (the env option scene)")
 
 
 def resolve(args: argparse.Namespace) -> argparse.Namespace:
@@ -45,6 +46,8 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
     flags = {f.name: getattr(args, f.name) for f in fields(HerConfig) if getattr(args, f.name, None) is not None}
     args.her = her_config({**recipe.get("her", {}), **flags}, f"{args.recipe or 'the flags'}")
     args.env_kwargs = {**recipe.get("lever_pull", {}), **env_options(args.env_option)}
+    if args.scene:
+        args.env_kwargs["scene"] = str(args.scene)
     args.recipe_settings = {"file": None if args.recipe is None else str(args.recipe), "env": args.env,
                             "env_module": args.env_module, "env_kwargs": args.env_kwargs, "her": asdict(args.her),
                             "expert": args.expert}
@@ -120,6 +123,8 @@ def _eval(args: argparse.Namespace) -> int:
     overrides = env_options(args.env_option)
     if args.lever_source:
         overrides["lever_source"] = args.lever_source
+    if args.scene:
+        overrides["scene"] = str(args.scene)
     result = evaluate(policy, args.episodes, args.seed, overrides, args.env_module, args.workers)
     low, high = result["ci95"]
     print(f"{result['env_id']}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.3f} "
@@ -177,6 +182,7 @@ def add_commands(commands) -> None:
     eval_cmd.add_argument("--policy", type=path, required=True)
     eval_cmd.add_argument("--episodes", type=positive_int, default=100)
     eval_cmd.add_argument("--lever-source", choices=AGENT_LEVER_SOURCES)
+    eval_cmd.add_argument("--scene", type=path, help="evaluate among this scene file's obstacles")
     eval_cmd.add_argument("--env-module", default=ENV_MODULE,
                           help=f"module that registers the policy's environment (default {ENV_MODULE}; the policy's "
                                f"own file is never asked which module to import)")

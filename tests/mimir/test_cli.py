@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import pytest
 
@@ -49,3 +50,27 @@ def test_options_prints_a_recipe_of_every_default(tmp_path, capsys):
     assert lever_pull_options(path) == {"config": LeverPullConfig(), "safety_filter": False}
     assert her_config(recipe["her"], str(path)) == HerConfig()
     assert training_settings(recipe) == training_settings({})
+
+
+@pytest.mark.parametrize("command", [["demo"], ["panel", "--screenshot", "x.png"], ["bench", "safety"], ["bench", "expert"],
+                                     ["eval", "--policy", "models/policies/lever_pull"], ["bench", "handover"],
+                                     ["train", "--epochs", "1"]])
+def test_a_bad_scene_is_one_line_and_exit_2_before_anything_runs(tmp_path, capsys, command):
+    scene = tmp_path / "bad.toml"
+    scene.write_text('[[obstacle]]\nname = "box"\nshape = "box"\ncenter = [0.2, 0.0, 0.2]\nsize = [0.1, -0.1, 0.1]\n')
+    assert main([*command, "--scene", str(scene)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "obstacle 'box': every size must be above 0" in err[0]
+
+
+def test_a_demo_among_obstacles_logs_and_reports_its_scene(tmp_path):
+    from hmi.report import load, summary
+    from hmi.runlog import SCENE_TOPIC, read_log
+    from mimir.session import SessionOptions, run_demo
+
+    scene = Path(__file__).resolve().parents[2] / "models" / "scenes" / "shelf_and_tripod.toml"
+    result = run_demo(SessionOptions(scene=scene, run_dir=tmp_path))
+    assert result["success"] and result["collision_ticks"] == 0 and result["obstacles"] == ["shelf", "tripod"]
+    [record] = read_log(tmp_path / "run.mcap")[SCENE_TOPIC]
+    assert record["lever_x"] == 0.25 and [o["name"] for o in record["obstacle"]] == ["shelf", "tripod"]
+    assert summary(load(tmp_path / "run.mcap"))["obstacles"] == ["shelf", "tripod"]
