@@ -1,11 +1,12 @@
-"""Signed distances between the rig's collision shapes, boxes and capsules, compiled with numba.
+"""Signed distances between the rig's collision shapes, compiled with numba.
 
 Drake's pairwise query cost a filter call more to read into arrays (pybind, ~10 us a pair) than to
 run, and it put some box pairs of the arm up to 27 mm farther apart than they are. Here GJK
-(Gilbert, Johnson and Keerthi 1988) runs on each pair's cores, a box or a capsule's segment, and
-the capsules' radii come off after, as they do in Drake. A shape is its half sizes in its own
-frame: a box's three, a capsule's (0, 0, half its length) with its radius apart. Pairs whose cores
-overlap get no answer here: the safety model asks Drake for those.
+(Gilbert, Johnson and Keerthi 1988) runs on each pair's cores, a box, a capsule's or a sphere's
+segment or point, or a cylinder's segment swept by a disc, and the round shapes' radii come off
+after, as they do in Drake. A shape is its half sizes in its own frame (a box's three, the others'
+(0, 0, half their length)), its radius apart and its disc's radius (a cylinder's; 0 for the rest).
+Pairs whose cores overlap get no answer here: the safety model asks Drake for those.
 """
 
 from __future__ import annotations
@@ -34,12 +35,12 @@ def geometry_poses(body_poses, body_of, in_body):
 
 
 @compiled
-def pair_distances(poses, half, radius, drake_only, first, second, influence):
+def pair_distances(poses, half, radius, disc, first, second, influence):
     """The candidate pairs (first[p], second[p], rows of `poses`, `half`, `radius`) within `influence`
     (m): their indices into the candidates, signed distances, and per pair as Drake gives them the
     closest point of its first geometry in that geometry's frame, of its second in its own, and the
     unit normal from the second to the first in the world (K, 3, 3); and whether the cores overlap
-    or a geometry is `drake_only` (then the distance and points are not worked out: Drake's to give)."""
+    (then the distance and points are not worked out)."""
     count = first.shape[0]
     kept = np.empty(count, dtype=np.int64)
     distance = np.empty(count)
@@ -47,7 +48,7 @@ def pair_distances(poses, half, radius, drake_only, first, second, influence):
     overlap = np.zeros(count, dtype=np.bool_)
     bound = np.empty(half.shape[0])  # the radius of a sphere about each geometry's centre holding it
     for g in range(half.shape[0]):
-        bound[g] = np.sqrt(half[g, 0] ** 2 + half[g, 1] ** 2 + half[g, 2] ** 2) + radius[g]
+        bound[g] = np.sqrt(half[g, 0] ** 2 + half[g, 1] ** 2 + half[g, 2] ** 2) + radius[g] + disc[g]
     scratch, weights = np.empty((SCRATCH_ROWS, 3)), np.empty(4)
     on_a, on_b, normal = scratch[ON_A], scratch[ON_B], scratch[NORMAL]
     found = 0
@@ -57,8 +58,7 @@ def pair_distances(poses, half, radius, drake_only, first, second, influence):
         if ((poses[a, 0, 3] - poses[b, 0, 3]) ** 2 + (poses[a, 1, 3] - poses[b, 1, 3]) ** 2
                 + (poses[a, 2, 3] - poses[b, 2, 3]) ** 2 > reach * reach):
             continue
-        if drake_only[a] or drake_only[b] or not _core_closest_points(poses[a], half[a], poses[b], half[b], scratch,
-                                                                      weights):
+        if not _core_closest_points(poses[a], half[a], disc[a], poses[b], half[b], disc[b], scratch, weights):
             kept[found], distance[found], overlap[found] = p, -np.inf, True
             found += 1
             continue
@@ -86,16 +86,17 @@ SCRATCH_ROWS = 18
 
 
 @compiled
-def _core_closest_points(pose_a, half_a, pose_b, half_b, scratch, weights):
-    """GJK on two cores (a box, a segment or a point: `half` sizes about each pose): their closest
+def _core_closest_points(pose_a, half_a, disc_a, pose_b, half_b, disc_b, scratch, weights):
+    """GJK on two cores (a box, a segment or a point: `half` sizes about each pose, swept by a disc of
+    radius `disc` in its xy plane): their closest
     points in the world into scratch[ON_A], scratch[ON_B]; False when they overlap. `weights` (4,)
     holds the nearest point's barycentric weights on the simplex."""
     simplex, from_a, from_b = scratch[SIMPLEX:SIMPLEX + 4], scratch[FROM_A:FROM_A + 4], scratch[FROM_B:FROM_B + 4]
     closest, point_a, point_b = scratch[CLOSEST], scratch[POINT_A], scratch[POINT_B]
     for i in range(3):
         closest[i] = pose_a[i, 3] - pose_b[i, 3]  # B towards A: A's nearest side faces the other way
-    _support(pose_a, half_a, closest, -1.0, from_a[0])
-    _support(pose_b, half_b, closest, 1.0, from_b[0])
+    _support(pose_a, half_a, disc_a, closest, -1.0, from_a[0])
+    _support(pose_b, half_b, disc_b, closest, 1.0, from_b[0])
     for i in range(3):
         simplex[0, i] = from_a[0, i] - from_b[0, i]
         closest[i] = simplex[0, i]
@@ -105,8 +106,8 @@ def _core_closest_points(pose_a, half_a, pose_b, half_b, scratch, weights):
         squared = _dot(closest, closest)
         if squared < CORES_TOUCH * CORES_TOUCH:
             return False
-        _support(pose_a, half_a, closest, -1.0, point_a)
-        _support(pose_b, half_b, closest, 1.0, point_b)
+        _support(pose_a, half_a, disc_a, closest, -1.0, point_a)
+        _support(pose_b, half_b, disc_b, closest, 1.0, point_b)
         gain = squared
         for i in range(3):
             gain -= closest[i] * (point_a[i] - point_b[i])
@@ -132,15 +133,25 @@ def _core_closest_points(pose_a, half_a, pose_b, half_b, scratch, weights):
 
 
 @compiled
-def _support(pose, half, direction, sign, out):
-    """The core's point farthest along sign x `direction` (world), in the world."""
+def _support(pose, half, disc, direction, sign, out):
+    """The core's point farthest along sign x `direction` (world), in the world: the box's corner,
+    and the disc's rim point farthest along the direction's part in the core's xy plane."""
     for i in range(3):
         out[i] = pose[i, 3]
+    along_x, along_y = 0.0, 0.0
     for k in range(3):
         along = sign * (pose[0, k] * direction[0] + pose[1, k] * direction[1] + pose[2, k] * direction[2])
         corner = half[k] if along >= 0.0 else -half[k]
         for i in range(3):
             out[i] += pose[i, k] * corner
+        if k == 0:
+            along_x = along
+        elif k == 1:
+            along_y = along
+    in_plane = np.sqrt(along_x * along_x + along_y * along_y)
+    if disc > 0.0 and in_plane > 0.0:
+        for i in range(3):
+            out[i] += disc * (pose[i, 0] * along_x + pose[i, 1] * along_y) / in_plane
 
 
 @compiled

@@ -157,8 +157,7 @@ class SafetyModel:
         self._slot = np.array([slot_of_body.get(body.index(), -1) for body in bodies])
         poses = [inspector.GetPoseInFrame(geometry) for geometry in ids]
         self._in_body = np.array([pose.GetAsMatrix4() for pose in poses])  # (geometries, 4, 4)
-        self._half, self._radius, self._drake_only = _shapes([inspector.GetShape(geometry) for geometry in ids],
-                                                             self._names)
+        self._half, self._radius, self._disc = _shapes([inspector.GetShape(geometry) for geometry in ids], self._names)
         self._place_bodies(bodies, slot_of_body)
         by_name = dict(zip(self._names, ids))
         gripper = [by_name[n] for n in scene.GRIPPER_GEOMS]
@@ -271,14 +270,11 @@ class SafetyModel:
             self.set_arm(q)
         body_poses = self._body_poses()
         poses = distance.geometry_poses(body_poses, self._posed_by, self._in_body)
-        kept, distances, witnesses, overlap = distance.pair_distances(poses, self._half, self._radius, self._drake_only,
+        kept, distances, witnesses, overlap = distance.pair_distances(poses, self._half, self._radius, self._disc,
                                                                       self._first, self._second, self.influence)
         a, b = self._first[kept], self._second[kept]
         for row in np.flatnonzero(overlap):
             distances[row], witnesses[row] = self._drake_pair(a[row], b[row])
-        if overlap.any():  # Drake measured some pairs that may lie beyond the influence distance
-            near = distances <= self.influence
-            a, b, distances, witnesses = a[near], b[near], distances[near], witnesses[near]
         if nearest is not None:
             order = np.argsort(distances, kind="stable")[:nearest]
             a, b, distances, witnesses = a[order], b[order], distances[order], witnesses[order]
@@ -323,11 +319,10 @@ class SafetyModel:
 
 
 def _shapes(shapes: list, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Half sizes (G, 3), radii (G,) and Drake-only flags (G,) of the geometries for safety.distance: a
-    box's half width, depth and height; a capsule's (0, 0, half its length) about its Z axis, and its
-    radius; a sphere's (0, 0, 0) and its radius. A cylinder has no core GJK here measures: its pairs
-    go to Drake, its half sizes (r, r, half its length) bounding it."""
-    half, radius, drake_only = np.zeros((len(shapes), 3)), np.zeros(len(shapes)), np.zeros(len(shapes), dtype=bool)
+    """Half sizes (G, 3), radii (G,) and disc radii (G,) of the geometries for safety.distance: a box's
+    half width, depth and height; a capsule's (0, 0, half its length) about its Z axis, and its radius;
+    a sphere's (0, 0, 0) and its radius; a cylinder's (0, 0, half its length) and its radius as a disc."""
+    half, radius, disc = np.zeros((len(shapes), 3)), np.zeros(len(shapes)), np.zeros(len(shapes))
     for row, (shape, name) in enumerate(zip(shapes, names)):
         if isinstance(shape, Box):
             half[row] = np.array([shape.width(), shape.depth(), shape.height()]) / 2
@@ -336,9 +331,8 @@ def _shapes(shapes: list, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.
         elif isinstance(shape, Sphere):
             radius[row] = shape.radius()
         elif isinstance(shape, Cylinder):
-            half[row] = shape.radius(), shape.radius(), shape.length() / 2
-            drake_only[row] = True
+            half[row, 2], disc[row] = shape.length() / 2, shape.radius()
         else:
             raise ValueError(f"collision geometry {name} is a {type(shape).__name__}: the safety model measures "
                              f"boxes, capsules, spheres and cylinders; make it one of those")
-    return half, radius, drake_only
+    return half, radius, disc

@@ -12,7 +12,7 @@ STEP = 1e-6  # rad, for central differences
 
 def shapes(model, poses):
     """The model's poses and shape arrays, as distance.pair_distances takes them first."""
-    return poses, model._half, model._radius, model._drake_only
+    return poses, model._half, model._radius, model._disc
 
 
 @pytest.fixture(scope="module")

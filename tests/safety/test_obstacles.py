@@ -117,3 +117,24 @@ def test_motion_away_from_or_along_a_wall_is_never_slowed(walled):
             safe, report = walled.filter(at(q), nominal)
             np.testing.assert_allclose(safe.dq, nominal.dq, atol=1e-6, err_msg=str(rates))
             q = safe.setpoint
+
+
+@pytest.mark.parametrize("centre, expected", [
+    ((0.1, 0.0, 0.0), 0.1 - 0.02 - 0.01),  # beside the side
+    ((0.0, 0.0, 0.15), 0.15 - 0.1 - 0.01),  # over the top face
+    ((0.05, 0.05, 0.15), float(np.hypot(np.hypot(0.05, 0.05) - 0.02, 0.05)) - 0.01),  # off the top rim
+])
+def test_a_cylinder_is_measured_exactly(centre, expected):
+    """A vertical cylinder (radius 20 mm, 200 mm long) against a ball of 10 mm: the closed forms."""
+    from safety import distance
+
+    cylinder, ball = np.eye(4), np.eye(4)
+    ball[:3, 3] = centre
+    tilt = np.array([[1.0, 0, 0], [0, np.cos(0.4), -np.sin(0.4)], [0, np.sin(0.4), np.cos(0.4)]])
+    for pose in (cylinder, ball):  # the same turn of both leaves the distance as it is
+        pose[:3, :3], pose[:3, 3] = tilt @ pose[:3, :3], tilt @ pose[:3, 3]
+    kept, signed, _, overlap = distance.pair_distances(
+        np.array([cylinder, ball]), np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.0]]), np.array([0.0, 0.01]),
+        np.array([0.02, 0.0]), np.array([0]), np.array([1]), 1.0)
+    assert kept.tolist() == [0] and not overlap[0]
+    assert signed[0] == pytest.approx(expected, abs=1e-7)
