@@ -63,6 +63,10 @@ def pair_distances(poses, half, radius, disc, first, second, influence):
             found += 1
             continue
         core = np.sqrt((on_a[0] - on_b[0]) ** 2 + (on_a[1] - on_b[1]) ** 2 + (on_a[2] - on_b[2]) ** 2)
+        if core < CORES_TOUCH:  # GJK stopped on a round core touching the other: no normal to give
+            kept[found], distance[found], overlap[found] = p, -np.inf, True
+            found += 1
+            continue
         signed = core - radius[a] - radius[b]
         if signed > influence:
             continue

@@ -138,3 +138,15 @@ def test_a_cylinder_is_measured_exactly(centre, expected):
         np.array([0.02, 0.0]), np.array([0]), np.array([1]), 1.0)
     assert kept.tolist() == [0] and not overlap[0]
     assert signed[0] == pytest.approx(expected, abs=1e-7)
+
+
+def test_cores_that_touch_go_to_drake_with_no_division_by_zero():
+    """A ball's centre on a cylinder's axis segment: GJK's round cores touch, it has no normal."""
+    from safety import distance
+
+    cylinder, ball = np.eye(4), np.eye(4)
+    ball[:3, 3] = (0.0, 0.0, 0.03)
+    kept, signed, _, overlap = distance.pair_distances(
+        np.array([cylinder, ball]), np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.0]]), np.array([0.0, 0.01]),
+        np.array([0.02, 0.0]), np.array([0]), np.array([1]), 1.0)
+    assert kept.tolist() == [0] and overlap[0] and signed[0] == -np.inf
