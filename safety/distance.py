@@ -220,18 +220,19 @@ def _on_triangle(simplex, i, j, k):
         return 0.0, 1.0, 0.0
     vc = d1 * d4 - d3 * d2
     if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-        t = d1 / (d1 - d3)
+        t = d1 / (d1 - d3) if d1 - d3 > 0.0 else 0.0  # a and b the same point: a
         return 1.0 - t, t, 0.0
     d5, d6 = ac - bc, ac - _dot(c, c)  # and from c
     if d6 >= 0.0 and d5 <= d6:
         return 0.0, 0.0, 1.0
     vb = d5 * d2 - d1 * d6
     if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-        t = d2 / (d2 - d6)
+        t = d2 / (d2 - d6) if d2 - d6 > 0.0 else 0.0
         return 1.0 - t, 0.0, t
     va = d3 * d6 - d5 * d4
     if va <= 0.0 and d4 - d3 >= 0.0 and d5 - d6 >= 0.0:
-        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        span = (d4 - d3) + (d5 - d6)
+        t = (d4 - d3) / span if span > 0.0 else 0.0
         return 0.0, 1.0 - t, t
     area = va + vb + vc
     if area <= 0.0:  # a degenerate triangle: its nearest edge

@@ -150,3 +150,12 @@ def test_cores_that_touch_go_to_drake_with_no_division_by_zero():
         np.array([cylinder, ball]), np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.0]]), np.array([0.0, 0.01]),
         np.array([0.02, 0.0]), np.array([0]), np.array([1]), 1.0)
     assert kept.tolist() == [0] and overlap[0] and signed[0] == -np.inf
+
+
+def test_a_simplex_with_a_repeated_vertex_gives_weights_not_a_division_by_zero():
+    """Round cores' support points can repeat a vertex GJK dropped before (a raw bench run met it)."""
+    from safety.distance import _on_triangle
+
+    simplex = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [2.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    weights = _on_triangle(simplex, 0, 1, 2)
+    assert np.all(np.isfinite(weights)) and sum(weights) == pytest.approx(1.0)
