@@ -16,7 +16,9 @@ Gripper: the finger position in metres maps linearly onto the gripper servo's an
 
 from __future__ import annotations
 
+import fcntl
 import math
+import os
 import termios
 import time
 from dataclasses import dataclass
@@ -44,6 +46,30 @@ ERROR_BITS = {0: "input voltage", 2: "overheating", 3: "motor encoder", 4: "elec
 
 class DynamixelError(DeviceFault):
     """A bus or servo fault; the arm is no longer commanded until reconnected (or rebooted)."""
+
+
+class PortLock:
+    """An exclusive lock on the arm's serial port (flock, as pyserial's exclusive mode takes it),
+    held while a program drives the arm: a second program on the same port is refused before it
+    sends a byte, so it cannot turn the torque off under the first."""
+
+    def __init__(self, port: str):
+        try:
+            self._fd: int | None = os.open(port, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
+        except OSError as error:
+            raise DynamixelError(f"cannot open the Dynamixel bus on {port} ({error.strerror}); check the U2D2 "
+                                 f"cable and that you may use the port (group dialout)") from None
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.release()
+            raise DynamixelError(f"the arm's serial port {port} is in use by another program (another mimir, "
+                                 f"or a ROS node); stop that one first: nothing was sent to the arm") from None
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops its lock
+            self._fd = None
 
 
 PORT_ERRORS = (OSError, termios.error, SerialException)  # what pyserial raises when the port vanishes
@@ -93,21 +119,27 @@ class DynamixelArm:
         from dynamixel_sdk import GroupSyncWrite, PacketHandler, PortHandler
 
         self.torque_off_on_close = torque_off_on_close
+        self._lock = PortLock(port)  # before a byte is sent
         self.port = PortHandler(port)
         self.packets = PacketHandler(2.0)
         self.faulted: str | None = None
+        self._closed = False
         try:
-            opened = self.port.openPort() and self.port.setBaudRate(baudrate)
-        except Exception as error:  # pyserial raises its own SerialException
-            raise DynamixelError(f"cannot open the Dynamixel bus on {port} ({error}); check the U2D2 cable "
-                                 f"and that you may use the port (group dialout)") from None
-        if not opened:
-            raise DynamixelError(f"cannot open the Dynamixel bus on {port} at {baudrate} baud")
-        self._motion = GroupSyncWrite(self.port, self.packets, table.PROFILE_ACCELERATION, 12)
-        try:
-            self._configure()
-        except DynamixelError:
-            self.port.closePort()
+            try:
+                opened = self.port.openPort() and self.port.setBaudRate(baudrate)
+            except Exception as error:  # pyserial raises its own SerialException
+                raise DynamixelError(f"cannot open the Dynamixel bus on {port} ({error}); check the U2D2 cable "
+                                     f"and that you may use the port (group dialout)") from None
+            if not opened:
+                raise DynamixelError(f"cannot open the Dynamixel bus on {port} at {baudrate} baud")
+            self._motion = GroupSyncWrite(self.port, self.packets, table.PROFILE_ACCELERATION, 12)
+            try:
+                self._configure()
+            except DynamixelError:
+                self.port.closePort()
+                raise
+        except BaseException:
+            self._lock.release()
             raise
 
     # --- bus primitives with bounded retries ---------------------------------------------------
@@ -252,7 +284,11 @@ class DynamixelArm:
         self.close()  # also on Ctrl-C (KeyboardInterrupt): the arm is left holding, or limp, as configured
 
     def close(self) -> None:
-        """Hold (or go limp); after a fault nothing more is sent, the port is just released."""
+        """Hold (or go limp); after a fault nothing more is sent, the port is just released. Once closed,
+        closing again does nothing."""
+        if self._closed:
+            return
+        self._closed = True
         try:
             if self.faulted is None:
                 if self.torque_off_on_close:
@@ -265,6 +301,8 @@ class DynamixelArm:
                 self.port.closePort()
             except PORT_ERRORS:
                 pass
+            finally:
+                self._lock.release()
 
     def reboot(self, servo_id: int) -> None:
         """Clear a servo's hardware error (the only way); the arm must be reconnected afterwards."""
@@ -290,13 +328,16 @@ def survey(port: str, baudrate: int = table.BAUDRATE) -> tuple[list[ServoInfo], 
     """What answers on the bus: (servo details, missing IDs). Touches nothing but reads."""
     from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
+    lock = PortLock(port)
     handler, packets = PortHandler(port), PacketHandler(2.0)
     try:
         if not (handler.openPort() and handler.setBaudRate(baudrate)):
             raise DynamixelError(f"cannot open the Dynamixel bus on {port}")
     except DynamixelError:
+        lock.release()
         raise
     except Exception as error:
+        lock.release()
         raise DynamixelError(f"cannot open the Dynamixel bus on {port} ({error})") from None
     found, missing = [], []
     try:
@@ -314,4 +355,5 @@ def survey(port: str, baudrate: int = table.BAUDRATE) -> tuple[list[ServoInfo], 
                                    error_bits(read(table.HARDWARE_ERROR, 1)), bool(read(table.TORQUE_ENABLE, 1))))
     finally:
         handler.closePort()
+        lock.release()
     return found, missing

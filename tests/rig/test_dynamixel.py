@@ -33,8 +33,7 @@ def bus():
 def arm(bus):
     driver = DynamixelArm(bus.port)
     yield driver
-    if driver.faulted is None:
-        driver.close()
+    driver.close()  # after a fault it only lets go of the port (and its lock)
 
 
 def test_protocol_check_values_of_the_datasheet():
@@ -133,6 +132,7 @@ def test_a_hardware_error_while_running_needs_a_reboot(bus, arm):
         arm.state()
     arm.reboot(11)
     assert bus.servos[11].get(table.HARDWARE_ERROR, 1) == 0
+    arm.close()  # the faulted driver lets go of the port, then the arm is reconnected
     reconnected = DynamixelArm(bus.port)
     reconnected.close()
 
@@ -206,3 +206,19 @@ def test_an_arm_forced_past_a_limit_can_still_be_told_to_hold():
         assert forced.servos[12].get(table.TORQUE_ENABLE, 1) == 1
     finally:
         forced.close()
+
+
+def test_a_second_program_on_the_arm_s_port_is_refused_before_it_sends_a_byte(bus, arm):
+    """Today's defect: a second program's connect turned the torque off under a running demo."""
+    from rig.dynamixel import survey
+
+    sent = bus.packets
+    with pytest.raises(DynamixelError, match=f"serial port {bus.port} is in use by another program"):
+        DynamixelArm(bus.port)
+    with pytest.raises(DynamixelError, match="is in use by another program"):
+        survey(bus.port)  # mimir rig check says so too
+    assert bus.packets == sent  # nothing reached the bus
+    assert all(bus.servos[i].get(table.TORQUE_ENABLE, 1) == 1 for i in ALL_IDS)
+    arm.close()
+    second = DynamixelArm(bus.port)  # once the first lets go, the port is free
+    second.close()
