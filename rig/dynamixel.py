@@ -208,7 +208,10 @@ class DynamixelArm:
 
     # --- the Arm interface --------------------------------------------------------------------
     def state(self) -> ArmState:
+        """The joints as the servos report them, after checking every servo still holds torque: one
+        that rebooted (a brown-out drops torque and raises no alert) stops the arm at once."""
         self._check_usable()
+        self._check_torque()
         data = self._sync_read()
         position = {i: signed(int.from_bytes(data[i][6:10], "little"), 32) for i in ALL_IDS}
         velocity = {i: signed(int.from_bytes(data[i][2:6], "little"), 32) for i in ALL_IDS}
@@ -219,19 +222,27 @@ class DynamixelArm:
             timestamp=time.monotonic(),
         )
 
-    def _sync_read(self) -> dict[int, bytes]:
-        """One SYNC_READ of the state block; every servo's reply checked for its alert bit."""
+    def _check_torque(self) -> None:
+        torque = self._sync_read(table.TORQUE_ENABLE, 1)
+        off = [servo_id for servo_id in ALL_IDS if not torque[servo_id][0]]
+        if off:
+            self._fault(f"servo {off[0]} has lost its torque (it rebooted: a brown-out, or its power was cut); the "
+                        f"arm is stopped and the others hold: check the servo's power and cable, then reconnect")
+
+    def _sync_read(self, address: int = STATE_ADDRESS, length: int = STATE_LENGTH) -> dict[int, bytes]:
+        """One SYNC_READ of `length` bytes from `address` (the state block unless told); every servo's
+        reply checked for its alert bit."""
         from dynamixel_sdk import COMM_SUCCESS
 
         for _ in range(RETRIES):
             replies, silent = {}, []
             try:
                 self.port.clearPort()
-                if self.packets.syncReadTx(self.port, STATE_ADDRESS, STATE_LENGTH, list(ALL_IDS), len(ALL_IDS),
+                if self.packets.syncReadTx(self.port, address, length, list(ALL_IDS), len(ALL_IDS),
                                            False) != COMM_SUCCESS:
                     continue
                 for servo_id in ALL_IDS:
-                    data, result, error = self.packets.readRx(self.port, servo_id, STATE_LENGTH)
+                    data, result, error = self.packets.readRx(self.port, servo_id, length)
                     if result != COMM_SUCCESS:
                         silent.append(servo_id)
                         break
@@ -242,7 +253,8 @@ class DynamixelArm:
                 self._port_gone(failure)
             if not silent:
                 return replies
-        self._fault(f"servo {silent[0] if silent else '?'} did not answer the state read after {RETRIES} tries; "
+        what = "state" if address == STATE_ADDRESS else "torque"
+        self._fault(f"servo {silent[0] if silent else '?'} did not answer the {what} read after {RETRIES} tries; "
                     f"check its cable and power")
 
     def move(self, q_target: np.ndarray, duration: float) -> None:

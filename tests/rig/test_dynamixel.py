@@ -222,3 +222,15 @@ def test_a_second_program_on_the_arm_s_port_is_refused_before_it_sends_a_byte(bu
     arm.close()
     second = DynamixelArm(bus.port)  # once the first lets go, the port is free
     second.close()
+
+
+def test_a_servo_that_reboots_mid_run_stops_the_arm_within_one_cycle_naming_it(bus, arm):
+    """A brown-out reboots a servo: its torque drops and no alert bit is raised (the defect: the loop
+    went on commanding a limp joint for 20 s and more)."""
+    arm.state()
+    bus.servos[13].reboot()  # as the servo does on a brown-out
+    with pytest.raises(DynamixelError, match="servo 13 has lost its torque"):
+        arm.state()  # the very next cycle
+    assert arm.faulted and all(bus.servos[i].get(table.TORQUE_ENABLE, 1) == 1 for i in ALL_IDS if i != 13)
+    with pytest.raises(DynamixelError, match="stopped after a fault"):
+        arm.move(np.zeros(4), 1.0)  # nothing more is commanded
