@@ -25,6 +25,8 @@ from mimir.cli import bench, hardware, learn, run, vision  # noqa: E402
 from mimir.cli.common import check_outputs  # noqa: E402
 from models.errors import UserError  # noqa: E402
 
+INTERRUPTED = 130  # the shell's exit code for a command ended by SIGINT
+
 
 def _one_line(message: str) -> str:
     """A message with whatever line breaks a user's text brought into it shown, not broken on."""
@@ -56,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as error:
         print(f"mimir: {_one_line(str(error))}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: the command's own ways out have held the arm and closed its log
+        print(f"mimir: {args.command} interrupted", file=sys.stderr)
+        return INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -89,7 +89,11 @@ def _train(args: argparse.Namespace) -> int:
     options = TrainOptions(args.env, config, args.env_kwargs, args.env_module, state_dir=state_dir, resume=args.resume,
                            expert=args.expert, until=args.until, budget_s=budget_s,
                            ray_workers=args.workers if args.ray is not None else 0, ray_address=args.ray or None)
-    policy, history = train(options, progress, checkpoint)
+    try:
+        policy, history = train(options, progress, checkpoint)
+    except KeyboardInterrupt:
+        print(file=sys.stderr)  # end the progress line: the interrupt's own line follows
+        raise
     print(file=sys.stderr)
     policy.meta["recipe"] = args.recipe_settings
     weights, meta = policy.save(args.out)

@@ -74,3 +74,26 @@ def test_a_demo_among_obstacles_logs_and_reports_its_scene(tmp_path):
     [record] = read_log(tmp_path / "run.mcap")[SCENE_TOPIC]
     assert record["lever_x"] == 0.25 and [o["name"] for o in record["obstacle"]] == ["shelf", "tripod"]
     assert summary(load(tmp_path / "run.mcap"))["obstacles"] == ["shelf", "tripod"]
+
+
+@pytest.mark.parametrize("command", [["demo"], ["train", "--env-option", "max_episode_steps=20", "--epochs", "50",
+                                                "--cycles", "2", "--batches", "2", "--test-episodes", "2"]])
+def test_ctrl_c_ends_a_command_in_one_line_with_exit_130_and_its_log_kept(tmp_path, command):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = ["--run-dir", str(tmp_path / "run")] if command[0] == "demo" else ["--out", str(tmp_path / "p")]
+    child = subprocess.Popen([sys.executable, "-m", "mimir", *command, *out], stderr=subprocess.PIPE, text=True,
+                             cwd=Path(__file__).resolve().parents[2], env={**os.environ, "MUJOCO_GL": "egl"})
+    started = time.monotonic()
+    wanted = tmp_path / ("run/run.mcap" if command[0] == "demo" else "p.json")
+    while not wanted.exists() and time.monotonic() - started < 120:
+        time.sleep(0.1)  # until it runs: a log begun, or a first epoch saved
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=60)
+    lines = err.strip().splitlines()
+    assert child.returncode == 130 and lines[-1] == f"mimir: {command[0]} interrupted"
+    assert "Traceback" not in err and wanted.stat().st_size > 0
