@@ -65,6 +65,7 @@ def write_key(path: Path) -> Path:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.fchmod(descriptor, 0o600)  # a file replaced (--force) keeps its mode otherwise
     except OSError as error:
         raise InvalidValue(f"cannot write the key file {path} ({error.strerror}); give another path") from None
     with os.fdopen(descriptor, "w") as file:
@@ -84,12 +85,20 @@ def load_key(key: bytes | str | Path | None) -> bytes | None:
         text = ""  # not text at all: reported below as not a key
     except (OSError, ValueError) as error:  # ValueError: a path no file can have (a null byte)
         why = error.strerror if isinstance(error, OSError) else "not a file name"
-        raise InvalidValue(f"cannot read the lever link key {key!r} ({why}); make one with "
-                           f"`mimir lever-sensor keygen --out FILE`") from None
+        # what was given is not echoed: it may be the secret itself, typed where its file's path goes
+        raise InvalidValue(f"cannot read the lever link key file given ({why}); give the path of a key file "
+                           f"made with `mimir lever-sensor keygen --out FILE`, not the key itself") from None
     try:
-        return load_key(bytes.fromhex(text))
+        secret = load_key(bytes.fromhex(text))
     except ValueError:
         raise InvalidValue(f"{key} is not a lever link key (hex); make one with `mimir lever-sensor keygen`") from None
+    if not any(secret):
+        raise InvalidValue(f"the key in {key} is all zeros; make a new one with `mimir lever-sensor keygen --force`")
+    mode = Path(key).stat().st_mode & 0o777
+    if mode & 0o077:
+        raise InvalidValue(f"the key file {key} may be read by other users (mode {mode:o}); make it its owner's "
+                           f"only: chmod 600 {key}")
+    return secret
 
 
 def is_loopback(host: str) -> bool:

@@ -359,3 +359,25 @@ def test_a_key_file_that_is_not_text_is_one_clear_error(tmp_path):
 def test_a_key_path_no_file_can_have_is_one_clear_error():
     with pytest.raises(InvalidValue, match="cannot read the lever link key .*not a file name"):
         load_key("key\x00")
+
+
+def test_key_files_are_their_owner_s_and_no_error_shows_a_key(tmp_path, capsys):
+    import os
+
+    from mimir.cli import main
+    from rig.lever_link import write_key
+
+    key_file = tmp_path / "lever.key"
+    key_file.write_text("00" * 32 + "\n")
+    os.chmod(key_file, 0o644)
+    with pytest.raises(InvalidValue, match="all zeros"):
+        load_key(key_file)
+    write_key(key_file)  # as keygen --force does, over a file others may read
+    assert key_file.stat().st_mode & 0o777 == 0o600
+    os.chmod(key_file, 0o640)
+    with pytest.raises(InvalidValue, match=r"may be read by other users \(mode 640\); .*chmod 600"):
+        load_key(key_file)
+    secret = os.urandom(32).hex()  # typed where the key file's path goes
+    assert main(["lever-sensor", "listen", "--bind", "127.0.0.1:0", "--seconds", "1", "--key", secret]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read the lever link key file" in err and secret not in err and err.count("\n") == 1
