@@ -61,6 +61,8 @@ class SessionOptions:
                                "not built yet; leave --lever-source measured")
         if self.agent not in AGENTS:
             raise InvalidValue(f"agent {self.agent!r} is not one of {', '.join(AGENTS)}")
+        if self.lever_port is not None and not 0 <= self.lever_port <= 65535:
+            raise InvalidValue(f"--lever-port {self.lever_port} is not a UDP port; give one from 0 to 65535")
         if self.seed < 0:
             raise InvalidValue(f"seed must be a whole number >= 0, got {self.seed}")
         if not math.isfinite(self.goal_deg):

@@ -101,6 +101,20 @@ def load_key(key: bytes | str | Path | None) -> bytes | None:
     return secret
 
 
+def allowed_addresses(senders: list[str] | None) -> set[str] | None:
+    """The IPv4 addresses the lever sensor may send from, each name resolved (None: any sender)."""
+    if senders is None:
+        return None
+    addresses = set()
+    for sender in senders:
+        try:
+            addresses.add(socket.gethostbyname(sender))
+        except (OSError, UnicodeError):
+            raise InvalidValue(f"lever sensor address {sender!r} is neither an IPv4 address nor a name this machine "
+                               f"resolves; give the Raspberry Pi's address, e.g. 192.168.1.20") from None
+    return addresses
+
+
 def is_loopback(host: str) -> bool:
     try:
         return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
@@ -250,7 +264,7 @@ class LeverReceiver:
         if not (isinstance(stale_after, (int, float)) and math.isfinite(stale_after) and stale_after > 0):
             raise InvalidValue(f"stale_after must be a finite number of seconds > 0, got {stale_after}")
         self.key = self.check(bind[0], allowed_senders, key, insecure)
-        self.allowed = None if allowed_senders is None else set(allowed_senders)
+        self.allowed = allowed_addresses(allowed_senders)
         self.stale_after, self.clock = stale_after, clock
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -277,6 +291,7 @@ class LeverReceiver:
         if allowed_senders is not None and (isinstance(allowed_senders, (str, bytes)) or
                                             not all(isinstance(a, str) for a in allowed_senders)):
             raise InvalidValue(f"allowed_senders must be a list of addresses, got {allowed_senders!r}")
+        allowed_addresses(allowed_senders)  # a name that does not resolve is refused here, not every datagram after
         key = load_key(key)
         require_key_off_loopback(host, key, insecure, "listening address")
         return key

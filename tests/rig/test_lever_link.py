@@ -381,3 +381,21 @@ def test_key_files_are_their_owner_s_and_no_error_shows_a_key(tmp_path, capsys):
     assert main(["lever-sensor", "listen", "--bind", "127.0.0.1:0", "--seconds", "1", "--key", secret]) == 2
     err = capsys.readouterr().err
     assert "cannot read the lever link key file" in err and secret not in err and err.count("\n") == 1
+
+
+def test_sender_names_resolve_or_are_refused_before_anything_opens(capsys):
+    from mimir.cli import main
+
+    receiver = LeverReceiver(("127.0.0.1", 0), allowed_senders=["localhost"])
+    try:
+        assert receiver.allowed == {"127.0.0.1"}  # a name, resolved: its datagrams are taken
+    finally:
+        receiver.close()
+    with pytest.raises(InvalidValue, match="'not an address' is neither an IPv4 address nor a name"):
+        LeverReceiver.check("127.0.0.1", ["not an address"])
+    for argv, message in ((["demo", "--rig", "omx", "--port", "/dev/x", "--lever-port", "70000"], "is not a UDP port"),
+                          (["demo", "--rig", "omx", "--port", "/dev/x", "--lever-bind", "127.0.0.1",
+                            "--lever-allow", "not an address"], "neither an IPv4 address")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and "/dev/x" not in err  # refused before the arm's port
