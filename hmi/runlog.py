@@ -166,6 +166,8 @@ def recover(path: str | Path, out: str | Path | None = None) -> tuple[Path, int]
     out = Path(out) if out is not None else path.with_suffix(".recovered.mcap")
     if out.resolve() == path.resolve():
         raise InvalidValue(f"write the recovered log somewhere else than {path}")
+    if not any(isinstance(record, Channel) for record in _whole_records(path)):
+        raise InvalidValue(f"{path} is not a run log (no MCAP channel in it); give the run.mcap a mimir run wrote")
     schemas, channels, count = {}, {}, 0
     try:
         file = open(out, "wb")

@@ -122,3 +122,14 @@ def test_a_run_log_where_the_system_refuses_a_file_is_one_clear_error():
 
     with pytest.raises(InvalidValue, match="cannot write the run log /proc/x/run.mcap"):
         RunLog("/proc/x/run.mcap")
+
+
+@pytest.mark.parametrize("content", [b"", b"not an mcap file\n", b"\x89MCAP0\r\n"])
+def test_recovering_a_file_that_is_no_run_log_says_so(tmp_path, content):
+    from models.errors import InvalidValue
+
+    path = tmp_path / "x.mcap"
+    path.write_bytes(content)
+    with pytest.raises(InvalidValue, match="is not a run log"):
+        recover(path)
+    assert not (tmp_path / "x.recovered.mcap").exists()
