@@ -38,7 +38,7 @@ def random_scene(rng: np.random.Generator, lever_x: float, index: int = 0, acros
     """`count` (default 3-8) boxes, cylinders and spheres in the arm's reach, none on the arm at home
     (by START_CLEARANCE) or in the lever's sweep, the first `across` of them across the straight way
     from home to the lever."""
-    from sim.arm import obstacles_in_the_way
+    from sim.arm import SimArm, obstacles_in_the_way
 
     count = int(rng.integers(3, 9)) if count is None else count
     home_tool = omx.forward_kinematics(omx.HOME)[:3, 3]
@@ -46,9 +46,12 @@ def random_scene(rng: np.random.Generator, lever_x: float, index: int = 0, acros
     placed: list[Obstacle] = []
     while len(placed) < count:
         candidate = _random_obstacle(rng, f"r{index}_{len(placed)}", home_tool, lever, across=len(placed) < across)
-        if _near_home(candidate) or obstacles_in_the_way(Workspace((candidate,)), [lever_x]):
-            continue
-        placed.append(candidate)
+        alone = Workspace((candidate,))
+        arm = SimArm(workspace=alone)  # at home: how near the arm the candidate stands, then its way
+        in_the_way = arm.obstacle_clearance(within=0.2) < START_CLEARANCE or obstacles_in_the_way(alone, [lever_x], arm)
+        arm.close()
+        if not in_the_way:
+            placed.append(candidate)
     return Workspace(tuple(placed), lever_x, f"random scene {index}")
 
 
@@ -71,10 +74,3 @@ def _random_obstacle(rng: np.random.Generator, name: str, home_tool: np.ndarray,
         radius = float(rng.uniform(0.015, 0.04))
         half = (radius, radius, radius)
     return Obstacle(name, shape, tuple(float(v) for v in center), half, rpy)
-
-
-def _near_home(obstacle: Obstacle) -> bool:
-    """Whether the obstacle comes within START_CLEARANCE of the arm at home (sim.arm measures it)."""
-    from sim.arm import clearance_at_home
-
-    return clearance_at_home(obstacle) < START_CLEARANCE

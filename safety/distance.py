@@ -58,12 +58,9 @@ def pair_distances(poses, half, radius, disc, first, second, influence):
         if ((poses[a, 0, 3] - poses[b, 0, 3]) ** 2 + (poses[a, 1, 3] - poses[b, 1, 3]) ** 2
                 + (poses[a, 2, 3] - poses[b, 2, 3]) ** 2 > reach * reach):
             continue
-        if not _core_closest_points(poses[a], half[a], disc[a], poses[b], half[b], disc[b], scratch, weights):
-            kept[found], distance[found], overlap[found] = p, -np.inf, True
-            found += 1
-            continue
-        core = np.sqrt((on_a[0] - on_b[0]) ** 2 + (on_a[1] - on_b[1]) ** 2 + (on_a[2] - on_b[2]) ** 2)
-        if core < CORES_TOUCH:  # GJK stopped on a round core touching the other: no normal to give
+        separate = _core_closest_points(poses[a], half[a], disc[a], poses[b], half[b], disc[b], scratch, weights)
+        core = np.sqrt((on_a[0] - on_b[0]) ** 2 + (on_a[1] - on_b[1]) ** 2 + (on_a[2] - on_b[2]) ** 2) if separate else 0.0
+        if core < CORES_TOUCH:  # overlapping, or a round core GJK left touching the other: no normal to give
             kept[found], distance[found], overlap[found] = p, -np.inf, True
             found += 1
             continue
@@ -92,9 +89,9 @@ SCRATCH_ROWS = 18
 @compiled
 def _core_closest_points(pose_a, half_a, disc_a, pose_b, half_b, disc_b, scratch, weights):
     """GJK on two cores (a box, a segment or a point: `half` sizes about each pose, swept by a disc of
-    radius `disc` in its xy plane): their closest
-    points in the world into scratch[ON_A], scratch[ON_B]; False when they overlap. `weights` (4,)
-    holds the nearest point's barycentric weights on the simplex."""
+    radius `disc` in its xy plane): their closest points in the world into scratch[ON_A],
+    scratch[ON_B]; False when they overlap. `weights` (4,) holds the nearest point's barycentric
+    weights on the simplex."""
     simplex, from_a, from_b = scratch[SIMPLEX:SIMPLEX + 4], scratch[FROM_A:FROM_A + 4], scratch[FROM_B:FROM_B + 4]
     closest, point_a, point_b = scratch[CLOSEST], scratch[POINT_A], scratch[POINT_B]
     for i in range(3):

@@ -274,13 +274,15 @@ class SimArm:
             self.model.cam_fovy[cam] = fovy
 
 
-def obstacles_in_the_way(workspace: Workspace, lever_xs: list[float]) -> list[str]:
+def obstacles_in_the_way(workspace: Workspace, lever_xs: list[float], arm: SimArm | None = None) -> list[str]:
     """What each obstacle that may not stand where it does overlaps: the arm at home (its start pose,
     gripper open) or the lever's sweep (its handle and dial over the hinge's whole range) with the
-    lever at each of `lever_xs`. Standing on the floor or against the lever's housing is fine."""
+    lever at each of `lever_xs`. Standing on the floor or against the lever's housing is fine. On
+    `arm`, a simulated arm among these obstacles (it is left reset at home), or on one made here."""
     if not workspace.obstacles:
         return []
-    arm = SimArm(workspace=workspace)
+    own = arm is None
+    arm = SimArm(workspace=workspace) if own else arm
     kinds = arm._geom_kind
     lever_body = arm.model.jnt_bodyid[arm.model.joint(scene.LEVER_JOINT).id]
     problems: dict[str, str] = {}
@@ -308,21 +310,15 @@ def obstacles_in_the_way(workspace: Workspace, lever_xs: list[float]) -> list[st
         for angle in np.linspace(-lever.LEVER_RANGE, lever.LEVER_RANGE, SWEEP_STEPS):
             arm.data.qpos[arm._lever_qpos] = angle
             look(against_lever=True)
-    arm.close()
+    arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
+    if own:
+        arm.close()
     return [problems[o.geom_name] for o in workspace.obstacles if o.geom_name in problems]
 
 
-def check_workspace(workspace: Workspace, lever_xs: list[float]) -> None:
+def check_workspace(workspace: Workspace, lever_xs: list[float], arm: SimArm | None = None) -> None:
     """Refuse a workspace with an obstacle in the way (obstacles_in_the_way), in one line."""
-    problems = obstacles_in_the_way(workspace, lever_xs)
+    problems = obstacles_in_the_way(workspace, lever_xs, arm)
     if problems:
         more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
         raise InvalidValue(f"{workspace.source or 'scene'}: {problems[0]}{more}; move or shrink it")
-
-
-def clearance_at_home(obstacle: Obstacle) -> float:
-    """m between the obstacle and the nearest part of the arm at home (gripper open); 0.2 at most."""
-    arm = SimArm(workspace=Workspace((obstacle,)))
-    nearest = arm.obstacle_clearance(within=0.2)
-    arm.close()
-    return nearest

@@ -128,7 +128,6 @@ class LeverPullEnv(gym.Env):
             read_scene(self.config.scene) if self.config.scene else EMPTY)
         self._lever_x_range = ((self.workspace.lever_x, self.workspace.lever_x) if self.workspace.lever_x is not None
                                else self.config.lever_base_x_range)
-        check_workspace(self.workspace, list(np.linspace(*self._lever_x_range, 6)))
         self.sensor = sensor or lever_sensor(self.config)
         if self.sensor.name != self.config.lever_source:
             raise InvalidValue(f"the env was handed the {self.sensor.name!r} lever source but its config names "
@@ -137,6 +136,7 @@ class LeverPullEnv(gym.Env):
             raise InvalidValue(f"render_mode {render_mode!r} is not supported; use 'rgb_array' or None")
         self.render_mode = render_mode
         self.arm = SimArm(workspace=self.workspace)
+        check_workspace(self.workspace, list(np.linspace(*self._lever_x_range, 6)), self.arm)
         self.grasps = GraspPlanner(self.arm.model)
         self.observation_space = spaces.Dict({
             "observation": _box(len(self.observation_names), 10.0),  # metres and radians: all far inside

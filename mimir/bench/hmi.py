@@ -277,20 +277,13 @@ def _reachable_scene(rng: np.random.Generator, folder: Path, index: int) -> Path
 
 
 def _expert_reaches(workspace, seed: int) -> bool:
-    """Whether the scripted expert, told what the agent's filter let through, succeeds from home there."""
+    """Whether the scripted expert, through the agent's filter, succeeds from home there."""
     from mimir.envs import make_lever_pull
-    from sim.expert import ScriptedExpert
+    from sim.expert import run_episode
 
     env = make_lever_pull(safety_filter=True, workspace=workspace, grip_chance=0.0)
     try:
-        expert = ScriptedExpert(env)
-        obs, info = env.reset(seed=seed)
-        expert.reset(obs)
-        truncated = False
-        while not truncated:
-            obs, _, _, truncated, info = env.step(expert.act(obs))
-            expert.applied(info["safety_applied"])
-        return bool(info["is_success"])
+        return bool(run_episode(env, seed=seed)["success"])
     finally:
         env.close()
 
