@@ -87,12 +87,16 @@ def add_fields(parser: argparse.ArgumentParser, config_class, helps: dict[str, s
                                 choices=(choices or {}).get(field.name), help=f"{text} (default {default})".strip())
 
 
-def dataclass_from(args: argparse.Namespace, config_class, **extra):
-    """`config_class` from the flags `add_fields` made (those given), plus `extra`."""
+def given_fields(args: argparse.Namespace, config_class) -> dict:
+    """The fields of `config_class` whose flags (made by `add_fields`) were given, repeated ones as tuples."""
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(config_class)
              if getattr(args, f.name, None) is not None}
-    given = {name: tuple(value) if isinstance(value, list) else value for name, value in given.items()}
-    return config_class(**{**given, **extra})
+    return {name: tuple(value) if isinstance(value, list) else value for name, value in given.items()}
+
+
+def dataclass_from(args: argparse.Namespace, config_class):
+    """`config_class` from the flags `add_fields` made (those given)."""
+    return config_class(**given_fields(args, config_class))
 
 
 def env_options(pairs: list[str] | None) -> dict:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 
-from mimir.cli.common import add_fields, env_options, path, positive_float, positive_int, seed, write_json
+from mimir.cli.common import add_fields, env_options, given_fields, path, positive_float, positive_int, seed, write_json
 from mimir.recipe import ENV_MODULE, TRAINING_DEFAULTS, her_config, read_recipe, training_settings
 
 HER_HELP = {"epochs": "training epochs", "cycles": "cycles an epoch", "seed": "the run's seed",
@@ -43,8 +43,7 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
     for name in TRAINING_DEFAULTS:
         if getattr(args, name) is None:
             setattr(args, name, training[name])
-    flags = {f.name: getattr(args, f.name) for f in fields(HerConfig) if getattr(args, f.name, None) is not None}
-    args.her = her_config({**recipe.get("her", {}), **flags}, f"{args.recipe or 'the flags'}")
+    args.her = her_config({**recipe.get("her", {}), **given_fields(args, HerConfig)}, f"{args.recipe or 'the flags'}")
     args.env_kwargs = {**recipe.get("lever_pull", {}), **env_options(args.env_option)}
     if args.scene:
         args.env_kwargs["scene"] = str(args.scene)
