@@ -3,6 +3,8 @@ the real OpenManipulator-X (Dynamixel bus, potentiometer over UDP, wall-clock ti
 
 from __future__ import annotations
 
+import math
+import sys
 import time
 from dataclasses import dataclass, replace
 from typing import Callable
@@ -13,6 +15,8 @@ from models import Arm, LeverReading, LeverSource, SimulatedArm, omx, scene
 from models.errors import InvalidValue
 from models.workspace import EMPTY, Workspace
 from rig.control_table import BAUDRATE
+
+SILENCE_REPORTED = 3.0  # s of a silent lever before the session says why, and between two reports
 
 
 @dataclass
@@ -61,12 +65,38 @@ class Pacer:
         time.sleep(max(0.0, self._next - now))
 
 
+class SilenceReport:
+    """Says why the lever is silent (`why()`, to `warn`) once it has been for SILENCE_REPORTED s, and
+    again every SILENCE_REPORTED s while it lasts."""
+
+    def __init__(self, why: Callable[[], str], warn: Callable[[str], None], clock=time.monotonic):
+        self.why, self.warn, self.clock = why, warn, clock
+        self._since: float | None = None
+        self._reported = -math.inf
+
+    def __call__(self, silent: bool) -> None:
+        now = self.clock()
+        if not silent:
+            self._since = None
+            return
+        self._since = now if self._since is None else self._since
+        if now - self._since >= SILENCE_REPORTED and now - self._reported >= SILENCE_REPORTED:
+            self._reported = now
+            self.warn(f"lever silent for {now - self._since:.0f} s: {self.why()}")
+
+
+def _to_stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
             lever_x: float | None = None, lever_bind: str = "0.0.0.0", lever_allow: tuple[str, ...] = (),
-            key=None, insecure: bool = False, workspace: Workspace = EMPTY) -> Rig:
+            key=None, insecure: bool = False, workspace: Workspace = EMPTY,
+            warn: Callable[[str], None] = _to_stderr) -> Rig:
     """The real arm on `port`, the lever potentiometer heard on UDP `lever_bind`:`lever_port` (from
-    `lever_allow` only, if given; authenticated by `key`). The potentiometer gives the angle only;
-    the hinge's position is where the rig's lever stands (`lever_x`)."""
+    `lever_allow` only, if given; authenticated by `key`); why the lever is silent, if it is, to `warn`.
+    The potentiometer gives the angle only; the hinge's position is where the rig's lever stands
+    (`lever_x`)."""
     from rig.dynamixel import DynamixelArm
     from rig.lever_link import PORT, LeverReceiver
 
@@ -82,8 +112,11 @@ def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
         arm.close()
         raise
 
+    silent = SilenceReport(receiver.why_silent, warn)
+
     def read_lever() -> LeverReading | None:
         reading = receiver.latest()
+        silent(reading is None)
         return None if reading is None else replace(reading, position=hinge.copy())
 
     def close() -> None:

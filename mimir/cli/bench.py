@@ -124,6 +124,15 @@ def _rig(args: argparse.Namespace) -> int:
     return 0
 
 
+def _lever_link(args: argparse.Namespace) -> int:
+    from mimir.bench.lever_link import benchmark, format_table
+
+    figures = benchmark(flood=args.flood, rate=args.rate, sources=args.sources, seed=args.seed)
+    print(format_table(figures))
+    write_json(args.json, figures)
+    return 0
+
+
 def _expert(args: argparse.Namespace) -> int:
     from mimir.bench.expert import benchmark
     from mimir.recipe import lever_pull_options
@@ -252,6 +261,12 @@ def add_commands(commands) -> None:
     rig.add_argument("--cycles", type=positive_int, default=500)
     rig.set_defaults(run=_rig)
 
+    lever_link = benches.add_parser("lever-link", help="the sensor's readings taken under a flood of bad datagrams")
+    lever_link.add_argument("--flood", type=positive_int, default=100_000, help="bad datagrams sent (default 100,000)")
+    lever_link.add_argument("--rate", type=positive_float, default=200.0, help="the sensor's readings a second")
+    lever_link.add_argument("--sources", type=positive_int, default=1, help="ports the flood comes from")
+    lever_link.set_defaults(run=_lever_link)
+
     expert = benches.add_parser("expert", help="the scripted expert on LeverPull episodes")
     expert.add_argument("--episodes", type=positive_int, default=10)
     expert.add_argument("--goal-deg", type=float, help="goal lever angle in degrees (default: drawn at random)")
@@ -292,7 +307,7 @@ def add_commands(commands) -> None:
     ray_bench.add_argument("--episode-steps", type=positive_int, default=100)
     ray_bench.set_defaults(run=_ray)
 
-    for each in (sim, hmi, handover, vision, expert, safety, ray_bench):
+    for each in (sim, hmi, handover, vision, lever_link, expert, safety, ray_bench):
         each.add_argument("--seed", type=seed, default=0)
-    for each in (sim, hmi, handover, vision, rig, expert, safety, agent, ray_bench):
+    for each in (sim, hmi, handover, vision, rig, lever_link, expert, safety, agent, ray_bench):
         each.add_argument("--json", type=path, help="write the figures to this JSON file")

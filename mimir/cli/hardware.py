@@ -64,8 +64,8 @@ def _lever_listen(args: argparse.Namespace) -> int:
     try:
         while time.monotonic() < end:
             reading = receiver.latest()
-            print(f"lever {math.degrees(reading.angle):+7.2f} deg" if reading else "lever: no fresh reading",
-                  flush=True)
+            print(f"lever {math.degrees(reading.angle):+7.2f} deg" if reading else
+                  f"lever: no fresh reading; {receiver.why_silent()}", flush=True)
             time.sleep(0.5)
     except KeyboardInterrupt:
         pass

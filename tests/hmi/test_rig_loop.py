@@ -79,3 +79,19 @@ def test_the_real_rig_builds_no_simulator(rig, monkeypatch):
         loop, name = build_loop(made, agent=agent)
         assert name.startswith("policy") == (agent != "expert")
     assert loop.collisions() == 0  # a real rig has no simulator to count contacts with
+
+
+def test_a_silent_lever_is_explained_after_a_while_and_then_now_and_again():
+    from mimir.rigs import SILENCE_REPORTED, SilenceReport
+
+    now = [0.0]
+    said = []
+    report = SilenceReport(lambda: "12 lever datagrams arrived and 12 failed their tag", said.append, lambda: now[0])
+    for step in range(int(4 * SILENCE_REPORTED / 0.05)):  # a silent lever, read every 50 ms
+        now[0] = step * 0.05
+        report(silent=True)
+    assert len(said) == 3 and said[0].startswith(f"lever silent for {SILENCE_REPORTED:.0f} s: 12 lever datagrams")
+    report(silent=False)  # a reading: the count starts again
+    now[0] += SILENCE_REPORTED / 2
+    report(silent=True)
+    assert len(said) == 3

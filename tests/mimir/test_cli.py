@@ -97,3 +97,14 @@ def test_ctrl_c_ends_a_command_in_one_line_with_exit_130_and_its_log_kept(tmp_pa
     lines = err.strip().splitlines()
     assert child.returncode == 130 and lines[-1] == f"mimir: {command[0]} interrupted"
     assert "Traceback" not in err and wanted.stat().st_size > 0
+
+
+def test_bench_lever_link_counts_the_sensor_s_readings_under_a_flood(tmp_path, capsys):
+    path = tmp_path / "link.json"
+    assert main(["bench", "lever-link", "--flood", "3000", "--sources", "3", "--json", str(path)]) == 0
+    figures = json.loads(path.read_text())
+    assert figures["flood"] == 3000 and figures["readings_sent"] > 0
+    assert 0 <= figures["readings_taken"] <= figures["readings_sent"] + 1
+    refused = figures["refused"]  # every kind of the flood met its check, and none was taken
+    assert refused["size"] > 0 and refused["tag"] + refused.get("rate", 0) > 0 and refused["unchallenged"] > 0
+    assert "readings taken" in capsys.readouterr().out

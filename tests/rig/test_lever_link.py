@@ -16,6 +16,7 @@ from rig.lever_link import (
     Datagram,
     LeverReceiver,
     LeverSender,
+    LinkGate,
     Mcp3001,
     decode_datagram,
     decode_mcp3001,
@@ -51,6 +52,17 @@ class Clock:
 
     def __call__(self):
         return self.now
+
+
+def answering(rx: LeverReceiver, session: int, sequence: int, angle: float, raw: int = 500, key=None,
+              epoch: int | None = None) -> bytes:
+    """A reading of `session` carrying the challenge `rx` gives it now (or in period `epoch`), as a sender
+    that heard the challenge would send it."""
+    epoch = rx.epoch() if epoch is None else epoch
+    return encode_datagram(Datagram(session, sequence, epoch, rx.challenge_for(session, epoch), 0.0, angle, raw), key)
+
+
+SOURCE = ("127.0.0.1", 40000)
 
 
 def test_mcp3001_bytes_follow_the_datasheet_layout():
@@ -99,6 +111,7 @@ def test_sender_to_receiver_over_loopback(receiver):
     thread.start()
     try:
         assert wait_for(lambda: receiver.stats().get("accepted", 0) >= 5)
+        asking = receiver.stats()["rejected_unchallenged"]  # the readings sent before it had a challenge
         reading = receiver.latest()
         assert reading.angle == pytest.approx(lever.Calibration().to_angle(520))
         spi.raw = 300
@@ -107,51 +120,48 @@ def test_sender_to_receiver_over_loopback(receiver):
         stop.set()
         thread.join()
         sender.close()
-    assert set(receiver.stats()) == {"accepted"}
+    stats = receiver.stats()  # once it has its challenge, every reading answers it as it ages
+    assert set(stats) == {"accepted", "rejected_unchallenged"} and stats["rejected_unchallenged"] == asking
 
 
 def test_reading_goes_stale_and_comes_back():
     clock = Clock()
-    rx = LeverReceiver(bind=("127.0.0.1", 0), clock=clock)
-    try:
-        assert rx.latest() is None
-        assert rx.handle(encode_datagram(Datagram(7, 1, 0.0, 0.3, 500)), "127.0.0.1")
-        clock.now += 0.4
-        assert rx.latest().angle == 0.3
-        clock.now += 0.2
-        assert rx.latest() is None  # 0.6 s without a valid reading
-        assert rx.handle(encode_datagram(Datagram(7, 2, 0.0, 0.4, 520)), "127.0.0.1")
-        assert rx.latest().angle == 0.4
-    finally:
-        rx.close()
+    rx = LinkGate(None, clock=clock)
+    assert rx.latest() is None
+    assert rx.handle(answering(rx, 7, 1, 0.3), SOURCE)
+    clock.now += 0.4
+    assert rx.latest().angle == 0.3
+    clock.now += 0.2
+    assert rx.latest() is None  # 0.6 s without a valid reading
+    assert rx.handle(answering(rx, 7, 2, 0.4, 520), SOURCE)
+    assert rx.latest().angle == 0.4
 
 
 def test_replayed_reordered_and_foreign_datagrams_are_refused():
     clock = Clock()
-    rx = LeverReceiver(bind=("127.0.0.1", 0), allowed_senders=["10.0.0.5"], clock=clock)
-    try:
-        first = encode_datagram(Datagram(1, 10, 0.0, 0.1, 500))
-        assert rx.handle(first, "10.0.0.5")
-        assert not rx.handle(first, "10.0.0.5")  # replayed
-        assert not rx.handle(encode_datagram(Datagram(1, 9, 0.0, 0.2, 500)), "10.0.0.5")  # reordered
-        assert not rx.handle(encode_datagram(Datagram(1, 11, 0.0, 0.2, 500)), "10.0.0.6")  # not allowed
-        assert not rx.handle(encode_datagram(Datagram(2, 1, 0.0, 0.2, 500)), "10.0.0.5")  # another session
-        clock.now += 1.0  # the first sender went quiet: a restarted sender is believed
-        assert rx.handle(encode_datagram(Datagram(2, 1, 0.0, 0.2, 500)), "10.0.0.5")
-        stats = rx.stats()
-        assert stats["rejected_replayed_or_reordered"] == 2 and stats["rejected_sender"] == 1
-        assert stats["rejected_other_session"] == 1 and stats["accepted"] == 2
-    finally:
-        rx.close()
+    rx = LinkGate(None, {"10.0.0.5"}, clock=clock)
+    pi = ("10.0.0.5", 40000)
+    first = answering(rx, 1, 10, 0.1)
+    assert rx.handle(first, pi)
+    assert not rx.handle(first, pi)  # replayed
+    assert not rx.handle(answering(rx, 1, 9, 0.2), pi)  # reordered
+    assert not rx.handle(answering(rx, 1, 11, 0.2), ("10.0.0.6", 40000))  # not allowed
+    assert not rx.handle(answering(rx, 2, 1, 0.2), pi)  # another session
+    clock.now += 1.0  # the first sender went quiet: a restarted sender is believed
+    assert rx.handle(answering(rx, 2, 1, 0.2), pi)
+    stats = rx.stats()
+    assert stats["rejected_replayed_or_reordered"] == 2 and stats["rejected_sender"] == 1
+    assert stats["rejected_other_session"] == 1 and stats["accepted"] == 2
 
 
-def malformed_datagrams(rng: random.Random, count: int):
-    """Every kind of bad datagram, `count` in all."""
+def malformed_datagrams(rng: random.Random, count: int, answer):
+    """Every kind of bad datagram, `count` in all; `answer(sequence=...)` makes a reading carrying the
+    receiver's challenge."""
     def with_crc(body):
         return body + struct.pack("!I", zlib.crc32(body))
 
-    def packed(angle=0.1, sent_at=0.0, raw=500, magic=b"MLV1", sequence=1):
-        return with_crc(struct.pack("!4sIIddH", magic, 1, sequence, sent_at, angle, raw))
+    def packed(angle=0.1, sent_at=0.0, raw=500, magic=b"MLR1", sequence=1):
+        return with_crc(struct.pack("!4sIIQ8sddH", magic, 1, sequence, 0, bytes(8), sent_at, angle, raw))
 
     makers = [
         lambda: bytes(rng.getrandbits(8) for _ in range(rng.randrange(0, 80))),  # random bytes
@@ -164,9 +174,10 @@ def malformed_datagrams(rng: random.Random, count: int):
         lambda: packed(angle=rng.choice([1e300, -1e300, 3.2, -40.0])),
         lambda: packed(sent_at=float("nan")),
         lambda: packed(raw=rng.randrange(1024, 65536)),
-        lambda: packed(magic=b"MLV0"),
+        lambda: packed(magic=b"MLV1"),
         lambda: packed()[:-1] + bytes([packed()[-1] ^ 0xFF]),  # bad CRC
-        lambda: packed(sequence=0),  # behind the accepted reading: a replay
+        lambda: packed(sequence=0),  # no challenge, and behind the accepted reading
+        lambda: answer(sequence=rng.randrange(0, 5)),  # the receiver's challenge, behind: a replay
     ]
     for i in range(count):
         yield makers[i % len(makers)]()
@@ -184,11 +195,11 @@ def test_fuzz_malformed_datagrams_are_never_accepted(patient_receiver):
     receiver = patient_receiver
     rng = random.Random(1234)
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    good = encode_datagram(Datagram(1, 5, 0.0, 0.25, 500))
+    good = answering(receiver, 1, 5, 0.25)
     sender.sendto(good, receiver.address)
     assert wait_for(lambda: receiver.latest() is not None)
     sent = 0
-    for datagram in malformed_datagrams(rng, 3000):
+    for datagram in malformed_datagrams(rng, 3000, lambda sequence: answering(receiver, 1, sequence, 0.3)):
         sender.sendto(datagram, receiver.address)
         sent += 1
         if sent % 50 == 0:
@@ -198,19 +209,19 @@ def test_fuzz_malformed_datagrams_are_never_accepted(patient_receiver):
     assert stats["accepted"] == 1
     assert sum(v for k, v in stats.items() if k.startswith("rejected_")) == sent
     assert receiver.latest().angle == 0.25  # still the one good reading
-    assert receiver._thread.is_alive()
+    assert receiver.alive()
     sender.close()
 
 
 def test_the_decoder_names_what_is_wrong():
-    for data, reason in ((b"", "size"), (encode_datagram(Datagram(1, 1, 0.0, 5.0, 1)), "range")):
+    for data, reason in ((b"", "size"), (encode_datagram(Datagram(1, 1, 0, bytes(8), 0.0, 5.0, 1)), "range")):
         with pytest.raises(ValueError, match=reason):
             decode_datagram(data)
 
 
-def listen_while_sending(datagrams, *options) -> int:
-    """`mimir lever-sensor listen` on a free loopback port for 1.2 s while a thread sends it
-    `datagrams(sequence)` every 50 ms; its exit code."""
+def listen_while_sending(raw: int, *options, key=None, extra=lambda sequence: []) -> int:
+    """`mimir lever-sensor listen` on a free loopback port for 1.2 s while a sender of the ADC count
+    `raw` (with `key`) sends to it at 20 Hz, and a second socket sends it `extra(n)` as often; its exit code."""
     from mimir.cli import main
 
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -218,31 +229,33 @@ def listen_while_sending(datagrams, *options) -> int:
     port = probe.getsockname()[1]
     probe.close()
     stop = threading.Event()
+    sender = LeverSender(Mcp3001(FakeSpi(raw)), ("127.0.0.1", port), rate=20.0, key=key)
 
-    def send():
+    def send_extra():
         target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sequence = 0
-        while not stop.is_set():
+        while not stop.wait(0.05):
             sequence += 1
-            for datagram in datagrams(sequence):
+            for datagram in extra(sequence):
                 target.sendto(datagram, ("127.0.0.1", port))
-            time.sleep(0.05)
         target.close()
 
-    thread = threading.Thread(target=send)
-    thread.start()
+    threads = [threading.Thread(target=sender.run, args=(stop,)), threading.Thread(target=send_extra)]
+    for thread in threads:
+        thread.start()
     try:
         return main(["lever-sensor", "listen", "--bind", f"127.0.0.1:{port}", *options, "--seconds", "1.2"])
     finally:
         stop.set()
-        thread.join()
+        for thread in threads:
+            thread.join()
+        sender.close()
 
 
 def test_listen_command_reports_a_sender(capsys):
-
-    assert listen_while_sending(lambda n: [encode_datagram(Datagram(3, n, 0.0, math.radians(12.5), 500))]) == 0
+    assert listen_while_sending(500) == 0
     out = capsys.readouterr().out
-    assert "+12.50 deg" in out and "'accepted'" in out
+    assert f"{math.degrees(lever.Calibration().to_angle(500)):+7.2f} deg" in out and "'accepted'" in out
 
 
 def test_send_without_spi_hardware_says_what_is_missing(capsys):
@@ -258,23 +271,138 @@ def test_with_a_key_a_forgery_is_refused_and_the_real_sender_goes_on(tmp_path):
     key = load_key(write_key(tmp_path / "lever.key"))
     assert (tmp_path / "lever.key").stat().st_mode & 0o777 == 0o600 and len(key) == 32
     clock = Clock()
-    rx = LeverReceiver(bind=("127.0.0.1", 0), clock=clock, key=tmp_path / "lever.key")
+    rx = LinkGate(key, clock=clock)
+    assert rx.handle(answering(rx, 77, 1, 0.1, key=key), SOURCE)
+    forged = (77, 2 ** 32 - 1, -1.5, 124)  # session and challenge are plain on the wire
+    assert not rx.handle(answering(rx, *forged), SOURCE)  # unkeyed
+    assert not rx.handle(answering(rx, *forged, key=b"guessed-key-guessed-key"), SOURCE)
+    assert rx.handle(answering(rx, 77, 2, 0.2, 520, key=key), SOURCE)
+    assert rx.latest().angle == 0.2
+    clock.now += 1.0  # the sender restarts: its new session takes over from the stale one
+    assert rx.handle(answering(rx, 78, 1, 0.3, 540, key=key), SOURCE)
+    stats = rx.stats()
+    assert stats["rejected_size"] == 1 and stats["rejected_tag"] == 1 and stats["accepted"] == 3
+
+
+def lever_key(tmp_path) -> bytes:
+    from rig.lever_link import load_key, write_key
+
+    key_file = tmp_path / "lever.key"
+    if not key_file.exists():
+        write_key(key_file)
+    return load_key(key_file)
+
+
+def keyed_gate(tmp_path, clock):
+    key = lever_key(tmp_path)
+    return key, LinkGate(key, clock=clock)
+
+
+def keyed_receiver(tmp_path):
+    key = lever_key(tmp_path)
+    return key, LeverReceiver(bind=("127.0.0.1", 0), key=key)
+
+
+def test_a_recorded_datagram_played_back_later_is_refused(tmp_path):
+    clock = Clock()
+    key, rx = keyed_gate(tmp_path, clock)
+    recorded = answering(rx, 5, 1, 0.1, key=key)
+    clock.now += 0.401  # two challenge periods and a bit after it was made
+    assert not rx.handle(recorded, SOURCE)
+    clock.now += 3600.0  # an hour on: a valid tag, a challenge long expired
+    assert not rx.handle(recorded, SOURCE)
+    assert rx.stats() == {"rejected_unchallenged": 2}
+
+
+def test_a_pause_of_the_live_sensor_lets_no_recording_in_and_bans_no_session(tmp_path):
+    clock = Clock()
+    key, rx = keyed_gate(tmp_path, clock)
+    old_session = [answering(rx, 1, n, -1.0, key=key) for n in range(1, 21)]  # an earlier sender's
+    clock.now += 5.0
+    assert rx.handle(answering(rx, 2, 1, 0.3, key=key), SOURCE)  # the live sensor
+    clock.now += 0.9  # it pauses (Wi-Fi): the recording is played back
+    assert not any(rx.handle(datagram, SOURCE) for datagram in old_session)
+    assert rx.handle(answering(rx, 2, 2, 0.35, key=key), SOURCE)  # and the live one goes on
+    clock.now += 0.9  # a second real sender takes over while the first is silent...
+    assert rx.handle(answering(rx, 3, 1, 0.4, key=key), SOURCE)
+    clock.now += 0.9  # ...and when that one is silent, the first comes back: nobody was banned
+    assert rx.handle(answering(rx, 2, 3, 0.45, key=key), SOURCE)
+    assert rx.latest().angle == 0.45
+    assert rx.stats()["rejected_unchallenged"] == 20
+
+
+def run_sender(sender: LeverSender, until, timeout: float = 3.0) -> bool:
+    """Run `sender` in a thread until `until()` holds (True) or `timeout` s pass (False)."""
+    stop = threading.Event()
+    thread = threading.Thread(target=sender.run, args=(stop,))
+    thread.start()
     try:
-        assert rx.handle(encode_datagram(Datagram(77, 1, 0.0, 0.1, 500), key), "127.0.0.1")
-        forged = Datagram(77, 2 ** 32 - 1, 0.0, -1.5, 124)  # the session is plain on the wire
-        assert not rx.handle(encode_datagram(forged), "127.0.0.1")  # unkeyed
-        assert not rx.handle(encode_datagram(forged, b"guessed-key-guessed-key"), "127.0.0.1")
-        assert rx.handle(encode_datagram(Datagram(77, 2, 0.0, 0.2, 520), key), "127.0.0.1")
-        assert rx.latest().angle == 0.2
-        clock.now += 1.0  # the sender restarts: its new session takes over from the stale one
-        assert rx.handle(encode_datagram(Datagram(78, 1, 0.0, 0.3, 540), key), "127.0.0.1")
-        clock.now += 1.0  # and the old session, played back after another silence, is never taken again
-        assert not rx.handle(encode_datagram(Datagram(77, 3, 0.0, -1.0, 200), key), "127.0.0.1")
-        stats = rx.stats()
-        assert stats["rejected_size"] == 1 and stats["rejected_tag"] == 1
-        assert stats["rejected_replayed_or_reordered"] == 1 and stats["accepted"] == 3
+        return wait_for(until, timeout)
     finally:
-        rx.close()
+        stop.set()
+        thread.join()
+
+
+def test_a_restarted_receiver_never_takes_an_old_session_and_takes_the_real_one(tmp_path):
+    clock = Clock()
+    key, first = keyed_gate(tmp_path, clock)
+    recording = [answering(first, 9, n, -1.2, key=key) for n in range(1, 61)]
+    _, receiver = keyed_receiver(tmp_path)  # a new demo, at once
+    sender = LeverSender(Mcp3001(FakeSpi(600)), receiver.address, rate=50.0, key=key)
+    try:
+        injector = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for datagram in recording:  # played back just before the real sensor's first reading
+            injector.sendto(datagram, receiver.address)
+        injector.close()
+        assert run_sender(sender, lambda: receiver.stats().get("accepted", 0) >= 20)
+        assert receiver.latest().angle == pytest.approx(lever.Calibration().to_angle(600))
+        stats = receiver.stats()
+        assert stats["rejected_unchallenged"] + stats.get("rejected_rate", 0) >= 60  # none of the recording
+        assert "rejected_other_session" not in stats
+    finally:
+        sender.close()
+        receiver.close()
+
+
+def test_the_sequence_wraps_at_2_to_the_32(receiver):
+    sender = LeverSender(Mcp3001(FakeSpi(500)), receiver.address, rate=100.0)
+    sender.sequence = 2 ** 32 - 3
+    try:
+        assert run_sender(sender, lambda: receiver.stats().get("accepted", 0) >= 8)
+    finally:
+        sender.close()
+    assert sender.sequence < 100 and "rejected_replayed_or_reordered" not in receiver.stats()
+
+
+def test_a_flood_from_one_source_is_dropped_before_it_is_hashed_and_the_sensor_goes_on(tmp_path):
+    clock = Clock()
+    key, earlier = keyed_gate(tmp_path, clock)
+    replay = answering(earlier, 4, 1, 0.2, key=key)  # recorded from an earlier receiver
+    rx = LinkGate(key, clock=clock)
+    bad_tag = replay[:-1] + bytes([replay[-1] ^ 1])
+    flooder = ("127.0.0.1", 50000)
+    for n in range(10_000):  # all within one instant of the receiver's clock
+        rx.handle(bad_tag if n % 2 else replay, flooder)
+    stats = rx.stats()
+    assert stats["rejected_rate"] >= 9_900  # refused by the source's budget, never hashed
+    assert rx.handle(answering(rx, 4, 2, 0.3, key=key), SOURCE)  # the real sensor, its own port
+    assert rx.latest().angle == 0.3
+
+
+def test_the_receiver_says_why_it_has_no_reading(tmp_path):
+    from rig.lever_link import load_key, write_key
+
+    _, receiver = keyed_receiver(tmp_path)
+    other_key = load_key(write_key(tmp_path / "other.key"))
+    sender = LeverSender(Mcp3001(FakeSpi(500)), receiver.address, rate=50.0, key=other_key)
+    try:
+        assert "no lever datagram arrives" in receiver.why_silent()
+        assert run_sender(sender, lambda: receiver.stats().get("rejected_tag", 0) >= 5)
+        assert receiver.latest() is None
+        assert "failed their tag: the Raspberry Pi's key is not this one" in receiver.why_silent()
+    finally:
+        sender.close()
+        receiver.close()
 
 
 @pytest.mark.parametrize("options, message", [
@@ -311,7 +439,8 @@ def test_a_sender_outlives_a_network_error():
             stop.set()
         return real(data, target)
 
-    sender.socket = type("Flaky", (), {"sendto": staticmethod(flaky), "close": sender.socket.close})()
+    sender.socket = type("Flaky", (), {"sendto": staticmethod(flaky), "close": sender.socket.close,
+                                       "fileno": sender.socket.fileno})()
     errors = Counter()
     sender.run(stop, errors)
     sender.close()
@@ -327,11 +456,11 @@ def test_the_link_commands_authenticate_and_refuse_what_they_cannot_use(tmp_path
     assert main(["lever-sensor", "keygen", "--out", str(key_file)]) == 2  # no silent replacement
     key = load_key(key_file)
     capsys.readouterr()
-    signed = lambda n: [encode_datagram(Datagram(9, n, 0.0, math.radians(-20.0), 400), key),  # noqa: E731
-                        encode_datagram(Datagram(9, n, 0.0, math.radians(80.0), 900))]  # unsigned: refused
-    assert listen_while_sending(signed, "--key", str(key_file)) == 0
+    unsigned = lambda n: [encode_datagram(Datagram(9, n, 0, bytes(8), 0.0, math.radians(80.0), 900))]  # noqa: E731
+    assert listen_while_sending(400, "--key", str(key_file), key=key, extra=unsigned) == 0
     out = capsys.readouterr().out
-    assert "-20.00 deg" in out and "+80.00" not in out and "rejected_size" in out
+    assert f"{math.degrees(lever.Calibration().to_angle(400)):+7.2f} deg" in out and "rejected_size" in out
+    assert "+80.00" not in out
     for argv, message in ((["listen", "--bind", "0.0.0.0:0", "--seconds", "1"], "--insecure"),
                           (["listen", "--bind", "127.0.0.1:99999", "--seconds", "1"], "not a UDP port"),
                           (["listen", "--bind", "127.0.0.1:0", "--key", str(tmp_path / "none")], "keygen")):
