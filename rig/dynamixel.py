@@ -41,6 +41,7 @@ POSITION_MODE, CURRENT_BASED_POSITION = 3, 5
 GRIPPER_GOAL_CURRENT = 200
 GRIPPER_CLOSED, GRIPPER_OPEN = (-0.010, 0.92), (0.019, -1.52)  # (finger m, servo rad)
 RETRIES = 3
+SETTLE = 0.06  # s after an unanswered packet for its late reply to arrive, before the bus is cleared
 ERROR_BITS = {0: "input voltage", 2: "overheating", 3: "motor encoder", 4: "electrical shock", 5: "overload"}
 
 
@@ -147,9 +148,14 @@ class DynamixelArm:
         from dynamixel_sdk import COMM_SUCCESS
 
         result = error = None
-        for _ in range(RETRIES):
+        late = False
+        for attempt in range(RETRIES):
             try:
+                if attempt:  # a reply that comes late is read as the answer to the next packet otherwise
+                    late |= self._settle()
                 *value, result, error = operation()
+                if attempt and result == COMM_SUCCESS:
+                    self._settle()  # the retried packet's own reply may still be on its way
             except PORT_ERRORS as failure:
                 self._port_gone(failure)
             if result == COMM_SUCCESS:
@@ -158,8 +164,19 @@ class DynamixelArm:
                 if error & 0x7F:
                     self._fault(f"servo {servo_id} refused {what}: {self.packets.getRxPacketError(error)}")
                 return value[0] if value else None
+        if late:
+            self._fault(f"servo {servo_id} answers {what} too late, after the driver has given up on it, "
+                        f"{RETRIES} times: set the USB adapter's latency timer to 1 ms "
+                        f"(/sys/bus/usb-serial/devices/ttyUSB*/latency_timer) and check the bus's baud rate")
         self._fault(f"servo {servo_id} did not answer {what} after {RETRIES} tries "
                     f"({self.packets.getTxRxResult(result)}); check its cable and power")
+
+    def _settle(self) -> bool:
+        """Wait for a late reply and throw it away; whether one came."""
+        time.sleep(SETTLE)
+        came = self.port.getBytesAvailable() > 0
+        self.port.clearPort()
+        return came
 
     def _read(self, servo_id: int, address: int, size: int) -> int:
         reader = {1: self.packets.read1ByteTxRx, 2: self.packets.read2ByteTxRx, 4: self.packets.read4ByteTxRx}[size]

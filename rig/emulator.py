@@ -2,7 +2,7 @@
 Protocol 2.0, so tests run the real dynamixel-sdk and the driver against it.
 
 Motion follows the time-based profile (Drive Mode bit 2: Profile Velocity is the move time and
-Profile Acceleration the ramp, in ms). Faults can be injected per servo: no reply, a corrupt CRC,
+Profile Acceleration the ramp, in ms). Faults can be injected per servo: no reply, a late reply, a corrupt CRC,
 a hardware error bit; and the whole port can be closed (a pulled USB cable).
 """
 
@@ -61,6 +61,8 @@ class Servo:
         self._put(PRESENT_TEMPERATURE, 1, 34)
         self.silent = False  # fault: no reply at all
         self.corrupt = False  # fault: replies with a bad CRC
+        self.late = 0  # fault: this many next replies come `late_by` s late (past the driver's timeout)
+        self.late_by = 0.08
         self._move: tuple[float, int, int, float, float] | None = None  # t0, start, goal, total s, ramp s
 
     @property
@@ -167,7 +169,17 @@ class BusEmulator:
         frame = bytearray(p.status(servo.servo_id, error, params))
         if servo.corrupt:
             frame[-1] ^= 0xFF
-        os.write(self._master, bytes(frame))
+        if servo.late:
+            servo.late -= 1
+            threading.Timer(servo.late_by, self._write, (bytes(frame),)).start()
+        else:
+            self._write(bytes(frame))
+
+    def _write(self, frame: bytes) -> None:
+        try:
+            os.write(self._master, frame)
+        except OSError:
+            pass  # unplugged meanwhile
 
     def _answer(self, packet: p.Packet) -> None:
         if packet.instruction == p.SYNC_WRITE:

@@ -234,3 +234,17 @@ def test_a_servo_that_reboots_mid_run_stops_the_arm_within_one_cycle_naming_it(b
     assert arm.faulted and all(bus.servos[i].get(table.TORQUE_ENABLE, 1) == 1 for i in ALL_IDS if i != 13)
     with pytest.raises(DynamixelError, match="stopped after a fault"):
         arm.move(np.zeros(4), 1.0)  # nothing more is commanded
+
+
+@pytest.mark.parametrize("late", [1, 3])
+def test_a_servo_answering_late_at_connect_is_not_taken_for_a_hardware_error(late):
+    bus = BusEmulator([Servo(i) for i in ALL_IDS])
+    bus.servos[13].late, bus.servos[13].late_by = late, 0.05  # its first replies come after the driver gave up
+    try:
+        if late == 1:  # once: the late reply is thrown away, the retry answered, the arm connected
+            DynamixelArm(bus.port).close()
+        else:  # every try: said so, not read as the next reply (it was "overheating, motor encoder, ...")
+            with pytest.raises(DynamixelError, match="servo 13 answers a ping too late.*latency timer"):
+                DynamixelArm(bus.port)
+    finally:
+        bus.close()
