@@ -68,7 +68,7 @@ UNREACHABLE_MARGIN = 1e-9  # m or rad: a row this close to reachable is kept
 # rad a joint may be past its limit and still count as at it (a loaded joint sinks a little into a soft
 # limit); farther is outside, and the filter sends it back
 LIMIT_TOLERANCE = 0.01
-MAX_RECOVERY = 30.0  # s at most for the move back inside the limits (the servos' longest profiled move)
+LONGEST_MOVE = 30.0  # s: the servos' longest profiled move; a command lasts no longer, nor the move back inside the limits
 ARM_CHAIN = np.array([omx.BASE_X, omx.D1, omx.A2, omx.UPPER_ARM_OFFSET, omx.A3, omx.A4])  # as kernels.tool_rows takes it
 HANDLE = scene.Touches.LEVER_HANDLE.value  # the geometry that may be nearer by the lever reading's uncertainty
 
@@ -147,6 +147,11 @@ class SafetyFilter:
     # --- state ---------------------------------------------------------------------------
     def reset(self, setpoint: np.ndarray | None = None) -> None:
         """Forget the plan; the next call starts from `setpoint` (default: the measured joints)."""
+        if setpoint is not None:
+            given = np.asarray(setpoint)
+            if given.dtype.kind not in "biuf" or given.shape != (JOINTS,) or not np.isfinite(given).all():
+                raise InvalidValue(f"the safety filter's set point must be {JOINTS} finite joint angles (rad), "
+                                   f"got {setpoint!r}")
         self._setpoint = None if setpoint is None else np.asarray(setpoint, dtype=float).copy()
         self._last_step = np.zeros(JOINTS)
         self._plan: np.ndarray | None = None
@@ -212,7 +217,7 @@ class SafetyFilter:
         q = np.asarray(state.q, dtype=float)
         margin = self.config.limit_margin
         inside = np.clip(q, omx.LOWER + margin, omx.UPPER - margin)
-        duration = max(command.duration, min(np.abs(inside - q).max() / self.config.velocity_limit, MAX_RECOVERY))
+        duration = max(command.duration, min(np.abs(inside - q).max() / self.config.velocity_limit, LONGEST_MOVE))
         self._setpoint, self._plan, self._last_step = inside.copy(), None, np.zeros(JOINTS)
         report = SafetyReport(intervened=True, delta_norm=float(np.linalg.norm(inside - q - command.dq)),
                               min_clearance=math.inf, closest_pair=None, solve_time=time.perf_counter() - began,
@@ -346,8 +351,9 @@ def _check(state: ArmState, command: Command) -> None:
         if array.dtype.kind not in "biuf" or array.shape != ((size,) if size else ()) or \
                 not np.isfinite(array.astype(float)).all():
             raise InvalidValue(f"the safety filter needs {name} as {size or 'a'} finite {what}, got {values!r}")
-    if command.duration <= 0:
-        raise InvalidValue(f"the safety filter needs command.duration > 0 s, got {command.duration}")
+    if not 0 < command.duration <= LONGEST_MOVE:
+        raise InvalidValue(f"the safety filter needs command.duration in (0, {LONGEST_MOVE:g}] s (the servos' "
+                           f"longest move), got {command.duration}")
 
 
 def _in_gripper_range(finger: float) -> float:
@@ -363,7 +369,7 @@ def _plainly_valid(state: ArmState, command: Command) -> bool:
         return False
     # in plain Python: a NumPy call on four numbers costs more than the arithmetic
     return math.isfinite(sum(state.q.tolist() + state.dq.tolist() + command.dq.tolist()) + sum(numbers)) \
-        and command.duration > 0
+        and 0 < command.duration <= LONGEST_MOVE
 
 
 def required_clearance(distance: np.ndarray, floor: np.ndarray | float, recovery: float) -> np.ndarray:

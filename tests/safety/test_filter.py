@@ -322,6 +322,8 @@ def test_a_pair_inside_d_safe_is_pushed_back_out(guard):
     ("command.gripper", {}, dict(gripper=np.inf)),
     ("command.duration", {}, dict(duration=np.nan)),
     ("command.duration", {}, dict(duration=0.0)),
+    ("command.duration", {}, dict(duration=3e153)),  # was a NaN set point, then Drake's SystemExit for good
+    ("command.duration", {}, dict(duration=31.0)),
 ])
 def test_bad_input_is_one_value_error_naming_the_field_and_the_filter_goes_on(guard, field, state, command):
     good_state, good_command = at(omx.HOME), step([0.0, 0.01, 0.0, 0.0])
@@ -332,6 +334,14 @@ def test_bad_input_is_one_value_error_naming_the_field_and_the_filter_goes_on(gu
     assert np.isfinite(safe.dq).all() and np.isfinite(safe.setpoint).all() and not report.outside_limits
     with pytest.raises(ValueError, match="angle"):
         guard.set_lever(reading(np.nan))
+
+
+@pytest.mark.parametrize("setpoint", [[np.nan, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0], ["a", "b", "c", "d"]])
+def test_a_set_point_that_is_not_four_finite_angles_is_refused_and_the_filter_goes_on(guard, setpoint):
+    with pytest.raises(ValueError, match="set point must be 4 finite joint angles"):
+        guard.reset(setpoint=setpoint)
+    safe, _ = guard.filter(at(omx.HOME), step([0.0, 0.01, 0.0, 0.0]))
+    assert np.isfinite(safe.setpoint).all()
 
 
 def test_gripper_commands_leave_the_filter_within_the_gripper_range(guard):
