@@ -6,6 +6,12 @@ from dataclasses import dataclass
 
 from models.errors import InvalidValue, check_fields
 
+MAX_HIDDEN, MAX_LAYERS = 4096, 16  # a network wider or deeper than this is a typo, not a setting
+MAX_COUNTS = {"batch_size": 1 << 16, "buffer_episodes": 1_000_000, "batches": 100_000, "cycles": 100_000,
+              "epochs": 1_000_000, "episodes_per_cycle": 10_000, "test_episodes": 100_000, "n_step": 1_000,
+              "num_envs": 256, "demo_batch_size": 1 << 16, "demo_episodes": 1_000_000, "hidden": MAX_HIDDEN,
+              "layers": MAX_LAYERS}
+
 
 @dataclass(frozen=True)
 class HerConfig:
@@ -58,6 +64,17 @@ class HerConfig:
                      "hidden", "layers", "test_episodes", "n_step", "num_envs", "demo_batch_size", "target_updates"):
             if getattr(self, name) < 1:
                 raise InvalidValue(f"HER setting {name} must be at least 1, got {getattr(self, name)}")
+        for name, most in MAX_COUNTS.items():
+            if getattr(self, name) > most:
+                raise InvalidValue(f"HER setting {name} must be at most {most:,}, got {getattr(self, name):,}")
+        for name in ("clip_obs", "clip_range", "std_floor", "clip_return"):
+            if not getattr(self, name) > 0:
+                raise InvalidValue(f"HER setting {name} must be a number > 0, got {getattr(self, name)}")
+        for name in ("lr_actor", "lr_critic", "action_l2", "noise_eps", "replay_k"):  # a rate of 0 holds a network
+            if getattr(self, name) < 0:
+                raise InvalidValue(f"HER setting {name} must not be negative, got {getattr(self, name)}")
+        if not 0 <= self.random_eps <= 1:
+            raise InvalidValue(f"HER setting random_eps must be in [0, 1], got {self.random_eps}")
         if self.target_updates > self.batches:
             raise InvalidValue(f"HER setting target_updates ({self.target_updates}) must not exceed batches "
                                f"({self.batches}): the targets move after an update")

@@ -11,6 +11,7 @@ the transitions and handed back to `compute_reward` as arrays (LeverPull's dense
 
 from __future__ import annotations
 
+import os
 from typing import NamedTuple
 
 import numpy as np
@@ -23,6 +24,7 @@ from agent.config import HerConfig
 from models.errors import InvalidValue
 
 NETWORKS = ("actor", "critic", "actor_target", "critic_target")
+BUFFER_SHARE = 0.5  # of the machine's memory, at most, for the replay buffer
 
 
 class UpdateStats(NamedTuple):
@@ -72,6 +74,12 @@ class Normalizer:
         self.std = np.sqrt(np.maximum(self.std_floor ** 2, self.total_sq / max(self.count, 1) - self.mean ** 2))
 
 
+def _shape(shapes: dict[str, tuple]) -> str:
+    """A network's layers as `layers` x `hidden`, read from its weights' shapes."""
+    weights = [shape for key, shape in shapes.items() if key.endswith("weight")]
+    return f"{len(weights) - 1} hidden layers of {weights[0][0]}" if weights else "no layers"
+
+
 class MLP(nn.Sequential):
     """Linear layers with ReLUs between, run as plain function calls: for nets this small each
     layer's module call costs about as much as its arithmetic."""
@@ -114,12 +122,24 @@ class EpisodeBuffer:
     """Whole episodes; sampling relabels goals with achieved goals from later in the same episode."""
 
     def __init__(self, capacity: int, horizon: int, dims: dict[str, int], info_keys: list[str]):
+        self.check_memory(capacity, horizon, dims, len(info_keys))
         self.capacity, self.horizon, self.size, self.next = capacity, horizon, 0, 0
         self.obs = np.zeros((capacity, horizon + 1, dims["observation"]))
         self.achieved = np.zeros((capacity, horizon + 1, dims["goal"]))
         self.goal = np.zeros((capacity, horizon, dims["goal"]))
         self.action = np.zeros((capacity, horizon, dims["action"]))
         self.info = {key: np.zeros((capacity, horizon)) for key in info_keys}
+
+    @staticmethod
+    def check_memory(capacity: int, horizon: int, dims: dict[str, int], infos: int) -> None:
+        """Refuse a buffer that would take more than BUFFER_SHARE of this machine's memory, before any is taken."""
+        floats = capacity * ((horizon + 1) * (dims["observation"] + dims["goal"]) +
+                             horizon * (dims["goal"] + dims["action"] + infos))
+        needed, memory = floats * 8, os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        if needed > BUFFER_SHARE * memory:
+            raise InvalidValue(f"a replay buffer of {capacity:,} episodes of {horizon} steps would take "
+                               f"{needed / 2 ** 30:,.1f} GiB, more than {BUFFER_SHARE:.0%} of this machine's "
+                               f"{memory / 2 ** 30:.0f} GiB; lower buffer_episodes")
 
     def store(self, episode: dict) -> None:
         """episode: arrays obs (E, T+1, .), achieved (E, T+1, .), goal (E, T, .), action (E, T, .), info {k: (E, T)}."""
@@ -142,8 +162,11 @@ class EpisodeBuffer:
     def load(cls, path, capacity: int, dims: dict[str, int]) -> "EpisodeBuffer":
         with np.load(path) as saved:
             info_keys = [k[len("info_"):] for k in saved.files if k.startswith("info_")]
-            buffer = cls(capacity, saved["action"].shape[1], dims, info_keys)
             size = len(saved["obs"])
+            if size > capacity:
+                raise InvalidValue(f"the saved replay buffer holds {size:,} episodes, more than buffer_episodes "
+                                   f"{capacity:,}: resume with the buffer size it was trained with")
+            buffer = cls(capacity, saved["action"].shape[1], dims, info_keys)
             buffer.obs[:size], buffer.achieved[:size] = saved["obs"], saved["achieved"]
             buffer.goal[:size], buffer.action[:size] = saved["goal"], saved["action"]
             for key in info_keys:
@@ -241,6 +264,13 @@ class DDPG:
         if "adam" not in state:
             raise InvalidValue("this training state holds torch's optimisers (saved by an older mimir) and cannot "
                                "be resumed: train anew into another --out")
+        for name in NETWORKS:
+            theirs = {k: tuple(v.shape) for k, v in state[name].items()}
+            ours = {k: tuple(v.shape) for k, v in getattr(self, name).state_dict().items()}
+            if theirs != ours:
+                raise InvalidValue(f"this training state's {name} is another network ({_shape(theirs)}) than the "
+                                   f"one asked for ({_shape(ours)}): resume with the sizes it was trained with, "
+                                   f"or train anew into another --out")
         for name in NETWORKS:
             getattr(self, name).load_state_dict(state[name])
         for name, adam in self.adam.items():

@@ -18,10 +18,12 @@ import numpy as np
 import torch
 
 from agent.arrays import act
+from agent.config import MAX_HIDDEN, MAX_LAYERS
 from agent.her import Actor
 from models.errors import InvalidValue
 
 SHIPPED = Path(__file__).resolve().parent.parent / "models" / "policies" / "lever_pull"  # LeverPull's policy
+MAX_LAYOUT = 4096  # an observation, goal or action wider than this is not a policy's
 
 
 def observation_layout(env) -> dict:
@@ -104,6 +106,14 @@ class Policy:
             if not file.exists():
                 raise InvalidValue(f"no policy file {file}: give the path of a saved policy (NAME, NAME.pt or NAME.json)")
         meta = _read_meta(meta_path)
+        layout = meta["layout"]
+        shape = (layout["observation"] + layout["desired_goal"], layout["action"], meta["hidden"], meta["layers"])
+        with torch.device("meta"):  # the shapes the JSON describes, with no memory taken
+            expected = {f"actor.{k}": v.shape for k, v in Actor(*shape).state_dict().items()}
+        most = sum(math.prod(s) for s in expected.values()) * 8 + (1 << 20)
+        if weights.stat().st_size > most:
+            raise InvalidValue(f"{weights} is {weights.stat().st_size:,} bytes, more than the network {meta_path} "
+                               f"describes can take ({most:,}); it was not loaded")
         try:
             with warnings.catch_warnings():  # torch warns about a file it will refuse anyway
                 warnings.simplefilter("ignore")
@@ -111,8 +121,12 @@ class Policy:
         except Exception:  # torch raises pickle's, zip's and its own errors here; none is ours to show
             raise InvalidValue(f"{weights} is not a policy's weights (a file of tensors that `mimir train` "
                                f"writes); it was not loaded") from None
-        layout = meta["layout"]
-        actor = Actor(layout["observation"] + layout["desired_goal"], layout["action"], meta["hidden"], meta["layers"])
+        found = {k: tuple(v.shape) for k, v in tensors.items() if k.startswith("actor.")} \
+            if isinstance(tensors, dict) and all(isinstance(v, torch.Tensor) for v in tensors.values()) else None
+        if found != {k: tuple(v) for k, v in expected.items()}:
+            raise InvalidValue(f"{weights} does not hold the actor {meta_path} describes ({meta['layers']} layers "
+                               f"of {meta['hidden']}); it was not loaded")
+        actor = Actor(*shape)
         try:
             actor.load_state_dict({k[len("actor."):]: v for k, v in tensors.items() if k.startswith("actor.")})
             normalizers = {k: tensors[k].numpy() for k in ("obs_mean", "obs_std", "goal_mean", "goal_std")}
@@ -129,12 +143,12 @@ def _read_meta(path: Path) -> dict:
         raise InvalidValue(f"{path} is not a policy's JSON ({error})") from None
     layout = meta.get("layout") if isinstance(meta, dict) else None
     sizes = ("observation", "desired_goal", "action")
-    if not isinstance(layout, dict) or not all(_whole(layout.get(key), 1) for key in sizes):
+    if not isinstance(layout, dict) or not all(_whole(layout.get(key), MAX_LAYOUT) for key in sizes):
         raise InvalidValue(f"{path} is not a policy's JSON: it needs a layout with whole-number sizes of "
-                           f"{', '.join(sizes)}")
-    for key, low in (("hidden", 1), ("layers", 1)):
-        if not _whole(meta.get(key), low):
-            raise InvalidValue(f"{path}: {key} must be a whole number >= {low}, got {meta.get(key)!r}")
+                           f"{', '.join(sizes)}, each 1 to {MAX_LAYOUT}")
+    for key, most in (("hidden", MAX_HIDDEN), ("layers", MAX_LAYERS)):
+        if not _whole(meta.get(key), most):
+            raise InvalidValue(f"{path}: {key} must be a whole number from 1 to {most}, got {meta.get(key)!r}")
     for key in ("clip_obs", "clip_range"):
         if not (isinstance(meta.get(key), (int, float)) and math.isfinite(meta[key]) and meta[key] > 0):
             raise InvalidValue(f"{path}: {key} must be a finite number > 0, got {meta.get(key)!r}")
@@ -143,8 +157,8 @@ def _read_meta(path: Path) -> dict:
     return meta
 
 
-def _whole(value, low: int) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+def _whole(value, most: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= most
 
 
 def average(policies: list[Policy]) -> Policy:

@@ -12,15 +12,19 @@ same records again as a complete file.
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import json
 import math
 import struct
 from pathlib import Path
 
+import lz4.frame
 import numpy as np
+import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from hmi.loop import Tick
@@ -150,13 +154,56 @@ class RunLog:
         self.close()
 
 
+MAX_CHUNK = 64 << 20  # bytes one chunk may expand to (mimir writes none; other MCAP tools write 1-4 MiB)
+MAX_EXPANDED = 1 << 30  # bytes all of a log's chunks together may expand to
+
+
+class _Torn(Exception):
+    """The file ends in the middle of a record."""
+
+
 def _whole_records(path: Path):
-    """The file's records up to a torn last one."""
+    """The file's records, chunks opened, up to a torn last one. A chunk that claims or takes more
+    than MAX_CHUNK, or chunks that take more than MAX_EXPANDED together, are refused before they are
+    expanded: a small file must not take the machine's memory."""
+    expanded = 0
     with open(path, "rb") as file:
-        try:
-            yield from StreamReader(file).records
-        except (McapError, EOFError, ValueError, struct.error):
-            return  # a torn last record: everything before it is whole
+        reader = StreamReader(file, emit_chunks=True, record_size_limit=max(Path(path).stat().st_size, 1))
+        for record in _until_torn(reader.records):
+            if not isinstance(record, Chunk):
+                yield record
+                continue
+            expanded += record.uncompressed_size
+            if record.uncompressed_size > MAX_CHUNK or expanded > MAX_EXPANDED:
+                raise InvalidValue(f"{path} holds a chunk that would expand to {record.uncompressed_size:,} bytes "
+                                   f"({expanded:,} so far): more than a run log's {MAX_CHUNK >> 20} MiB a chunk and "
+                                   f"{MAX_EXPANDED >> 30} GiB in all; it is not a run log this reads")
+            yield from _until_torn(_chunk_records(path, record))
+
+
+def _until_torn(records):
+    try:
+        yield from records
+    except (McapError, EOFError, ValueError, struct.error, zstandard.ZstdError, RuntimeError) as error:
+        if isinstance(error, InvalidValue):
+            raise
+        return  # a torn last record: everything before it is whole
+
+
+def _chunk_records(path: Path, chunk: Chunk):
+    """A chunk's records, expanded to at most the size it claims."""
+    if chunk.compression == "zstd":
+        data = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(chunk.data)).read(chunk.uncompressed_size + 1)
+    elif chunk.compression == "lz4":
+        data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=chunk.uncompressed_size + 1)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise InvalidValue(f"{path} holds a chunk compressed with {chunk.compression!r}, which a run log never "
+                           f"is (none, zstd or lz4)")
+    if len(data) != chunk.uncompressed_size:
+        raise McapError("a chunk expands to another size than it claims")
+    yield from breakup_chunk(dataclasses.replace(chunk, compression="", data=data))
 
 
 def recover(path: str | Path, out: str | Path | None = None) -> tuple[Path, int]:
@@ -195,15 +242,12 @@ def read_log(path: str | Path) -> dict[str, list[dict]]:
     whole record."""
     topics: dict[int, str] = {}
     messages: dict[str, list[dict]] = {topic: [] for topic in TOPICS}
-    with open(path, "rb") as file:
-        try:
-            for record in StreamReader(file).records:
-                if isinstance(record, Channel):
-                    topics[record.id] = record.topic
-                elif isinstance(record, Message) and record.channel_id in topics:
-                    messages.setdefault(topics[record.channel_id], []).append(json.loads(record.data))
-                elif isinstance(record, Schema):
-                    continue
-        except (McapError, EOFError, ValueError, struct.error, json.JSONDecodeError):
-            pass  # a torn last record: everything before it is whole
+    try:
+        for record in _whole_records(Path(path)):
+            if isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Message) and record.channel_id in topics:
+                messages.setdefault(topics[record.channel_id], []).append(json.loads(record.data))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        pass  # a torn last message: everything before it is whole
     return messages

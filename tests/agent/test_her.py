@@ -13,6 +13,7 @@ from agent.evaluation import evaluate  # noqa: E402
 from agent.her import DDPG, NETWORKS, EpisodeBuffer, HerConfig, Normalizer  # noqa: E402
 from agent.policy import Policy, wilson_interval  # noqa: E402
 from agent.train import TrainOptions, train  # noqa: E402
+from models.errors import InvalidValue  # noqa: E402
 from sim.lever_pull import LeverPullEnv  # noqa: E402
 
 
@@ -484,3 +485,25 @@ def test_the_torch_and_the_compiled_forward_passes_of_the_actor_agree():
     np.testing.assert_allclose(compiled, in_float64, atol=1e-6, rtol=0)
     # the learner's own pass runs in float32: its rounding, at these large weights, stays below 1e-4
     np.testing.assert_allclose(compiled, agent.act(obs, goal), atol=1e-4, rtol=0)
+
+
+def test_a_replay_buffer_larger_than_half_the_machine_is_refused_before_memory_is_taken():
+    from agent.her import EpisodeBuffer
+
+    with pytest.raises(InvalidValue, match="would take .* GiB, more than 50% of this machine's"):
+        EpisodeBuffer(1_000_000, 10_000, {"observation": 30, "goal": 1, "action": 4}, ["collision"])
+    assert EpisodeBuffer(10, 5, {"observation": 3, "goal": 1, "action": 2}, []).obs.shape == (10, 6, 3)
+
+
+def test_resuming_with_other_network_or_buffer_sizes_is_one_line(tmp_path):
+    config = HerConfig(epochs=1, cycles=1, batches=2, num_envs=1, episodes_per_cycle=2, test_episodes=1,
+                       buffer_episodes=50, seed=3, hidden=16, layers=2)
+    state = tmp_path / "state"
+    train(TrainOptions("test/PointReach-v0", config, env_module="point_env", state_dir=state))
+    for changes, message in ((dict(hidden=32), "another network \\(2 hidden layers of 16\\) than the one asked for "
+                                               "\\(2 hidden layers of 32\\)"),
+                             (dict(layers=3), "another network"),
+                             (dict(buffer_episodes=1), "holds 2 episodes, more than buffer_episodes 1")):
+        with pytest.raises(InvalidValue, match=message):
+            train(TrainOptions("test/PointReach-v0", replace(config, epochs=2, **changes), env_module="point_env",
+                               state_dir=state, resume=True))

@@ -67,3 +67,28 @@ def test_a_json_that_is_a_list_or_not_json_is_refused(copy, tmp_path):
         (tmp_path / "p.json").write_text(text)
         with pytest.raises(InvalidValue, match="policy's JSON"):
             Policy.load(path)
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(hidden=1_000_000), "hidden must be a whole number from 1 to 4096"),
+    (dict(layers=10_000), "layers must be a whole number from 1 to 16"),
+    (dict(layout={"observation": 10 ** 9, "desired_goal": 1, "action": 4}), "each 1 to 4096"),
+])
+def test_a_policy_json_with_absurd_sizes_is_refused_before_a_network_is_built(copy, changes, message):
+    with pytest.raises(InvalidValue, match=message):
+        Policy.load(copy(**changes))
+
+
+def test_a_policy_json_whose_sizes_the_weights_do_not_have_is_refused_before_memory_is_taken(copy, monkeypatch):
+    import torch
+
+    import agent.policy
+    real_actor, devices = agent.policy.Actor, []
+
+    def recording_actor(*shape):
+        devices.append(torch.empty(0).device.type)  # "meta": shapes only, no memory
+        return real_actor(*shape)
+    monkeypatch.setattr(agent.policy, "Actor", recording_actor)
+    with pytest.raises(InvalidValue, match="does not hold the actor"):
+        Policy.load(copy(hidden=4000))  # the weights file holds a narrower network
+    assert devices == ["meta"]

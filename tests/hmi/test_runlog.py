@@ -133,3 +133,63 @@ def test_recovering_a_file_that_is_no_run_log_says_so(tmp_path, content):
     with pytest.raises(InvalidValue, match="is not a run log"):
         recover(path)
     assert not (tmp_path / "x.recovered.mcap").exists()
+
+
+def _log_of_one_chunk(path: Path, compression: str, size: int, claimed: int | None = None) -> Path:
+    """A small MCAP file whose one chunk is `size` zero bytes compressed (a chunk bomb), claiming
+    `claimed` bytes expanded (default: the truth)."""
+    import lz4.frame
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, Footer
+
+    block = bytes(1 << 20)
+    packer = zstandard.ZstdCompressor().compressobj() if compression == "zstd" else lz4.frame.LZ4FrameCompressor()
+    data = b"" if compression == "zstd" else packer.begin()
+    for _ in range(size // len(block)):  # a MiB at a time: the test itself never holds the expanded bytes
+        data += packer.compress(block)
+    data += packer.flush()
+    builder = RecordBuilder()
+    Chunk(compression=compression, data=data, message_start_time=0, message_end_time=0, uncompressed_crc=0,
+          uncompressed_size=size if claimed is None else claimed).write(builder)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+    path.write_bytes(b"\x89MCAP0\r\n" + builder.end() + b"\x89MCAP0\r\n")
+    return path
+
+
+@pytest.mark.parametrize("compression, size, claimed", [("zstd", 1 << 30, None), ("zstd", 1 << 24, 1 << 40),
+                                                        ("lz4", 1 << 30, None)])
+def test_a_small_log_whose_chunk_expands_to_gigabytes_is_refused_before_it_is_expanded(tmp_path, compression, size,
+                                                                                       claimed):
+    from models.errors import InvalidValue
+
+    path = _log_of_one_chunk(tmp_path / "bomb.mcap", compression, size, claimed)
+    assert path.stat().st_size < 8 << 20
+    for read in (read_log, recover, load):
+        with pytest.raises(InvalidValue, match="would expand to .* bytes"):
+            read(path)
+
+
+def test_a_chunk_that_expands_past_the_size_it_claims_is_read_as_torn(tmp_path):
+    path = _log_of_one_chunk(tmp_path / "liar.mcap", "zstd", 10 << 20, claimed=1000)
+    assert read_log(path) == {topic: [] for topic in TOPICS}
+
+
+def test_a_chunked_compressed_log_reads_as_the_plain_one(expert_demo, tmp_path):
+    from mcap.writer import CompressionType, Writer
+
+    plain = expert_demo[1] / "run.mcap"
+    whole, _ = recover(plain, tmp_path / "whole.mcap")
+    chunked = tmp_path / "chunked.mcap"
+    with open(chunked, "wb") as file, open(whole, "rb") as source:
+        writer = Writer(file, compression=CompressionType.ZSTD, chunk_size=4096)
+        writer.start()
+        channels = {}
+        for schema, channel, message in make_reader(source).iter_messages():
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding,
+                    writer.register_schema(schema.name, schema.encoding, schema.data), dict(channel.metadata))
+            writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
+        writer.finish()
+    assert read_log(chunked) == read_log(plain) and sum(map(len, read_log(plain).values())) > 10

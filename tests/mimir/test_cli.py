@@ -87,7 +87,8 @@ def test_ctrl_c_ends_a_command_in_one_line_with_exit_130_and_its_log_kept(tmp_pa
 
     out = ["--run-dir", str(tmp_path / "run")] if command[0] == "demo" else ["--out", str(tmp_path / "p")]
     child = subprocess.Popen([sys.executable, "-m", "mimir", *command, *out], stderr=subprocess.PIPE, text=True,
-                             cwd=Path(__file__).resolve().parents[2], env={**os.environ, "MUJOCO_GL": "egl"})
+                             cwd=Path(__file__).resolve().parents[2], env={**os.environ, "MUJOCO_GL": "egl"},
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a shell's `&` ignores it
     started = time.monotonic()
     wanted = tmp_path / ("run/run.mcap" if command[0] == "demo" else "p.json")
     while not wanted.exists() and time.monotonic() - started < 120:
@@ -108,3 +109,16 @@ def test_bench_lever_link_counts_the_sensor_s_readings_under_a_flood(tmp_path, c
     refused = figures["refused"]  # every kind of the flood met its check, and none was taken
     assert refused["size"] > 0 and refused["tag"] + refused.get("rate", 0) > 0 and refused["unchallenged"] > 0
     assert "readings taken" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--hidden", "1000000"], "hidden must be at most 4,096"),
+    (["--buffer-episodes", "1000000000"], "buffer_episodes must be at most 1,000,000"),
+    (["--lr-actor", "-1"], "lr_actor must not be negative"),
+    (["--random-eps", "2"], "random_eps must be in [0, 1]"),
+])
+def test_train_refuses_absurd_sizes_and_rates_in_one_line_before_memory_is_taken(tmp_path, capsys, flags, message):
+    assert main(["train", *flags, "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not (tmp_path / "p.json").exists()
