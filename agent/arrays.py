@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from models.compiled_cache import drop_unreadable
+
 compiled = numba.njit(cache=True)
 
 # torch.optim.Adam's defaults
@@ -224,3 +226,6 @@ def _adam(values, grads, mean, mean_sq, step_size, correction):
         second = second if second > tiny else zero
         mean[i], mean_sq[i] = first, second
         values[i] -= step_size * first / (np.sqrt(second) / correction + eps)
+
+
+drop_unreadable(globals())  # a damaged cache of the functions above is compiled again, not a failure

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from models.compiled_cache import drop_unreadable
 from safety.kernels import compiled, pose_product
 
 MAX_ITERATIONS = 64  # GJK ends in far fewer on boxes and segments (it is exact on polytopes)
@@ -303,3 +304,6 @@ def _keep_weighted(simplex, from_a, from_b, weights, vertices):
 @compiled
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+drop_unreadable(globals())  # a damaged cache of the functions above is compiled again, not a failure

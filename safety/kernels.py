@@ -11,6 +11,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from models.compiled_cache import drop_unreadable
+
 compiled = numba.njit(cache=True)
 WELD, REVOLUTE, PRISMATIC = 0, 1, 2  # joint kinds of body_poses
 
@@ -442,3 +444,6 @@ def pose_product(a, b):
         for j in range(4):
             out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j] + a[i, 3] * b[3, j]
     return out
+
+
+drop_unreadable(globals())  # a damaged cache of the functions above is compiled again, not a failure
