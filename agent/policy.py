@@ -9,6 +9,7 @@ shape, how it was trained).
 from __future__ import annotations
 
 import copy
+import io
 import json
 import math
 import warnings
@@ -21,6 +22,7 @@ from agent.arrays import act
 from agent.config import MAX_HIDDEN, MAX_LAYERS
 from agent.her import Actor
 from models.errors import InvalidValue
+from models.files import write_together
 
 SHIPPED = Path(__file__).resolve().parent.parent / "models" / "policies" / "lever_pull"  # LeverPull's policy
 MAX_LAYOUT = 4096  # an observation, goal or action wider than this is not a policy's
@@ -87,14 +89,15 @@ class Policy:
             raise InvalidValue("this policy does not fit the environment's observations: " + "; ".join(differences))
 
     def save(self, path: str | Path) -> tuple[Path, Path]:
+        """Both files, written whole or not at all (models.files): a policy saved over stays loadable."""
         weights, meta = policy_files(path)
-        weights.parent.mkdir(parents=True, exist_ok=True)
         tensors = {f"actor.{k}": v for k, v in self.actor.state_dict().items()}
         for name, value in (("obs_mean", self._obs_mean), ("obs_std", self._obs_std),
                             ("goal_mean", self._goal_mean), ("goal_std", self._goal_std)):
             tensors[name] = torch.as_tensor(value)
-        torch.save(tensors, weights)
-        meta.write_text(json.dumps(self.meta, indent=2) + "\n")
+        text = json.dumps(self.meta, indent=2) + "\n"
+        write_together({weights: lambda to: to.write_bytes(tensor_bytes(tensors)), meta: lambda to: to.write_text(text)},
+                       f"the policy {weights.with_suffix('')}")
         return weights, meta
 
     @classmethod
@@ -133,6 +136,14 @@ class Policy:
         except (AttributeError, KeyError, RuntimeError, TypeError):
             raise InvalidValue(f"{weights} does not hold the actor and normalizers {meta_path} describes") from None
         return cls(actor, normalizers, meta)
+
+
+def tensor_bytes(tensors) -> bytes:
+    """What torch.save writes, as bytes: written as a file by Python, a full disk is an OSError, not
+    torch's RuntimeError from inside its zip writer."""
+    buffer = io.BytesIO()
+    torch.save(tensors, buffer)
+    return buffer.getvalue()
 
 
 def _read_meta(path: Path) -> dict:

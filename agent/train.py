@@ -20,8 +20,9 @@ from agent.demonstrations import demonstrations
 from agent.episodes import ProcessRollouts, explore, import_env_module, make_env, rollout
 from agent.evaluation import evaluate_agent
 from agent.her import DDPG, EpisodeBuffer, HerConfig
-from agent.policy import Policy, average, observation_layout
+from agent.policy import Policy, average, observation_layout, tensor_bytes
 from models.errors import InvalidValue
+from models.files import write_together
 
 
 @dataclass(frozen=True)
@@ -254,15 +255,11 @@ def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, 
 
 def _save_state(folder: Path, agent: DDPG, buffer: EpisodeBuffer, rng: np.random.Generator,
                 history: list[dict], kept: EpochActors) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    torch.save({**agent.training_state(), "epoch_actors": [actor.state_dict() for actor in kept.actors]},
-               folder / "agent.pt.tmp")
-    buffer.save(folder / "buffer.tmp.npz")
-    progress = {"epoch": history[-1]["epoch"], "history": history, "rng": rng.bit_generator.state}
-    (folder / "progress.json.tmp").write_text(json.dumps(progress))
-    for name in ("agent.pt", "buffer.npz", "progress.json"):  # replace all three only once all are written
-        tmp = folder / (name.replace(".npz", ".tmp.npz") if name.endswith(".npz") else name + ".tmp")
-        tmp.replace(folder / name)
+    state = {**agent.training_state(), "epoch_actors": [actor.state_dict() for actor in kept.actors]}
+    progress = json.dumps({"epoch": history[-1]["epoch"], "history": history, "rng": rng.bit_generator.state})
+    write_together({folder / "agent.pt": lambda to: to.write_bytes(tensor_bytes(state)), folder / "buffer.npz": buffer.save,
+                    folder / "progress.json": lambda to: to.write_text(progress)},
+                   f"the training state in {folder}", "run again with --resume to go on from the last state saved")
 
 
 def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: HerConfig, dims: dict,

@@ -12,10 +12,13 @@ same records again as a complete file.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import io
 import json
 import math
+import os
 import struct
 from pathlib import Path
 
@@ -99,43 +102,74 @@ def tick_messages(tick: Tick, let_go: bool, estimate=None) -> dict[str, dict]:
     }
 
 
+def claim(path: str | Path):
+    """The run log's file, opened, locked against every other session (a second `mimir demo` into
+    the same folder is refused before it truncates the first's log) and emptied."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        descriptor = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+    except OSError as error:  # a folder the checks let pass but the system refuses (/proc, a full disk)
+        raise InvalidValue(f"cannot write the run log {path} ({error.strerror}); give --run-dir a folder "
+                           f"you can write in") from None
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(descriptor)
+        raise InvalidValue(f"{path} is the log of a session still running (another mimir writes it); give "
+                           f"--run-dir another folder") from None
+    os.ftruncate(descriptor, 0)
+    return os.fdopen(descriptor, "wb")
+
+
 class RunLog:
-    def __init__(self, path: str | Path, scene: dict | None = None):
-        """`scene`: the workspace's obstacles (models.workspace.Workspace.table), written first."""
+    def __init__(self, path: str | Path, scene: dict | None = None, file=None):
+        """`scene`: the workspace's obstacles (models.workspace.Workspace.table), written first;
+        `file`: the log's file if it was claimed already."""
         self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")
-        except OSError as error:  # a folder the checks let pass but the system refuses (/proc, a full disk)
-            raise InvalidValue(f"cannot write the run log {self.path} ({error.strerror}); give --run-dir a folder "
-                               f"you can write in") from None
+        self._file = file or claim(self.path)
+        self.failed: str | None = None  # why a write failed (a full disk): nothing more is written
         self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE)
-        self._writer.start(profile="", library="mimir")
         self._channels = {}
-        for topic, properties in {**TOPICS, SCENE_TOPIC: SCENE, OUTCOME_TOPIC: OUTCOME}.items():
-            schema = {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties}
-            schema_id = self._writer.register_schema(topic.strip("/").replace("/", "."), "jsonschema",
-                                                     json.dumps(schema).encode())
-            self._channels[topic] = self._writer.register_channel(topic, "json", schema_id)
-        self._sequence = 0
-        self._add(SCENE_TOPIC, {"lever_x": None, "obstacle": [], **(scene or {})}, 0)
-        self._file.flush()
+        with self._writing():
+            self._writer.start(profile="", library="mimir")
+            for topic, properties in {**TOPICS, SCENE_TOPIC: SCENE, OUTCOME_TOPIC: OUTCOME}.items():
+                schema = {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties}
+                schema_id = self._writer.register_schema(topic.strip("/").replace("/", "."), "jsonschema",
+                                                         json.dumps(schema).encode())
+                self._channels[topic] = self._writer.register_channel(topic, "json", schema_id)
+            self._sequence = 0
+            self._add(SCENE_TOPIC, {"lever_x": None, "obstacle": [], **(scene or {})}, 0)
+
+    @contextlib.contextmanager
+    def _writing(self):
+        """Records written and flushed; a write the system refuses ends the log with one error (every
+        record flushed before it stays readable: read_log stops at a torn last one)."""
+        if self.failed:
+            raise InvalidValue(self.failed)
+        try:
+            yield
+            self._file.flush()
+        except OSError as error:
+            self.failed = (f"the run log {self.path} could not be written ({error.strerror}); it holds every "
+                           f"tick before this one: free some space, then `mimir log recover {self.path}`")
+            raise InvalidValue(self.failed) from None
 
     def write(self, tick: Tick, let_go: bool = False, estimate=None) -> None:
         """One tick; `let_go`: AI control has let go of a lever settled at its goal."""
         stamp = int(round(tick.time * 1e9))
-        for topic, message in tick_messages(tick, let_go, estimate).items():
-            self._add(topic, message, stamp)
+        with self._writing():
+            for topic, message in tick_messages(tick, let_go, estimate).items():
+                self._add(topic, message, stamp)
         self._sequence += 1
-        self._file.flush()
 
     def write_outcome(self, time: float, final_angle: float, judged_on: str, goal: float, agent: str) -> dict:
         """The run's verdict, by the task's one success rule on the lever's final angle (judged on the
         simulator's true angle, or on the sensor's last reading); the record written."""
         outcome = {"time": time, "final_angle": final_angle, "judged_on": judged_on, "goal": goal,
                    "success": bool(task.is_success(final_angle, goal)), "agent": agent}
-        self._add(OUTCOME_TOPIC, outcome, int(round(time * 1e9)))
-        self._file.flush()
+        with self._writing():
+            self._add(OUTCOME_TOPIC, outcome, int(round(time * 1e9)))
         return outcome
 
     def _add(self, topic: str, message: dict, stamp: int) -> None:
@@ -143,9 +177,17 @@ class RunLog:
         self._writer.add_message(self._channels[topic], stamp, data, stamp, self._sequence)
 
     def close(self) -> None:
-        if not self._file.closed:
-            self._writer.finish()
-            self._file.close()
+        if self._file.closed:
+            return
+        try:
+            if not self.failed:
+                with self._writing():
+                    self._writer.finish()
+        finally:
+            try:
+                self._file.close()
+            except OSError:  # its last bytes did not fit either: the flushed records stand
+                pass
 
     def __enter__(self) -> "RunLog":
         return self
@@ -156,10 +198,6 @@ class RunLog:
 
 MAX_CHUNK = 64 << 20  # bytes one chunk may expand to (mimir writes none; other MCAP tools write 1-4 MiB)
 MAX_EXPANDED = 1 << 30  # bytes all of a log's chunks together may expand to
-
-
-class _Torn(Exception):
-    """The file ends in the middle of a record."""
 
 
 def _whole_records(path: Path):

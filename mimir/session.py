@@ -6,6 +6,7 @@ rig option means the same headless or with the panel.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass
@@ -16,7 +17,7 @@ import numpy as np
 
 from hmi.ai import AiControl
 from hmi.loop import CooperationLoop, HandFrame, LoopSettings, Tick
-from hmi.runlog import RunLog
+from hmi.runlog import RunLog, claim
 from mimir.rigs import Rig, open_rig
 from models import LeverSource, task
 from models.errors import InvalidValue, check_fields
@@ -105,7 +106,17 @@ def build_loop(rig: Rig, agent: str = "auto", policy: Path | None = None) -> tup
 
 
 def default_run_dir(kind: str) -> Path:
-    return Path("runs") / time.strftime(f"{kind}-%Y%m%d-%H%M%S")
+    """runs/KIND-DATE-TIME, made here so that it is this run's alone: a second run in the same
+    second gets KIND-DATE-TIME-2, and so on."""
+    stamp = Path("runs") / time.strftime(f"{kind}-%Y%m%d-%H%M%S")
+    stamp.parent.mkdir(parents=True, exist_ok=True)
+    for number in itertools.count(1):
+        folder = stamp if number == 1 else stamp.with_name(f"{stamp.name}-{number}")
+        try:
+            folder.mkdir()
+            return folder
+        except FileExistsError:
+            continue
 
 
 class Session:
@@ -120,14 +131,25 @@ class Session:
         self.began = time.perf_counter()
         self.outcome: dict | None = None  # the run's verdict, written into its log as it closes
         self._closed = False
-        self.rig = open_rig(options)
+        log_file = claim(self.log_path)  # before the rig opens: a folder in use is refused with the arm untouched
+        try:
+            self.rig = open_rig(options)
+        except BaseException:
+            self._give_up(log_file)
+            raise
         try:
             self.loop, self.agent_name = build_loop(self.rig, options.agent, options.policy)
             self.loop.set_goal(math.radians(options.goal_deg))
-            self.log = RunLog(self.log_path, self.rig.workspace.table())
+            self.log = RunLog(self.log_path, self.rig.workspace.table(), log_file)
         except BaseException:
+            self._give_up(log_file)
             self.rig.close()
             raise
+
+    def _give_up(self, log_file) -> None:
+        """A session that did not start leaves no log: the file it claimed is still empty."""
+        self.log_path.unlink(missing_ok=True)
+        log_file.close()
 
     def __enter__(self) -> "Session":
         return self
@@ -160,7 +182,7 @@ class Session:
             self.loop.stop()
         finally:
             try:
-                if self.ticks:
+                if self.ticks and not self.log.failed:
                     final, judged_on = self._final_angle()
                     self.outcome = self.log.write_outcome(self.ticks[-1].time, final, judged_on, self.loop.goal,
                                                           self.agent_name)

@@ -13,6 +13,7 @@ anything else is a bug and shows its traceback.
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
 
@@ -26,6 +27,7 @@ from mimir.cli.common import check_outputs  # noqa: E402
 from models.errors import UserError  # noqa: E402
 
 INTERRUPTED = 130  # the shell's exit code for a command ended by SIGINT
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)  # a write the system refused for want of room
 
 
 def _one_line(message: str) -> str:
@@ -61,6 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # Ctrl-C: the command's own ways out have held the arm and closed its log
         print(f"mimir: {args.command} interrupted", file=sys.stderr)
         return INTERRUPTED
+    except OSError as error:  # a file the command writes last (a plot, a report) when the disk is full
+        if error.errno not in DISK_FULL:
+            raise
+        print(f"mimir: {args.command} could not write {error.filename or 'its output'} ({error.strerror}); what "
+              f"it wrote before is kept: free some space", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from mimir.cli.common import add_fields, env_options, given_fields, path, positive_float, positive_int, seed, write_json
 from mimir.recipe import ENV_MODULE, TRAINING_DEFAULTS, her_config, read_recipe, training_settings
+from models.errors import UserError
 
 HER_HELP = {"epochs": "training epochs", "cycles": "cycles an epoch", "seed": "the run's seed",
             "demo_episodes": "record N successful episodes of --expert first and learn from them too (DDPG + "
@@ -90,8 +91,8 @@ def _train(args: argparse.Namespace) -> int:
                            ray_workers=args.workers if args.ray is not None else 0, ray_address=args.ray or None)
     try:
         policy, history = train(options, progress, checkpoint)
-    except KeyboardInterrupt:
-        print(file=sys.stderr)  # end the progress line: the interrupt's own line follows
+    except (KeyboardInterrupt, UserError):
+        print(file=sys.stderr)  # end the progress line: the interrupt's or the error's own line follows
         raise
     print(file=sys.stderr)
     policy.meta["recipe"] = args.recipe_settings

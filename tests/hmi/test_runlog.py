@@ -193,3 +193,33 @@ def test_a_chunked_compressed_log_reads_as_the_plain_one(expert_demo, tmp_path):
             writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
         writer.finish()
     assert read_log(chunked) == read_log(plain) and sum(map(len, read_log(plain).values())) > 10
+
+
+class FillingFile:
+    """A file on a disk that fills after `room` bytes: writes past it fail with ENOSPC, as a full disk's."""
+
+    def __init__(self, path: Path, room: int):
+        self._file, self.room = open(path, "wb"), room
+
+    def write(self, data) -> int:
+        if self._file.tell() + len(data) > self.room:
+            import errno
+            import os
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self._file.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._file, name)
+
+
+def test_a_full_disk_ends_the_demo_in_one_error_and_the_log_keeps_every_tick_written_before(tmp_path, monkeypatch):
+    import mimir.session
+    from models.errors import InvalidValue
+
+    path = tmp_path / "run.mcap"
+    monkeypatch.setattr(mimir.session, "claim", lambda _: FillingFile(path, 150_000))
+    with pytest.raises(InvalidValue, match="run log .* could not be written .* holds every tick before this one"):
+        run_demo(SessionOptions(agent="expert", run_dir=tmp_path))
+    ticks = read_log(path)["/tick"]
+    assert len(ticks) > 20 and ticks[-1]["time"] > ticks[0]["time"]
+    assert not (tmp_path / "report").exists()

@@ -91,7 +91,7 @@ def test_ctrl_c_ends_a_command_in_one_line_with_exit_130_and_its_log_kept(tmp_pa
                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a shell's `&` ignores it
     started = time.monotonic()
     wanted = tmp_path / ("run/run.mcap" if command[0] == "demo" else "p.json")
-    while not wanted.exists() and time.monotonic() - started < 120:
+    while not (wanted.exists() and wanted.stat().st_size) and time.monotonic() - started < 120:
         time.sleep(0.1)  # until it runs: a log begun, or a first epoch saved
     child.send_signal(signal.SIGINT)
     _, err = child.communicate(timeout=60)
@@ -122,3 +122,63 @@ def test_train_refuses_absurd_sizes_and_rates_in_one_line_before_memory_is_taken
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not (tmp_path / "p.json").exists()
+
+
+def _mimir_on_a_small_disk(argv: list[str], room: int, cwd: Path):
+    """`mimir ARGV` whose files may grow to `room` bytes, as on a disk that is nearly full (writes
+    past it fail with EFBIG, as with ENOSPC on a full one)."""
+    import os
+    import resource
+    import subprocess
+    import sys
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (room, room))
+    return subprocess.run([sys.executable, "-m", "mimir", *argv], capture_output=True, text=True, timeout=600,
+                          cwd=cwd, env={**os.environ, "MUJOCO_GL": "egl", "PYTHONDONTWRITEBYTECODE": "1"},
+                          preexec_fn=limit)
+
+
+def test_a_full_disk_during_a_demo_is_one_line_and_the_log_reads_to_its_last_whole_tick(tmp_path):
+    from hmi.runlog import read_log
+
+    result = _mimir_on_a_small_disk(["demo", "--run-dir", str(tmp_path / "run")], 300_000, tmp_path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.count("\n") == 1 and "could not be written" in result.stderr
+    assert len(read_log(tmp_path / "run" / "run.mcap")["/tick"]) > 100
+
+
+def test_a_full_disk_during_training_is_one_line_and_the_policy_saved_before_is_kept(tmp_path):
+    settings = ["train", "--env-option", "max_episode_steps=20", "--epochs", "1", "--cycles", "1", "--batches", "2",
+                "--test-episodes", "1", "--episodes-per-cycle", "1", "--num-envs", "1", "--out", str(tmp_path / "p")]
+    assert main(settings) == 0
+    before = {name: (tmp_path / name).read_bytes() for name in ("p.pt", "p.json")}
+    result = _mimir_on_a_small_disk([*settings, "--seed", "2"], 20_000, tmp_path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("mimir: cannot write the")
+    assert {name: (tmp_path / name).read_bytes() for name in before} == before
+    assert not list(tmp_path.glob("**/.*partial*"))
+
+
+def test_a_run_folder_whose_log_is_in_use_is_refused_before_the_rig_opens(tmp_path, capsys, monkeypatch):
+    import mimir.session
+    from hmi.runlog import claim
+
+    held = claim(tmp_path / "run" / "run.mcap")  # a session still writing there
+    held.write(b"the first session's ticks")
+    held.flush()
+    monkeypatch.setattr(mimir.session, "open_rig", lambda _: pytest.fail("the rig was opened"))
+    assert main(["demo", "--run-dir", str(tmp_path / "run")]) == 2
+    assert "is the log of a session still running" in capsys.readouterr().err
+    assert (tmp_path / "run" / "run.mcap").read_bytes() == b"the first session's ticks"
+    held.close()
+
+
+def test_default_run_folders_made_in_one_second_are_each_a_run_s_own(tmp_path, monkeypatch):
+    from mimir.session import default_run_dir
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("time.strftime", lambda pattern: pattern.replace("%Y%m%d-%H%M%S", "20261222-101010"))
+    folders = [default_run_dir("demo") for _ in range(3)]
+    assert [f.name for f in folders] == ["demo-20261222-101010", "demo-20261222-101010-2", "demo-20261222-101010-3"]
+    assert all(f.is_dir() for f in folders)
