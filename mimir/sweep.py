@@ -12,6 +12,7 @@ Ray the same way). The summary: per trial, test success per epoch, and time and 
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from models.config import read_toml
 from models.errors import InvalidValue
 
 TARGET = 0.9
+SETTING_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # its trials' files stay inside --out
 
 
 def read_sweep(path: Path) -> dict:
@@ -28,12 +30,18 @@ def read_sweep(path: Path) -> dict:
     if unknown:
         raise InvalidValue(f"{path}: unknown key(s) {sorted(unknown)}; a sweep has recipe, seeds and [[settings]]")
     seeds = sweep.get("seeds", [0])
-    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds):
-        raise InvalidValue(f"{path}: seeds must be a list of whole numbers >= 0, got {seeds!r}")
+    if not isinstance(seeds, list) or not seeds or not all(type(s) is int and 0 <= s < 2 ** 32 for s in seeds):
+        raise InvalidValue(f"{path}: seeds must be a list of whole numbers from 0 to 2^32 - 1, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise InvalidValue(f"{path}: seeds must differ (two trials of one seed would share their files), got {seeds}")
     settings = sweep.get("settings", [{"name": "recipe"}])
     if not isinstance(settings, list) or not all(isinstance(s, dict) and isinstance(s.get("name"), str) for s in settings):
         raise InvalidValue(f"{path}: each [[settings]] table needs a name")
     names = [s["name"] for s in settings]
+    for name in names:
+        if not SETTING_NAME.fullmatch(name):
+            raise InvalidValue(f"{path}: setting name {name!r} is not a file name's part (letters, digits, - _ . "
+                               f"after a letter or digit, at most 64): a trial's files are OUT/NAME-sSEED.*")
     if len(set(names)) != len(names):
         raise InvalidValue(f"{path}: setting names must differ, got {names}")
     recipe_path = sweep.get("recipe")
