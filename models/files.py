@@ -17,9 +17,11 @@ def write_together(writers: dict[Path, Callable[[Path], None]], what: str, then:
         for path, write in writers.items():
             path.parent.mkdir(parents=True, exist_ok=True)
             write(partial[path])
-    except OSError as error:
+    except BaseException as error:  # a full disk, or Ctrl-C: no partial file is left behind
         for path in partial.values():
             path.unlink(missing_ok=True)
+        if not isinstance(error, OSError):
+            raise
         raise InvalidValue(f"cannot write {what} ({error.strerror}); the files as they were are kept: free some "
                            f"space, then {then}") from None
     for path, written in partial.items():

@@ -76,8 +76,9 @@ def test_a_demo_among_obstacles_logs_and_reports_its_scene(tmp_path):
     assert summary(load(tmp_path / "run.mcap"))["obstacles"] == ["shelf", "tripod"]
 
 
-@pytest.mark.parametrize("command", [["demo"], ["train", "--env-option", "max_episode_steps=20", "--epochs", "50",
-                                                "--cycles", "2", "--batches", "2", "--test-episodes", "2"]])
+@pytest.mark.parametrize("command", [["demo", "--lever-source", "vision"],  # rendering makes it last seconds
+                                     ["train", "--env-option", "max_episode_steps=20", "--epochs", "50", "--cycles", "2",
+                                      "--batches", "2", "--test-episodes", "2"]])
 def test_ctrl_c_ends_a_command_in_one_line_with_exit_130_and_its_log_kept(tmp_path, command):
     import os
     import signal
