@@ -4,8 +4,9 @@ the cooperation loop: a policy trained so learns motions the filter lets through
 The wrapper needs of the env it wraps (duck-typed, so safety imports no simulator): `arm` with
 `state()` and `lever_base`, `config` with `action_scale` and `control_period`, `lever_reading` (the
 lever as the agent saw it last, with its uncertainty), `joint_targets` (where the arm is being
-sent) and `workspace` (the obstacles standing in it). One filter serves every episode; a reset
-moves its lever to the episode's. Each step's info["safety_applied"] is the action as filtered (a
+sent) and `workspace` (the obstacles standing in it). One filter serves every episode among the same
+obstacles; a reset moves its lever to the episode's, and makes a new filter when the env stands
+among other obstacles (LeverPull's random_obstacles). Each step's info["safety_applied"] is the action as filtered (a
 scripted expert steers by it).
 """
 
@@ -21,6 +22,7 @@ class SafetyFilterWrapper(gym.Wrapper):
     def __init__(self, env: gym.Env, solver: str = SafetyConfig.solver):
         super().__init__(env)
         rig = env.unwrapped
+        self.solver, self.workspace = solver, rig.workspace
         self.guard = agent_filter(float(rig.arm.lever_base[0]), rig.config.action_scale, rig.config.control_period,
                                   solver, rig.workspace)
         self.applied: np.ndarray | None = None  # the last action as filtered, sent to the env
@@ -29,6 +31,10 @@ class SafetyFilterWrapper(gym.Wrapper):
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         rig = self.env.unwrapped
+        if rig.workspace is not self.workspace:
+            self.workspace = rig.workspace
+            self.guard = agent_filter(float(rig.arm.lever_base[0]), rig.config.action_scale,
+                                      rig.config.control_period, self.solver, rig.workspace)
         self.guard.set_lever_base_x(float(rig.arm.lever_base[0]))
         self.guard.reset(setpoint=rig.joint_targets)
         self.applied = self.report = None

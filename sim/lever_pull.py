@@ -28,6 +28,7 @@ from models.workspace import EMPTY, Workspace, read_scene
 from sim.arm import RESET_REST, SimArm, check_workspace
 from sim.grasp import GraspPlanner, perpendicular_pitch
 from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, MeasuredLever
+from sim.scenes import random_scene
 
 START_DRAWS = 100  # draws of a start from home before it falls back to home itself
 # m a start keeps from the workspace's obstacles: beyond the safety filter's d_safe (12 mm), so no
@@ -55,6 +56,8 @@ class LeverPullConfig:
     lever_source: str = LeverSource.MEASURED.value  # what the agent sees the lever by (AGENT_LEVER_SOURCES)
     estimate: EstimateNoise = field(default_factory=EstimateNoise)  # how the `estimated` source errs
     scene: str = ""  # a scene file of obstacles (models.workspace); "": the rig as models/rig.xml has it
+    # each episode among a new random cluttered scene (sim.scenes) about the lever where it stands
+    random_obstacles: bool = False
 
     def __post_init__(self) -> None:
         check_fields(self, "LeverPull option")
@@ -77,6 +80,8 @@ class LeverPullConfig:
                 raise InvalidValue(f"{name} must be positive, got {getattr(self, name)}")
         if self.max_episode_steps < 1 or self.grip_lock_steps < 0 or self.home_noise < 0:
             raise InvalidValue("max_episode_steps must be >= 1, grip_lock_steps and home_noise >= 0")
+        if self.random_obstacles and self.scene:
+            raise InvalidValue(f"give a scene ({self.scene}) or random_obstacles, not both")
         if not 0.0 <= self.min_goal_change <= (high - low) / 2:
             raise InvalidValue(f"min_goal_change {self.min_goal_change} rad cannot be met from every start in "
                                f"goal_range {self.goal_range}: give at most half its width, {(high - low) / 2:.3f} rad")
@@ -152,6 +157,7 @@ class LeverPullEnv(gym.Env):
         self._gripper_locked_until = 0
         self._goal = 0.0
         self._seen: LeverReading | None = None
+        self._scenes_drawn = 0
 
     # --- gymnasium API -------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -167,6 +173,9 @@ class LeverPullEnv(gym.Env):
             raise InvalidValue(f"unknown reset option(s) {sorted(options)}; known: lever_base_x, lever_angle, "
                              f"goal, start_on_lever")
         self._goal = self._check_goal(goal) if goal is not None else self._draw_goal(start_angle)
+        if cfg.random_obstacles:
+            self._stand_among(random_scene(rng, base_x, self._scenes_drawn))
+            self._scenes_drawn += 1
         if start_on_lever is None:
             start_on_lever = bool(rng.random() < cfg.grip_chance)
 
@@ -237,6 +246,13 @@ class LeverPullEnv(gym.Env):
         self.arm.close()
 
     # --- pieces ----------------------------------------------------------------------------
+    def _stand_among(self, workspace: Workspace) -> None:
+        """A simulated rig with these obstacles in place of the one before (a few ms to build)."""
+        self.arm.close()
+        self.workspace = workspace
+        self.arm = SimArm(workspace=workspace)
+        self.grasps = GraspPlanner(self.arm.model)
+
     def _check_goal(self, goal: float) -> float:
         low, high = self.config.goal_range
         if not low <= float(goal) <= high:

@@ -209,7 +209,7 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
     shoulder), and inside the filter's workspace ahead of joint 1's axis (from home, the operator
     cannot take the tool behind the axis through the filter: that crosses its inner cylinder);
     random goals; FLIP_HAND until done. With `scenes`, each pose among the obstacles of a random
-    cluttered scene (mimir.scenes.random_scene) in which the lever is reachable: the scripted expert
+    cluttered scene (sim.scenes.random_scene) in which the lever is reachable: the scripted expert
     pulls it to a goal through the agent's filter there (written as pose-N/scene.toml); a failure
     says how long after the filter first held the agent back AI control handed back."""
     from hmi.fsm import State
@@ -263,12 +263,12 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
 def _reachable_scene(rng: np.random.Generator, folder: Path, index: int) -> Path:
     """A random cluttered scene in which the scripted expert, through the agent's filter, pulls the
     lever to a goal from home; written to folder/scene.toml."""
-    from mimir import scenes
     from models import scene
     from models.workspace import scene_toml
+    from sim.scenes import random_scene
 
     while True:
-        workspace = scenes.random_scene(rng, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), index, across=0)
+        workspace = random_scene(rng, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), index, across=0)
         if _expert_reaches(workspace, int(rng.integers(2 ** 31))):
             folder.mkdir(parents=True, exist_ok=True)
             path = folder / "scene.toml"

@@ -275,7 +275,7 @@ def obstacle_cost(episodes: int = 2, seed: int = 0, counts: tuple[int, ...] = CO
                   progress: Callable[[str], None] | None = None) -> dict:
     """The filter call's p50 / p99 against one bare env step, in random scenes of each obstacle count,
     in one run: per count `episodes` of each of COST_STREAMS filtered (the calls) and raw (the steps)."""
-    from mimir.scenes import random_scene
+    from sim.scenes import random_scene
 
     rng = np.random.default_rng(seed)
     chosen = [s for s in streams() if s.name in COST_STREAMS]

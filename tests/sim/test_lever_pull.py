@@ -198,3 +198,25 @@ def test_a_bad_config_file_names_the_problem(tmp_path, text, message):
         LeverPullConfig.from_toml(path)
     with pytest.raises(ValueError, match="does not exist"):
         LeverPullConfig.from_toml(tmp_path / "missing.toml")
+
+
+def test_random_obstacles_put_each_episode_among_a_new_scene_that_the_arm_and_the_filter_both_hold():
+    from models.errors import InvalidValue
+    from safety.wrapper import SafetyFilterWrapper
+
+    env = SafetyFilterWrapper(LeverPullEnv(random_obstacles=True, max_episode_steps=5))
+    centres = []
+    for seed in (0, 1, 2, 0):
+        env.reset(seed=seed)
+        rig = env.unwrapped
+        assert 3 <= len(rig.workspace.obstacles) <= 8
+        assert rig.arm.workspace is rig.workspace and env.guard.model.workspace is rig.workspace
+        assert rig.workspace.lever_x == pytest.approx(float(rig.arm.lever_base[0]))
+        centres.append([o.center for o in rig.workspace.obstacles])
+        for _ in range(5):
+            env.step(env.action_space.sample())
+    assert centres[0] != centres[1] != centres[2] and centres[3] == centres[0]  # drawn from the episode's seed
+    env.close()
+    with pytest.raises(InvalidValue, match="random_obstacles, not both"):
+        LeverPullConfig(random_obstacles=True, scene="models/scenes/wall_left.toml")
+    assert LeverPullEnv().workspace.obstacles == ()  # off by default
