@@ -118,6 +118,18 @@ def load_key(key: bytes | str | Path | None) -> bytes | None:
     return secret
 
 
+def host_and_port(text: str, default_host: str) -> tuple[str, int]:
+    """HOST[:PORT] (PORT by default) as (host, port), the port checked."""
+    host, _, port = text.rpartition(":") if ":" in text else (text, "", str(PORT))
+    try:
+        number = int(port)
+    except ValueError:
+        raise InvalidValue(f"{text!r} is not HOST[:PORT]") from None
+    if not 0 <= number <= 65535:
+        raise InvalidValue(f"port {number} in {text!r} is not a UDP port (0-65535)")
+    return host or default_host, number
+
+
 def allowed_addresses(senders: list[str] | None) -> set[str] | None:
     """The IPv4 addresses the lever sensor may send from, each name resolved (None: any sender)."""
     if senders is None:

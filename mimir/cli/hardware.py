@@ -11,19 +11,6 @@ from models.errors import InvalidValue
 from rig.control_table import BAUDRATE
 
 
-def _address(text: str, default_host: str) -> tuple[str, int]:
-    from rig.lever_link import PORT
-
-    host, _, port = text.rpartition(":") if ":" in text else (text, "", str(PORT))
-    try:
-        number = int(port)
-    except ValueError:
-        raise InvalidValue(f"{text!r} is not HOST[:PORT]") from None
-    if not 0 <= number <= 65535:
-        raise InvalidValue(f"port {number} in {text!r} is not a UDP port (0-65535)")
-    return host or default_host, number
-
-
 def _keygen(args: argparse.Namespace) -> int:
     from rig.lever_link import write_key
 
@@ -35,29 +22,16 @@ def _keygen(args: argparse.Namespace) -> int:
 
 
 def _lever_send(args: argparse.Namespace) -> int:
-    import threading
+    from rig.lever_sender import send
 
-    from rig.lever_link import LeverSender, Mcp3001, open_spi
-
-    target = _address(args.to, "127.0.0.1")
-    LeverSender.check(target, args.rate, args.key, args.insecure)  # before the SPI device is opened
-    sender = LeverSender(Mcp3001(open_spi(args.spi_bus, args.spi_device)), target, rate=args.rate, key=args.key,
-                         insecure=args.insecure)
-    print(f"sending the lever angle to {sender.target[0]}:{sender.target[1]} at {args.rate:g} Hz (Ctrl-C stops)")
-    stop = threading.Event()
-    try:
-        sender.run(stop)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        sender.close()
+    send(args.to, args.rate, args.key, args.insecure, args.spi_bus, args.spi_device)
     return 0
 
 
 def _lever_listen(args: argparse.Namespace) -> int:
-    from rig.lever_link import LeverReceiver
+    from rig.lever_link import LeverReceiver, host_and_port
 
-    receiver = LeverReceiver(_address(args.bind, "0.0.0.0"), allowed_senders=args.allow or None, key=args.key,
+    receiver = LeverReceiver(host_and_port(args.bind, "0.0.0.0"), allowed_senders=args.allow or None, key=args.key,
                              insecure=args.insecure)
     print(f"listening on {receiver.address[0]}:{receiver.address[1]} (Ctrl-C stops)")
     end = time.monotonic() + args.seconds if args.seconds else float("inf")
