@@ -24,6 +24,7 @@ ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4")
 FINGER_JOINTS = ("gripper_left", "gripper_right")
 LEVER_JOINT = "lever"
 LEVER_BASE_BODY = "lever_base"
+LEVER_HANDLE_BODY = "lever_handle"  # the body the lever joint turns
 TOOL_SITE = "tool"
 EE_CAMERA = "ee_camera"
 OPERATOR_CAMERA = "operator"

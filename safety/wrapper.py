@@ -2,12 +2,12 @@
 the cooperation loop: a policy trained so learns motions the filter lets through.
 
 The wrapper needs of the env it wraps (duck-typed, so safety imports no simulator): `arm` with
-`state()` and `lever_base`, `config` with `action_scale` and `control_period`, `lever_reading` (the
-lever as the agent saw it last, with its uncertainty), `joint_targets` (where the arm is being
-sent) and `workspace` (the obstacles standing in it). One filter serves every episode among the same
-obstacles; a reset moves its lever to the episode's, and makes a new filter when the env stands
-among other obstacles (LeverPull's random_obstacles). Each step's info["safety_applied"] is the action as filtered (a
-scripted expert steers by it).
+`state()`, `lever_base_x` (where the lever is said to stand), `config` with `action_scale` and
+`control_period`, `lever_reading` (the lever as the agent saw it last, with its uncertainty),
+`joint_targets` (where the arm is being sent) and `workspace` (the obstacles standing in it). One
+filter serves every episode among the same obstacles; a reset moves its lever to the episode's, and
+makes a new filter when the env stands among other obstacles (LeverPull's random_obstacles). Each
+step's info["safety_applied"] is the action as filtered (a scripted expert steers by it).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ class SafetyFilterWrapper(gym.Wrapper):
         super().__init__(env)
         rig = env.unwrapped
         self.solver, self.workspace = solver, rig.workspace
-        self.guard = agent_filter(float(rig.arm.lever_base[0]), rig.config.action_scale, rig.config.control_period,
+        self.guard = agent_filter(float(rig.lever_base_x), rig.config.action_scale, rig.config.control_period,
                                   solver, rig.workspace)
         self.applied: np.ndarray | None = None  # the last action as filtered, sent to the env
         self.report: SafetyReport | None = None  # and what the filter said of it
@@ -33,9 +33,9 @@ class SafetyFilterWrapper(gym.Wrapper):
         rig = self.env.unwrapped
         if rig.workspace is not self.workspace:
             self.workspace = rig.workspace
-            self.guard = agent_filter(float(rig.arm.lever_base[0]), rig.config.action_scale,
+            self.guard = agent_filter(float(rig.lever_base_x), rig.config.action_scale,
                                       rig.config.control_period, self.solver, rig.workspace)
-        self.guard.set_lever_base_x(float(rig.arm.lever_base[0]))
+        self.guard.set_lever_base_x(float(rig.lever_base_x))
         self.guard.reset(setpoint=rig.joint_targets)
         self.applied = self.report = None
         return obs, info

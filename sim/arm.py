@@ -98,7 +98,31 @@ class SimArm:
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._camera_view = mujoco.MjvOption()
         self._camera_view.sitegroup[:] = 0  # sites mark frames for code; a camera does not see them
+        self._handle_body = self.model.body(scene.LEVER_HANDLE_BODY).id
+        self._nominal = self._physics()
         self.reset(omx.HOME, gripper=omx.GRIPPER_RANGE[1], lever_angle=0.0, lever_base_x=lever_base_x)
+
+    def _physics(self) -> dict[str, np.ndarray]:
+        """The constants a varied rig scales (sim.variation), as the model has them now."""
+        m, arm, lever_dof, handle = self.model, self._arm_ctrl, self._lever_dof, self._handle_body
+        return {"kp": m.actuator_gainprm[arm, 0].copy(), "kv": m.actuator_biasprm[arm, 2].copy(),
+                "friction": m.dof_frictionloss[self._arm_dof].copy(),
+                "gripper_force": m.actuator_forcerange[self._gripper_ctrl].copy(),
+                "lever": np.array([m.dof_frictionloss[lever_dof], m.dof_damping[lever_dof]]),
+                "mass": np.array([m.body_mass[handle]]), "inertia": m.body_inertia[handle].copy()}
+
+    def vary(self, rig) -> None:
+        """Make this rig the varied one `rig` (a sim.variation.DrawnRig), from the model's own constants."""
+        m, nominal, arm = self.model, self._nominal, self._arm_ctrl
+        kp = nominal["kp"] * rig.servo_stiffness
+        m.actuator_gainprm[arm, 0], m.actuator_biasprm[arm, 1] = kp, -kp
+        m.actuator_biasprm[arm, 2] = nominal["kv"] * rig.servo_damping
+        m.dof_frictionloss[self._arm_dof] = nominal["friction"] * rig.joint_friction
+        m.actuator_forcerange[self._gripper_ctrl] = nominal["gripper_force"] * rig.gripper_force
+        m.dof_frictionloss[self._lever_dof] = nominal["lever"][0] * rig.lever_friction
+        m.dof_damping[self._lever_dof] = nominal["lever"][1] * rig.lever_damping
+        m.body_mass[self._handle_body] = nominal["mass"][0] * rig.handle_mass
+        m.body_inertia[self._handle_body] = nominal["inertia"] * rig.handle_mass
 
     # --- setting the scene -------------------------------------------------------------
     def reset(self, q: np.ndarray, gripper: float, lever_angle: float, lever_base_x: float | None = None) -> None:

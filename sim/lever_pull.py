@@ -13,7 +13,8 @@ means real success.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -29,6 +30,7 @@ from sim.arm import RESET_REST, SimArm, check_workspace
 from sim.grasp import GraspPlanner, perpendicular_pitch
 from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, MeasuredLever
 from sim.scenes import random_scene
+from sim.variation import DrawnRig, RigVariation
 
 START_DRAWS = 100  # draws of a start from home before it falls back to home itself
 # m a start keeps from the workspace's obstacles: beyond the safety filter's d_safe (12 mm), so no
@@ -58,11 +60,14 @@ class LeverPullConfig:
     scene: str = ""  # a scene file of obstacles (models.workspace); "": the rig as models/rig.xml has it
     # each episode among a new random cluttered scene (sim.scenes) about the lever where it stands
     random_obstacles: bool = False
+    variation: RigVariation = field(default_factory=RigVariation)  # a rig unlike the model, drawn each episode
 
     def __post_init__(self) -> None:
         check_fields(self, "LeverPull option")
         if not isinstance(self.estimate, EstimateNoise):
             raise InvalidValue(f"LeverPull option estimate must be a table of {EstimateNoise.__name__} fields")
+        if not isinstance(self.variation, RigVariation):
+            raise InvalidValue(f"LeverPull option variation must be a table of {RigVariation.__name__} fields")
         if self.reward not in task.REWARDS:
             raise InvalidValue(f"reward {self.reward!r} is not one of {task.REWARDS}")
         if self.lever_source not in AGENT_LEVER_SOURCES:
@@ -158,6 +163,9 @@ class LeverPullEnv(gym.Env):
         self._goal = 0.0
         self._seen: LeverReading | None = None
         self._scenes_drawn = 0
+        self.rig: DrawnRig | None = None  # how this episode's rig differs from the model (None: it does not)
+        self._told_x = float(self.arm.lever_base[0])  # where the lever is said to stand
+        self._sent: deque = deque(maxlen=1)  # commands on their way to the arm: the latency's queue
 
     # --- gymnasium API -------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -169,13 +177,16 @@ class LeverPullEnv(gym.Env):
         start_angle = float(options.pop("lever_angle", rng.uniform(*cfg.goal_range)))
         goal = options.pop("goal", None)
         start_on_lever = options.pop("start_on_lever", None)
+        rig = options.pop("rig", None)
         if options:
             raise InvalidValue(f"unknown reset option(s) {sorted(options)}; known: lever_base_x, lever_angle, "
-                             f"goal, start_on_lever")
+                             f"goal, start_on_lever, rig")
         self._goal = self._check_goal(goal) if goal is not None else self._draw_goal(start_angle)
         if cfg.random_obstacles:
             self._stand_among(random_scene(rng, base_x, self._scenes_drawn))
             self._scenes_drawn += 1
+        base_x = self._vary(rig if rig is not None else cfg.variation.draw(rng) if cfg.variation.varies else None,
+                            base_x)
         if start_on_lever is None:
             start_on_lever = bool(rng.random() < cfg.grip_chance)
 
@@ -193,6 +204,8 @@ class LeverPullEnv(gym.Env):
         self.arm.advance(RESET_REST)
         self._target = self.arm.state().q.copy()
         self._target[0] = 0.0
+        self._sent = deque([(self._target.copy(), self._gripper_target)] * (self._latency() + 1),
+                           maxlen=self._latency() + 1)
         self._gripper_locked_until = cfg.grip_lock_steps if start_on_lever else 0
         self._steps = 0
         self._seen = None
@@ -208,8 +221,10 @@ class LeverPullEnv(gym.Env):
         if self._steps >= self._gripper_locked_until:
             self._gripper_target = float(np.clip(self._gripper_target + action[0] * self._gripper_step,
                                                  *omx.GRIPPER_RANGE))
-        self.arm.move(self._target, cfg.control_period)
-        self.arm.grip(self._gripper_target)
+        self._sent.append((self._target.copy(), self._gripper_target))
+        target, gripper = self._sent[0]  # what reaches the arm now: sent latency steps ago
+        self.arm.move(target, cfg.control_period)
+        self.arm.grip(gripper)
         self.arm.advance(cfg.control_period)
         self._steps += 1
         obs = self._observation()
@@ -222,6 +237,11 @@ class LeverPullEnv(gym.Env):
     def lever_reading(self) -> LeverReading | None:
         """The lever as the agent saw it in the latest observation."""
         return self._seen
+
+    @property
+    def lever_base_x(self) -> float:
+        """Where the lever is said to stand (m): on a varied rig its hinge may be off from here."""
+        return self._told_x
 
     @property
     def joint_targets(self) -> np.ndarray:
@@ -246,6 +266,26 @@ class LeverPullEnv(gym.Env):
         self.arm.close()
 
     # --- pieces ----------------------------------------------------------------------------
+    def _vary(self, rig: DrawnRig | None, told_x: float) -> float:
+        """This episode's rig as `rig` has it (None: as the model has it); the lever's true x."""
+        if rig is not None or self.rig is not None:
+            self.arm.vary(rig or DrawnRig.nominal())
+        self.rig, self._told_x = rig, told_x
+        if rig is None:
+            return told_x
+        return float(np.clip(told_x + rig.hinge_offset, *scene.LEVER_BASE_X_RANGE))
+
+    def _latency(self) -> int:
+        return self.rig.latency_steps if self.rig is not None else 0
+
+    def _as_told(self, reading: LeverReading) -> LeverReading:
+        """The potentiometer on a varied rig: read off by its offset, the hinge where it is said to stand."""
+        if self.rig is None or reading.source is not LeverSource.MEASURED:
+            return reading
+        position = np.array(reading.position, dtype=float)
+        position[0] = self._told_x
+        return replace(reading, angle=reading.angle + self.rig.pot_offset, position=position)
+
     def _stand_among(self, workspace: Workspace) -> None:
         """A simulated rig with these obstacles in place of the one before (a few ms to build)."""
         self.arm.close()
@@ -292,7 +332,7 @@ class LeverPullEnv(gym.Env):
         return None if abs(q[0]) > 1e-6 or not self._clear_of_obstacles(q, CLAMPED_FINGERS) else q
 
     def _observation(self) -> dict:
-        self._seen = self.sensor.read(self.arm, self.np_random)
+        self._seen = self._as_told(self.sensor.read(self.arm, self.np_random))
         return task.observe(self.arm.state(), self._seen.angle, self._seen.position, self.arm.tool_position(),
                             self._goal, self._target)
 
