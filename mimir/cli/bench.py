@@ -171,6 +171,23 @@ def _bench_scenes(args: argparse.Namespace) -> list | None:
     return [random_scene(rng, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), i) for i in range(int(count))]
 
 
+def _robustness(args: argparse.Namespace) -> int:
+    from agent.policy import SHIPPED
+    from mimir.bench.robustness import benchmark, format_table, plot
+
+    def progress(text: str) -> None:
+        print(f"\r{text:<60}", end="", file=sys.stderr, flush=True)
+
+    figures = benchmark(args.policy or SHIPPED, args.episodes, args.seed, args.workers, progress=progress)
+    print(file=sys.stderr)
+    print(format_table(figures))
+    if args.png:
+        plot(figures, args.png)
+        print(f"wrote {args.png}")
+    write_json(args.json, figures)
+    return 0
+
+
 def _safety(args: argparse.Namespace) -> int:
     from agent.policy import SHIPPED
     from mimir.bench.safety import benchmark, format_table, plot
@@ -278,6 +295,15 @@ def add_commands(commands) -> None:
     expert.add_argument("--lever-source", choices=AGENT_LEVER_SOURCES,
                         help="what the expert sees of the lever (default: the config's, measured)")
     expert.set_defaults(run=_expert)
+
+    robustness = benches.add_parser("robustness", help="a policy on rigs that differ from the model (sim.variation)")
+    robustness.add_argument("--policy", type=path, help="a saved policy (default: the shipped one)")
+    robustness.add_argument("--episodes", type=positive_int, default=50, help="episodes a condition")
+    robustness.add_argument("--seed", type=seed, default=0, help="episode i starts from seed + i in every condition")
+    robustness.add_argument("--workers", type=positive_int, default=2, help="processes the episodes run in")
+    robustness.add_argument("--png", type=path, help="success by condition")
+    robustness.add_argument("--json", type=path)
+    robustness.set_defaults(run=_robustness)
 
     safety = benches.add_parser("safety", help="raw against filtered on the expert and adversarial streams")
     safety.add_argument("--episodes", type=positive_int, default=5, help="episodes per scenario and mode")

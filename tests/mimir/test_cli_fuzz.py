@@ -22,6 +22,7 @@ for _module in ("sympy.printing", "torch.utils._sympy.functions", "torch._dynamo
                 "stable_baselines3", "casadi", "cv2", "mediapipe", "ray",
                 "PySide6.QtWidgets", "matplotlib.pyplot", "mimir.bench.agent", "mimir.bench.safety", "mimir.bench.sim",
                 "mimir.bench.vision", "mimir.bench.hmi", "mimir.bench.rig", "mimir.bench.expert", "mimir.bench.lever_link",
+                "mimir.bench.robustness",
                 "mimir.gui",
                 "mimir.envs", "agent.train", "hmi.report", "hmi.camera", "hmi.tracking", "safety.reference",
                 "safety.wrapper", "vision.calibration", "rig.dynamixel", "rig.lever_link", "sim.expert"):
@@ -130,6 +131,8 @@ def command_lines(draw):
         argv += ["--screenshot", "panel.png", "--ticks", "3"]  # never an open window
     if words in (("train",), ("bench", "agent")):
         argv += ["--num-envs", "1"]  # no worker processes for the interrupt to leave mid-step
+    if words == ("bench", "robustness"):
+        argv += ["--workers", "1"]
     if words == ("bench", "safety"):
         argv += ["--reference-samples", "0"]  # CasADi's callbacks would swallow the interrupt
     return argv
