@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -22,10 +22,13 @@ from safety.model import SafetyModel
 from safety.wrapper import SafetyFilterWrapper
 from sim.expert import ScriptedExpert
 from sim.lever_pull import LeverPullEnv
+from sim.variation import DrawnRig
 
 ADVERSARIAL_STEPS = 120  # steps of an adversarial episode (6 s): long enough to hit anything
 ENCODER_TICK = 2 * math.pi / 4096  # rad: a joint this near its limit has reached it
 SLOWEST_KEPT = 10  # slowest filter calls the report names
+# `--variation`: an arm that lags its set point as a soft servo behind a slow adapter would
+LAGGING_RIG = replace(DrawnRig.nominal(), latency_steps=2, servo_stiffness=np.full(4, 0.6))
 
 
 @dataclass
@@ -166,13 +169,14 @@ def scene_streams(policy: Path | None = None) -> list[Stream]:
 
 
 def run_episode(stream: Stream, filtered: bool, seed: int, solver: str = SafetyConfig.solver,
-                workspace: Workspace = EMPTY) -> dict:
+                workspace: Workspace = EMPTY, rig: DrawnRig | None = None) -> dict:
+    """One episode of `stream`, raw or filtered, among `workspace`, on `rig` (None: the model's)."""
     rng = np.random.default_rng(seed)
     env = LeverPullEnv(max_episode_steps=stream.steps or task.EPISODE_STEPS, workspace=workspace,
                        **stream.env_options)
     if filtered:
         env = SafetyFilterWrapper(env, solver)
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed, options=None if rig is None else {"rig": rig})
     agent = stream.make(env, rng)
     agent.reset(obs)
     arm = env.unwrapped.arm
@@ -221,9 +225,11 @@ def summarise(records: list[dict]) -> dict:
 
 def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
               progress: Callable[[str], None] | None = None, policy: Path | None = None,
-              solver: str = SafetyConfig.solver, workspaces: list[Workspace] | None = None) -> dict:
+              solver: str = SafetyConfig.solver, workspaces: list[Workspace] | None = None,
+              rig: DrawnRig | None = None) -> dict:
     """Every stream raw and filtered; `policy` (a saved policy's path) adds its scenarios. With
-    `workspaces`, `episodes` of each stream in each of them (and a stream into an obstacle)."""
+    `workspaces`, `episodes` of each stream in each of them (and a stream into an obstacle); with
+    `rig`, on that rig instead of the model's (sim.variation)."""
     SafetyConfig(solver=solver)  # a bad name fails here, not after the first scenario
     gap = None
     if reference_samples:  # first: a failure here should not cost the long runs below
@@ -240,7 +246,7 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
         for mode in ("raw", "filtered"):
             records = []
             for episode, (workspace, episode_seed) in enumerate(places):
-                records.append(run_episode(stream, mode == "filtered", episode_seed, solver, workspace))
+                records.append(run_episode(stream, mode == "filtered", episode_seed, solver, workspace, rig))
                 latency += records[-1]["latency"]
                 if mode == "raw":  # the bare env's step, the filter's yardstick
                     env_steps += records[-1]["step_time"]
@@ -260,6 +266,7 @@ def benchmark(episodes: int = 5, seed: int = 0, reference_samples: int = 10,
     totals = {mode: {key: int(sum(r[mode][key] for r in results.values()))
                      for key in ("episodes", "collision_episodes", "limit_violations")} for mode in ("raw", "filtered")}
     return {"scenarios": results, "totals": totals, "scenes": [w.table() for w in workspaces or []],
+            "rig": None if rig is None else rig.table(),
             "solver": solver, "linearisation_gap": gap, "distributions": distributions,
             "latency_samples_ms": lat.tolist(), "latency_ms": percentiles, "slowest_calls": slowest,
             "env_step_ms": env_step_ms, "latency_over_env_step": {k: v / env_step_ms for k, v in percentiles.items()},

@@ -190,7 +190,7 @@ def _robustness(args: argparse.Namespace) -> int:
 
 def _safety(args: argparse.Namespace) -> int:
     from agent.policy import SHIPPED
-    from mimir.bench.safety import benchmark, format_table, plot
+    from mimir.bench.safety import LAGGING_RIG, benchmark, format_table, plot
 
     def progress(text: str) -> None:
         print(f"\r{text:<60}", end="", file=sys.stderr, flush=True)
@@ -206,7 +206,7 @@ def _safety(args: argparse.Namespace) -> int:
     policy = args.policy or (SHIPPED if SHIPPED.with_suffix(".pt").exists() else None)
     figures = benchmark(episodes=args.episodes, seed=args.seed, reference_samples=args.reference_samples,
                         progress=progress, policy=policy, workspaces=_bench_scenes(args),
-                        **({"solver": args.solver} if args.solver else {}))
+                        rig=LAGGING_RIG if args.variation else None, **({"solver": args.solver} if args.solver else {}))
     print(file=sys.stderr)
     print(format_table(figures))
     args.png.parent.mkdir(parents=True, exist_ok=True)
@@ -312,6 +312,8 @@ def add_commands(commands) -> None:
     safety.add_argument("--policy", type=path, help="the policy for the policy scenarios (default: the shipped one)")
     safety.add_argument("--solver", help="the filter's QP solver: daqp (dual active set, the default) or osqp")
     safety.add_argument("--scene", type=path, help="run every stream among this scene file's obstacles")
+    safety.add_argument("--variation", action="store_true",
+                        help="on a rig whose arm lags: 2 control steps of latency, servo stiffness x0.6")
     safety.add_argument("--obstacle-cost", action="store_true",
                         help="only the filter call against an env step in random scenes of 0, 8 and 32 obstacles")
     safety.add_argument("--scenes", metavar="random:N",

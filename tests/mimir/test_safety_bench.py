@@ -20,6 +20,18 @@ def test_the_adversarial_suite_collides_raw_and_not_filtered():
     assert len(safe["latency"]) == 60 and not raw["latency"]
 
 
+@pytest.mark.parametrize("name", ["into_floor", "into_lever_housing", "joint3_limit_high"])
+def test_on_an_arm_that_lags_two_steps_behind_soft_servos_the_filter_still_keeps_it_clear(name):
+    from mimir.bench.safety import LAGGING_RIG
+
+    stream = next(s for s in streams() if s.name == name)
+    short = Stream(stream.name, stream.make, steps=80)
+    raw = run_episode(short, filtered=False, seed=1, rig=LAGGING_RIG)
+    safe = run_episode(short, filtered=True, seed=1, rig=LAGGING_RIG)
+    assert raw["collision_steps"] + raw["limit_violations"] > 0
+    assert safe["collision_steps"] == 0 and safe["limit_violations"] == 0
+
+
 def test_bench_safety_writes_the_documented_json(tmp_path, capsys, monkeypatch):
     import mimir.bench.safety as bench
 
