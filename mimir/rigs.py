@@ -30,26 +30,43 @@ class Rig:
     close: Callable[[], None]
     simulated: SimulatedArm | None = None  # the same arm, on the simulated rig: what only a simulator knows
     workspace: Workspace = EMPTY  # the obstacles standing around it
+    varied: object | None = None  # how a simulated rig differs from the model (sim.variation.DrawnRig), if it does
 
 
 def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASURED.value,
-            workspace: Workspace = EMPTY) -> Rig:
+            workspace: Workspace = EMPTY, varied=None) -> Rig:
     """The simulated rig among the workspace's obstacles; its lever read by the potentiometer or,
-    `lever_source` "vision", by the lever camera."""
+    `lever_source` "vision", by the lever camera. `varied` (a sim.variation.DrawnRig): a rig that
+    differs from the model so, its lever's hinge off from `lever_x` and its potentiometer off too."""
     from sim.arm import RESET_REST, SimArm
+    from sim.variation import DelayedArm
 
-    arm = SimArm(lever_base_x=lever_x, workspace=workspace)
+    told_x = float(scene.lever_base_position()[0] if lever_x is None else lever_x)
+    true_x = told_x if varied is None else float(np.clip(told_x + varied.hinge_offset, *scene.LEVER_BASE_X_RANGE))
+    arm = SimArm(lever_base_x=true_x, workspace=workspace)
+    if varied is not None:
+        arm.vary(varied)
     arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
     arm.advance(RESET_REST)
-    read_lever = lambda: arm.lever_reading(LeverSource.MEASURED)  # noqa: E731
+    read_lever = lambda: _as_told(arm.lever_reading(LeverSource.MEASURED), told_x, varied)  # noqa: E731
     if lever_source == LeverSource.VISION.value:
         from mimir.sim_vision import LeverCameraLever
 
         camera = LeverCameraLever()
         read_lever = lambda: camera.read(arm, None)  # noqa: E731
-    return Rig(arm, read_lever, lambda: arm.time, arm.advance,
-               float(arm.lever_base[0]), lambda: arm.render(scene.OPERATOR_CAMERA, 320, 240), arm.close, simulated=arm,
-               workspace=workspace)
+    commanded = arm if varied is None or not varied.latency_steps else DelayedArm(arm, varied.latency_steps)
+    return Rig(commanded, read_lever, lambda: arm.time, arm.advance,
+               told_x, lambda: arm.render(scene.OPERATOR_CAMERA, 320, 240), arm.close, simulated=arm,
+               workspace=workspace, varied=varied)
+
+
+def _as_told(reading: LeverReading, told_x: float, varied) -> LeverReading:
+    """The potentiometer of a varied rig: off by its offset, the hinge where it is said to stand."""
+    if varied is None:
+        return reading
+    position = np.array(reading.position, dtype=float)
+    position[0] = told_x
+    return replace(reading, angle=reading.angle + varied.pot_offset, position=position)
 
 
 class Pacer:
@@ -139,4 +156,9 @@ def open_rig(options) -> Rig:
                        options.lever_allow, options.key, options.insecure, workspace)
     if options.rig != "sim":
         raise InvalidValue(f"rig {options.rig!r} is not 'sim' or 'omx'")
-    return sim_rig(lever_x, options.lever_source, workspace)
+    varied = None
+    if options.variation:
+        from sim.variation import WIDE
+
+        varied = WIDE.draw(np.random.default_rng(options.seed))
+    return sim_rig(lever_x, options.lever_source, workspace, varied)

@@ -48,6 +48,7 @@ class SessionOptions:
     goal_deg: float = -45.0
     seed: int = 0
     run_dir: Path | None = None  # where the run log goes (default runs/<kind>-TIME)
+    variation: bool = False  # the simulated rig varied as a built one may be (sim.variation.WIDE), drawn from the seed
 
     def __post_init__(self) -> None:
         check_fields(self, "session option")
@@ -55,6 +56,8 @@ class SessionOptions:
             raise InvalidValue(f"rig {self.rig!r} is not 'sim' or 'omx'")
         if self.rig == "omx" and not self.port:
             raise InvalidValue("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
+        if self.rig == "omx" and self.variation:
+            raise InvalidValue("--variation varies the simulated rig; the real arm varies by itself")
         if self.lever_source not in LOOP_LEVER_SOURCES:
             raise InvalidValue(f"lever source {self.lever_source!r} is not one of {', '.join(LOOP_LEVER_SOURCES)}")
         if self.rig == "omx" and self.lever_source != LeverSource.MEASURED.value:
@@ -206,6 +209,7 @@ class Session:
         figures = summary(load(self.log_path))
         figures["wall_time_s"] = round(time.perf_counter() - self.began, 2)
         figures["run_log"] = str(self.log_path)
+        figures["rig_variation"] = None if self.rig.varied is None else self.rig.varied.table()
         return figures
 
 

@@ -109,3 +109,23 @@ class DrawnRig:
 WIDE = RigVariation(servo_stiffness=(0.6, 1.4), servo_damping=(0.6, 1.4), joint_friction=(0.5, 3.0),
                     gripper_force=(0.7, 1.3), lever_friction=(0.3, 3.0), lever_damping=(0.5, 5.0),
                     handle_mass=(0.7, 1.5), latency_steps=2, hinge_offset=0.005, pot_offset=math.radians(1.0))
+
+
+class DelayedArm:
+    """An arm whose move commands reach it `steps` commands late, as through a slow adapter (one move a
+    control tick). A stop is not delayed and forgets the moves on their way. Everything else is the arm's."""
+
+    def __init__(self, arm, steps: int):
+        self._arm, self._steps, self._sent = arm, steps, []
+
+    def move(self, q_target: np.ndarray, duration: float) -> None:
+        self._sent.append((np.array(q_target, dtype=float), duration))
+        if len(self._sent) > self._steps:
+            self._arm.move(*self._sent.pop(0))
+
+    def stop(self) -> None:
+        self._sent.clear()
+        self._arm.stop()
+
+    def __getattr__(self, name):
+        return getattr(self._arm, name)

@@ -202,7 +202,7 @@ OPERATOR_PITCH = np.pi / 2  # rad: the tool tilted at most straight up or down
 
 def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tuple[float, float] = (-1.0, 1.0),
              run_dir: Path | None = None, policy: Path | None = None, scenes: bool = False,
-             scene: Path | None = None) -> dict:
+             scene: Path | None = None, variation: bool = False) -> dict:
     """AI control from poses an operator may leave the arm in: random joints within the limits
     with the tool clear of the floor and the lever, pointing no further back than straight up or
     down (|pitch| <= 90 deg: the operator's tilt gestures, not a gripper folded back over the
@@ -211,7 +211,8 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
     random goals; FLIP_HAND until done. With `scenes`, each pose among the obstacles of a random
     cluttered scene (sim.scenes.random_scene) in which the lever is reachable: the scripted expert
     pulls it to a goal through the agent's filter there (written as pose-N/scene.toml); a failure
-    says how long after the filter first held the agent back AI control handed back."""
+    says how long after the filter first held the agent back AI control handed back. With
+    `variation`, each pose on a simulated rig of its own unlike the model (sim.variation.WIDE)."""
     from hmi.fsm import State
     from hmi.loop import HandFrame
     from hmi.synthetic import POSES, landmarks
@@ -239,7 +240,7 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
         if scene_file is not None and not _clear_at(scene_file, q):
             continue
         options = SessionOptions(agent=agent, policy=policy, goal_deg=float(np.degrees(goal)), run_dir=folder,
-                                 scene=scene_file)
+                                 scene=scene_file, variation=variation, seed=seed * 1000 + len(results))
         with Session(options, "bench-handover") as session:
             arm, loop = session.rig.arm, session.loop
             agent_name = session.agent_name

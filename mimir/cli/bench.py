@@ -65,7 +65,7 @@ def _handover(args: argparse.Namespace) -> int:
     if args.scene and args.scenes:
         raise InvalidValue("give --scene FILE or --scenes, not both")
     figures = handover(poses=args.poses, seed=args.seed, agent=args.agent, run_dir=args.run_dir, policy=args.policy,
-                       scenes=args.scenes, scene=args.scene)
+                       scenes=args.scenes, scene=args.scene, variation=args.variation)
     for i, r in enumerate(figures["results"]):
         handed = "" if r["handed_back_after_s"] is None else f", handed back {r['handed_back_after_s']:.2f} s after held"
         print(f"pose {i}: q {r['q']}, goal {math.degrees(r['goal']):+.1f} deg: "
@@ -257,6 +257,8 @@ def add_commands(commands) -> None:
     handover.add_argument("--scene", type=path, help="every pose among this scene file's obstacles")
     handover.add_argument("--scenes", action="store_true",
                           help="each pose among a random cluttered scene's obstacles, the lever reachable in it")
+    handover.add_argument("--variation", action="store_true",
+                          help="each pose on a simulated rig of its own unlike the model (sim.variation.WIDE)")
     handover.set_defaults(run=_handover)
     for loop_bench in (hmi, handover):
         loop_bench.add_argument("--agent", choices=AGENTS, default="auto")

@@ -28,6 +28,8 @@ SESSION_HELP = {
     "goal_deg": "goal lever angle in degrees",
     "seed": "the scripted operator's jitter",
     "run_dir": "where the run log (run.mcap) and report go (default runs/<command>-TIME)",
+    "variation": "a simulated rig unlike the model (servos, friction, the lever, latency, where the lever stands, "
+                 "its potentiometer), drawn from --seed within sim.variation.WIDE",
 }
 SESSION_CHOICES = {"rig": ("sim", "omx"), "agent": AGENTS, "lever_source": LOOP_LEVER_SOURCES}
 
@@ -43,6 +45,8 @@ def _demo(args: argparse.Namespace) -> int:
 
     summary = run_demo(options)
     print(f"cooperation challenge on the {'real' if options.rig == 'omx' else 'simulated'} rig ({summary['agent']}):")
+    if summary["rig_variation"]:
+        print("  the rig varied: " + ", ".join(f"{k} {v}" for k, v in summary["rig_variation"].items()))
     final = summary["final_angle_deg"]
     final = "no lever reading" if final is None else f"final lever angle {final:+.2f} deg"
     print(f"  goal {summary['goal_deg']:+.1f} deg, {final}: "

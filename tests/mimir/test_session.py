@@ -141,3 +141,28 @@ def test_the_simulated_rig_may_read_the_lever_by_the_lever_camera():
         session_module.SessionOptions(rig="omx", port="/dev/ttyUSB0", lever_source="vision")
     with pytest.raises(InvalidValue, match="lever source 'camera'"):
         session_module.SessionOptions(lever_source="camera")
+
+
+def test_a_demo_on_a_varied_rig_says_how_it_varied_and_its_arm_gets_commands_late(tmp_path):
+    from mimir.rigs import open_rig
+    from mimir.session import SessionOptions, run_demo
+    from sim.variation import WIDE, DelayedArm
+
+    options = SessionOptions(variation=True, seed=1, run_dir=tmp_path / "run")
+    drawn = WIDE.draw(np.random.default_rng(1))
+    rig = open_rig(options)
+    try:
+        assert rig.varied.table() == drawn.table() and drawn.latency_steps > 0
+        assert isinstance(rig.arm, DelayedArm) and rig.simulated.lever_base[0] != rig.lever_x
+        assert rig.read_lever().position[0] == rig.lever_x  # the agent and the filter are told where it should be
+    finally:
+        rig.close()
+    summary = run_demo(options)
+    assert summary["rig_variation"] == drawn.table() and summary["collision_ticks"] == 0
+
+
+def test_the_real_arm_is_not_varied():
+    from mimir.session import SessionOptions
+
+    with pytest.raises(InvalidValue, match="--variation varies the simulated rig"):
+        SessionOptions(rig="omx", port="/dev/ttyUSB0", variation=True)
