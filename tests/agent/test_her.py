@@ -371,6 +371,23 @@ def test_the_shipped_recipe_reads():
     assert not resolve(parser.parse_args(["--config", str(shipped), "--no-overlap-rollouts"])).her.overlap_rollouts
 
 
+def test_the_varied_recipe_is_the_shipped_one_on_rigs_of_the_robustness_bench_s_spread():
+    import argparse
+
+    from mimir.cli.learn import add_training_options, resolve
+    from sim.lever_pull import LeverPullConfig
+    from sim.variation import WIDE
+
+    parser = argparse.ArgumentParser()
+    add_training_options(parser)
+    folder = Path(__file__).resolve().parents[2] / "models" / "policies"
+    shipped, varied = (resolve(parser.parse_args(["--config", str(folder / name)]))
+                       for name in ("lever_pull.toml", "lever_pull_varied.toml"))
+    assert LeverPullConfig.from_table(varied.env_kwargs).variation == WIDE
+    assert {k: v for k, v in varied.env_kwargs.items() if k != "variation"} == shipped.env_kwargs
+    assert varied.her == shipped.her
+
+
 @pytest.mark.parametrize("batches, target_updates", [(40, 1), (200, 5), (7, 3), (5, 5)])
 def test_the_target_networks_move_evenly_through_a_cycle_and_after_its_last_update(batches, target_updates):
     from agent.train import _targets_due
