@@ -383,7 +383,7 @@ def test_the_varied_recipe_is_the_shipped_one_on_rigs_of_the_robustness_bench_s_
     folder = Path(__file__).resolve().parents[2] / "models" / "policies"
     shipped, varied = (resolve(parser.parse_args(["--config", str(folder / name)]))
                        for name in ("lever_pull.toml", "lever_pull_varied.toml"))
-    assert LeverPullConfig.from_table(varied.env_kwargs).variation == WIDE
+    assert LeverPullConfig.from_table({"variation": varied.env_kwargs["variation"]}).variation == WIDE
     assert {k: v for k, v in varied.env_kwargs.items() if k != "variation"} == shipped.env_kwargs
     assert varied.her == shipped.her
 
