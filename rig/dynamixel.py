@@ -22,6 +22,7 @@ import os
 import termios
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from serial import SerialException
@@ -351,6 +352,31 @@ class DynamixelArm:
     def _check_usable(self) -> None:
         if self.faulted is not None:
             raise DynamixelError(f"the arm is stopped after a fault: {self.faulted}")
+
+
+USB_SERIAL_DEVICES = Path("/sys/bus/usb-serial/devices")
+WANTED_LATENCY_MS = 1  # the FTDI adapter's default is 16 ms, and each bus transaction waits on it
+
+
+def latency_timer(port: str) -> int | None:
+    """The USB-serial adapter's latency timer (ms) behind `port` (a /dev/serial/by-id link is
+    followed), or None when the port has none (not a USB-serial adapter, or no sysfs)."""
+    name = Path(os.path.realpath(port)).name
+    try:
+        return int((USB_SERIAL_DEVICES / name / "latency_timer").read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def latency_advice(port: str) -> str | None:
+    """What to do about a latency timer above WANTED_LATENCY_MS, or None when there is nothing to do."""
+    timer = latency_timer(port)
+    if timer is None or timer <= WANTED_LATENCY_MS:
+        return None
+    name = Path(os.path.realpath(port)).name
+    return (f"the USB adapter's latency timer on {port} is {timer} ms: every bus read waits on it; set it to "
+            f"{WANTED_LATENCY_MS} ms with `echo {WANTED_LATENCY_MS} | sudo tee {USB_SERIAL_DEVICES / name / 'latency_timer'}` "
+            f"(or a udev rule, docs/rig.md)")
 
 
 def survey(port: str, baudrate: int = table.BAUDRATE) -> tuple[list[ServoInfo], list[int]]:

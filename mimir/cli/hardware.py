@@ -51,9 +51,14 @@ def _lever_listen(args: argparse.Namespace) -> int:
 
 def _rig_check(args: argparse.Namespace) -> int:
     from rig.control_table import MODEL_XM430_W350
-    from rig.dynamixel import ALL_IDS, survey
+    from rig.dynamixel import ALL_IDS, latency_advice, latency_timer, survey
 
     found, missing = survey(args.port, args.baudrate)
+    timer = latency_timer(args.port)
+    print(f"USB adapter latency timer: {'none found' if timer is None else f'{timer} ms'}")
+    advice = latency_advice(args.port)
+    if advice:
+        print(advice)
     print(f"{'id':>3} {'model':>6} {'fw':>3} {'volt':>6} {'temp':>5} {'torque':>6}  errors")
     for s in found:
         print(f"{s.servo_id:>3} {s.model:>6} {s.firmware:>3} {s.voltage:>5.1f}V {s.temperature:>4}C "

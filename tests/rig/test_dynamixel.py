@@ -164,6 +164,25 @@ def test_rig_check_lists_the_bus_and_fails_on_a_fault(bus, capsys):
     assert "13  missing" in out and "input voltage" in out
 
 
+def test_rig_check_reads_the_adapter_s_latency_timer_and_says_how_to_set_it_to_1_ms(bus, capsys, tmp_path,
+                                                                                    monkeypatch):
+    import os
+
+    import rig.dynamixel
+
+    monkeypatch.setattr(rig.dynamixel, "USB_SERIAL_DEVICES", tmp_path)  # a sysfs of one adapter: the bus's
+    timer = tmp_path / os.path.basename(os.path.realpath(bus.port)) / "latency_timer"
+    timer.parent.mkdir()
+    timer.write_text("16\n")  # the FTDI default
+    assert main(["rig", "check", "--port", bus.port]) == 0
+    out = capsys.readouterr().out
+    assert "latency timer: 16 ms" in out and f"echo 1 | sudo tee {timer}" in out
+    timer.write_text("1\n")
+    assert main(["rig", "check", "--port", bus.port]) == 0
+    out = capsys.readouterr().out
+    assert "latency timer: 1 ms" in out and "sudo tee" not in out
+
+
 def test_rig_check_names_a_port_that_is_not_there(capsys):
     assert main(["rig", "check", "--port", "/dev/does-not-exist"]) == 2
     assert "/dev/does-not-exist" in capsys.readouterr().err
