@@ -40,6 +40,9 @@ class TrainOptions:
     expert: str | None = None  # MODULE:NAME recording config.demo_episodes first (agent.demonstrations)
     until: float | None = None  # stop after the first epoch whose test success reaches it
     budget_s: float = math.inf  # stop after the first epoch that ends past this much training time
+    # stop after the first epoch that reaches this many training env steps (the test episodes not counted):
+    # a budget that means the same on any machine, where minutes do not
+    env_steps: int | None = None
     # the episodes (training and test) on this many Ray actors (agent.ray_rollouts) of the cluster at
     # ray_address, this process only learning; 0: this machine's rollout workers
     ray_workers: int = 0
@@ -84,11 +87,18 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None,
                 _save_state(Path(options.state_dir), run.agent, run.buffer, run.rng, run.history, run.kept)
             if on_epoch:
                 on_epoch(run.kept.policy(run.snapshot), run.history)
-            if (options.until is not None and success >= options.until) or run.history[-1]["elapsed"] > options.budget_s:
+            if _budget_spent(options, run.history[-1]):
                 break
     finally:
         envs.close()
     return run.kept.policy(run.snapshot), run.history
+
+
+def _budget_spent(options: TrainOptions, epoch: dict) -> bool:
+    """Whether training stops after this epoch: its test success reached `until`, or it ended past
+    the time or env-step budget."""
+    return ((options.until is not None and epoch["test_success"] >= options.until) or epoch["elapsed"] > options.budget_s
+            or (options.env_steps is not None and epoch["env_steps"] >= options.env_steps))
 
 
 class _Run:

@@ -87,7 +87,7 @@ def _train(args: argparse.Namespace) -> int:
     if config.demo_episodes:  # minutes of expert episodes before the first cycle: say so
         print(f"recording {config.demo_episodes} demonstrations of {args.expert} ...", file=sys.stderr, flush=True)
     options = TrainOptions(args.env, config, args.env_kwargs, args.env_module, state_dir=state_dir, resume=args.resume,
-                           expert=args.expert, until=args.until, budget_s=budget_s,
+                           expert=args.expert, until=args.until, budget_s=budget_s, env_steps=args.env_steps,
                            ray_workers=args.workers if args.ray is not None else 0, ray_address=args.ray or None)
     try:
         policy, history = train(options, progress, checkpoint)
@@ -160,6 +160,8 @@ def add_commands(commands) -> None:
                            help="stop after the first epoch whose test success reaches RATE (e.g. 0.97)")
     train_cmd.add_argument("--minutes", type=positive_float,
                            help="wall-clock budget: stop after the first epoch that ends past it")
+    train_cmd.add_argument("--env-steps", type=positive_int, metavar="N",
+                           help="env-step budget: stop after the first epoch that reaches N training env steps")
     train_cmd.add_argument("--resume", action="store_true",
                            help="continue the run saved in OUT.state (to --epochs in all)")
     train_cmd.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",

@@ -524,3 +524,13 @@ def test_resuming_with_other_network_or_buffer_sizes_is_one_line(tmp_path):
         with pytest.raises(InvalidValue, match=message):
             train(TrainOptions("test/PointReach-v0", replace(config, epochs=2, **changes), env_module="point_env",
                                state_dir=state, resume=True))
+
+
+def test_an_env_step_budget_stops_training_at_the_end_of_the_epoch_that_reaches_it():
+    config = HerConfig(epochs=10, cycles=2, batches=2, num_envs=1, episodes_per_cycle=1, test_episodes=1,
+                       buffer_episodes=50, seed=3)
+    _, full = train(TrainOptions("test/PointReach-v0", replace(config, epochs=1), env_module="point_env"))
+    per_epoch = full[-1]["env_steps"]
+    _, history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env",
+                                    env_steps=2 * per_epoch + 1))
+    assert [h["env_steps"] for h in history] == [per_epoch, 2 * per_epoch, 3 * per_epoch]
