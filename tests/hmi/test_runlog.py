@@ -69,8 +69,10 @@ def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(expert_dem
         assert figure.read_bytes()[:4] == b"\x89PNG" and figure.stat().st_size > 10_000
         assert name in page.read_text()
     facts = json.loads((tmp_path / "report" / "summary.json").read_text())
-    # one summary: the demo's is the report's of the same log, plus the time it took and where the log is
-    assert facts == {k: v for k, v in demo.items() if k not in ("wall_time_s", "run_log")}
+    # one summary: the demo's is the report's of the same log, plus the time it took, where the log is
+    # and how the simulated rig varied (none here)
+    assert facts == {k: v for k, v in demo.items() if k not in ("wall_time_s", "run_log", "rig_variation")}
+    assert demo["rig_variation"] is None
     assert facts["success"] and facts["final_angle_deg"] == round(math.degrees(outcome["final_angle"]), 2)
 
 
