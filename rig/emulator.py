@@ -139,8 +139,12 @@ class Servo:
 class BusEmulator:
     """Servos behind a pseudo-terminal; `port` is the device path to give the driver."""
 
-    def __init__(self, servos: list[Servo]):
+    def __init__(self, servos: list[Servo], adapter_latency: float = 0.0):
+        """`adapter_latency` (s): a USB adapter's latency timer, which holds what the servos answer
+        this long before the host gets it (an FTDI adapter's default is 16 ms)."""
         self.servos = {servo.servo_id: servo for servo in servos}
+        self.adapter_latency = adapter_latency
+        self._held = bytearray()  # replies the adapter holds until its timer runs out
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         self.port = os.ttyname(self._slave)
@@ -162,6 +166,10 @@ class BusEmulator:
             for packet in self._parser.feed(data):
                 self.packets += 1
                 self._answer(packet)
+            if self._held:
+                time.sleep(self.adapter_latency)
+                held, self._held = bytes(self._held), bytearray()
+                self._send(held)
 
     def _reply(self, servo: Servo, error: int, params: bytes = b"") -> None:
         if servo.silent:
@@ -171,11 +179,17 @@ class BusEmulator:
             frame[-1] ^= 0xFF
         if servo.late:
             servo.late -= 1
-            threading.Timer(servo.late_by, self._write, (bytes(frame),)).start()
+            threading.Timer(servo.late_by, self._send, (bytes(frame),)).start()
         else:
             self._write(bytes(frame))
 
     def _write(self, frame: bytes) -> None:
+        if self.adapter_latency:
+            self._held += frame
+        else:
+            self._send(frame)
+
+    def _send(self, frame: bytes) -> None:
         try:
             os.write(self._master, frame)
         except OSError:

@@ -13,8 +13,10 @@ from rig.dynamixel import ALL_IDS, DynamixelArm
 from rig.emulator import BusEmulator, Servo
 
 
-def benchmark(cycles: int = 500) -> dict:
-    bus = BusEmulator([Servo(i) for i in ALL_IDS])
+def benchmark(cycles: int = 500, adapter_latency_ms: float = 0.0) -> dict:
+    """`cycles` bus cycles through dynamixel-sdk against the emulator, behind a USB adapter whose
+    latency timer is `adapter_latency_ms` (0: none)."""
+    bus = BusEmulator([Servo(i) for i in ALL_IDS], adapter_latency=adapter_latency_ms / 1000.0)
     arm = None
     times = []
     try:
@@ -30,11 +32,14 @@ def benchmark(cycles: int = 500) -> dict:
             arm.close()
         bus.close()
     ms = np.array(times) * 1e3
-    return {"cycles": cycles, "cycle_ms": {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)),
-                                           "max": float(ms.max())}}
+    return {"cycles": cycles, "adapter_latency_ms": adapter_latency_ms,
+            "cycle_ms": {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)),
+                         "max": float(ms.max())}}
 
 
 def format_table(figures: dict) -> str:
     c = figures["cycle_ms"]
-    return (f"{figures['cycles']} bus cycles (sync read of 5 servos + sync write of 4 joints) against the emulator:\n"
+    behind = f", behind a {figures['adapter_latency_ms']:g} ms adapter latency timer" if figures["adapter_latency_ms"] else ""
+    return (f"{figures['cycles']} bus cycles (sync read of 5 servos + sync write of 4 joints) against the emulator"
+            f"{behind}:\n"
             f"p50 {c['p50']:.2f} ms  p99 {c['p99']:.2f} ms  max {c['max']:.2f} ms")

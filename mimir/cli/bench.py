@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from mimir.cli.common import count, path, positive_int, seed, write_json
+from mimir.cli.common import count, finite_float, path, positive_int, seed, write_json
 from mimir.cli.learn import add_training_options, resolve
 from mimir.session import AGENTS
 from models import AGENT_LEVER_SOURCES
@@ -115,10 +115,18 @@ def _ray(args: argparse.Namespace) -> int:
     return 0
 
 
+def _latency_ms(text: str) -> float:
+    """A USB adapter's latency timer: 0 (none) to 255 ms, the most an FTDI adapter takes."""
+    value = finite_float(text)
+    if not 0.0 <= value <= 255.0:
+        raise argparse.ArgumentTypeError(f"must be 0 to 255 ms, got {text}")
+    return value
+
+
 def _rig(args: argparse.Namespace) -> int:
     from mimir.bench.rig import benchmark, format_table
 
-    figures = benchmark(cycles=args.cycles)
+    figures = benchmark(cycles=args.cycles, adapter_latency_ms=args.adapter_latency)
     print(format_table(figures))
     write_json(args.json, figures)
     return 0
@@ -279,6 +287,8 @@ def add_commands(commands) -> None:
 
     rig = benches.add_parser("rig", help="the bus cycle through dynamixel-sdk against the bus emulator")
     rig.add_argument("--cycles", type=positive_int, default=500)
+    rig.add_argument("--adapter-latency", type=_latency_ms, default=0.0, metavar="MS",
+                     help="emulate a USB adapter's latency timer of MS ms (an FTDI adapter's default is 16)")
     rig.set_defaults(run=_rig)
 
     lever_link = benches.add_parser("lever-link", help="the sensor's readings taken under a flood of bad datagrams")

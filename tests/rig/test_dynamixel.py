@@ -214,6 +214,18 @@ def test_bench_rig_times_the_bus_cycle(tmp_path):
     assert figures["cycles"] == 20 and 0 < figures["cycle_ms"]["p50"] <= figures["cycle_ms"]["p99"]
 
 
+def test_behind_an_adapter_s_16_ms_latency_timer_every_bus_read_waits_for_it(tmp_path):
+    import json
+
+    path = tmp_path / "rig.json"
+    assert main(["bench", "rig", "--cycles", "5", "--adapter-latency", "16", "--json", str(path)]) == 0
+    figures = json.loads(path.read_text())
+    # a cycle's two sync reads (present joints, Torque Enable) each wait out the timer
+    assert figures["adapter_latency_ms"] == 16 and figures["cycle_ms"]["p50"] >= 2 * 16
+    with pytest.raises(SystemExit):
+        main(["bench", "rig", "--adapter-latency", "1000"])
+
+
 def test_an_arm_forced_past_a_limit_can_still_be_told_to_hold():
     forced = BusEmulator([Servo(i, position=rad_to_ticks(2.2) if i == 12 else 2048) for i in ALL_IDS])
     try:
