@@ -11,8 +11,8 @@ from typing import Callable
 
 import numpy as np
 
-from models import Arm, LeverReading, LeverSource, SimulatedArm, omx, scene
-from models.errors import InvalidValue
+from models import Arm, LeverReading, LeverSource, SimulatedArm, omx, scene, task
+from models.errors import DeviceFault, InvalidValue
 from models.workspace import EMPTY, Workspace
 from rig.control_table import BAUDRATE
 
@@ -106,6 +106,30 @@ def _to_stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
+BUS_CYCLE_SHARE = 0.5  # of the control period a bus cycle may take: the filter and the cameras need the rest
+BUS_CYCLES_TIMED = 10  # the first cycles of a session, timed (half a second on a healthy bus, at most)
+
+
+def check_bus_cycle(arm: Arm, port: str, period: float = task.CONTROL_PERIOD) -> float:
+    """The arm's bus cycle (a hold: a state read and the goals written), timed over the session's
+    first cycles; one DeviceFault when its median takes more than BUS_CYCLE_SHARE of the control
+    period. The median cycle (s)."""
+    times = []
+    for _ in range(BUS_CYCLES_TIMED):
+        began = time.perf_counter()
+        arm.stop()
+        times.append(time.perf_counter() - began)
+    cycle = float(np.median(times))
+    if cycle > BUS_CYCLE_SHARE * period:
+        from rig.dynamixel import latency_advice
+
+        advice = latency_advice(port) or ("check the USB adapter's latency timer (mimir rig check) and the "
+                                          "bus's baud rate")
+        raise DeviceFault(f"a bus cycle on {port} takes {cycle * 1e3:.0f} ms, more than {BUS_CYCLE_SHARE:.0%} of the "
+                          f"{period * 1e3:.0f} ms control period: {advice}")
+    return cycle
+
+
 def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
             lever_x: float | None = None, lever_bind: str = "0.0.0.0", lever_allow: tuple[str, ...] = (),
             key=None, insecure: bool = False, workspace: Workspace = EMPTY,
@@ -124,6 +148,7 @@ def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
     LeverReceiver.check(lever_bind, **link)  # before the arm is touched
     arm = DynamixelArm(port, baudrate)
     try:
+        check_bus_cycle(arm, port)
         receiver = LeverReceiver((lever_bind, PORT if lever_port is None else lever_port), **link)
     except BaseException:
         arm.close()

@@ -95,3 +95,17 @@ def test_a_silent_lever_is_explained_after_a_while_and_then_now_and_again():
     now[0] += SILENCE_REPORTED / 2
     report(silent=True)
     assert len(said) == 3
+
+
+def test_a_bus_too_slow_for_the_control_period_stops_the_session_in_one_line_naming_the_fix(tmp_path, capsys):
+    from mimir.cli import main
+
+    slow = BusEmulator([Servo(i) for i in ALL_IDS], adapter_latency=0.016)  # an FTDI adapter left at 16 ms
+    try:
+        assert main(["demo", "--rig", "omx", "--port", slow.port, "--lever-port", "0", "--lever-bind", "127.0.0.1",
+                     "--run-dir", str(tmp_path / "run")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "a bus cycle on" in err and "latency timer" in err
+        assert not (tmp_path / "run" / "run.mcap").exists()
+    finally:
+        slow.close()
