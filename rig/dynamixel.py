@@ -32,6 +32,10 @@ from models.errors import DeviceFault, InvalidValue
 from models.profile import ACCEL_SHARE
 from rig import control_table as table
 
+CURRENT_UNIT_MA = 2.69  # Present Current's unit (XM430)
+STALL_SHARE = 0.9  # of its current limit a straining joint draws
+STALL_ERROR = math.radians(3.0)  # rad from its goal a straining joint stays
+STALL_TIME = 0.3  # s of straining that make a stall
 JOINT_IDS = (11, 12, 13, 14)
 GRIPPER_ID = 15
 ALL_IDS = JOINT_IDS + (GRIPPER_ID,)
@@ -126,6 +130,8 @@ class DynamixelArm:
         self.packets = PacketHandler(2.0)
         self.faulted: str | None = None
         self._closed = False
+        self._goals: dict[int, int] = {}  # the goal positions (ticks) last sent
+        self._straining: dict[int, tuple] = {}  # per joint: since when it strains, and how far from its goal then
         try:
             try:
                 opened = self.port.openPort() and self.port.setBaudRate(baudrate)
@@ -214,6 +220,7 @@ class DynamixelArm:
             if bits:
                 self._fault(f"servo {servo_id} reports a hardware error: {', '.join(error_bits(bits))}; "
                             f"fix the cause, then reboot it")
+        self._current_limit = {servo_id: self._read(servo_id, table.CURRENT_LIMIT, 2) for servo_id in JOINT_IDS}
         for servo_id in ALL_IDS:
             self._write(servo_id, table.TORQUE_ENABLE, 1, 0)
             self._write(servo_id, table.RETURN_DELAY, 1, 0)
@@ -233,12 +240,36 @@ class DynamixelArm:
         data = self._sync_read()
         position = {i: signed(int.from_bytes(data[i][6:10], "little"), 32) for i in ALL_IDS}
         velocity = {i: signed(int.from_bytes(data[i][2:6], "little"), 32) for i in ALL_IDS}
+        self._watch_stalls({i: signed(int.from_bytes(data[i][0:2], "little"), 16) for i in JOINT_IDS}, position)
         return ArmState(
             q=np.array([ticks_to_rad(position[i]) for i in JOINT_IDS]),
             dq=np.array([velocity[i] * RPM_PER_UNIT * 2 * math.pi / 60 for i in JOINT_IDS]),
             gripper=rad_to_gripper(ticks_to_rad(position[GRIPPER_ID])),
             timestamp=time.monotonic(),
         )
+
+    def _watch_stalls(self, current: dict[int, int], position: dict[int, int]) -> None:
+        """A joint that draws STALL_SHARE of its current limit while it stays STALL_ERROR or more from
+        its goal, and gets no nearer, for STALL_TIME is stalled (blocked, or overloaded): held where
+        the arm is, and one error naming it, before the servo burns."""
+        now = time.monotonic()
+        for joint, servo_id in enumerate(JOINT_IDS, start=1):
+            goal = self._goals.get(servo_id)
+            error = None if goal is None else abs(ticks_to_rad(goal) - ticks_to_rad(position[servo_id]))
+            straining = (error is not None and error >= STALL_ERROR and
+                         abs(current[servo_id]) >= STALL_SHARE * self._current_limit[servo_id])
+            began, first_error = self._straining.get(servo_id, (None, None))
+            if not straining or (first_error is not None and error < first_error - STALL_ERROR):
+                self._straining[servo_id] = (now, error) if straining else (None, None)  # moving on, or at ease
+                continue
+            if began is None:
+                self._straining[servo_id] = (now, error)
+            elif now - began >= STALL_TIME:
+                amps = abs(current[servo_id]) * CURRENT_UNIT_MA / 1000.0
+                self._send_goals(np.array([ticks_to_rad(position[i]) for i in JOINT_IDS]), 0.001)
+                self._fault(f"joint {joint} (servo {servo_id}) is stalled: it draws {amps:.1f} A and has stayed "
+                            f"{math.degrees(error):.0f} deg from its goal for {STALL_TIME:g} s; the arm is held where "
+                            f"it is: free the joint (something blocks it, or it carries too much), then reconnect")
 
     def _check_torque(self) -> None:
         torque = self._sync_read(table.TORQUE_ENABLE, 1)
@@ -293,6 +324,7 @@ class DynamixelArm:
             data = b"".join(v.to_bytes(4, "little", signed=True) for v in (ramp_ms, total_ms, rad_to_ticks(angle)))
             self._motion.addParam(servo_id, list(data))
         self._send(self._motion, "the joint move")
+        self._goals.update({servo_id: rad_to_ticks(angle) for servo_id, angle in zip(JOINT_IDS, q_target)})
 
     def grip(self, width: float) -> None:
         self._check_usable()

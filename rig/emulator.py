@@ -18,6 +18,7 @@ from models.profile import trapezoid_share
 from rig import protocol as p
 from rig.control_table import (
     BAUD_RATE,
+    CURRENT_LIMIT,
     DRIVE_MODE,
     EEPROM_END,
     FIRMWARE,
@@ -30,6 +31,7 @@ from rig.control_table import (
     MODEL_XM430_W350,
     MOVING,
     OPERATING_MODE,
+    PRESENT_CURRENT,
     PRESENT_POSITION,
     PRESENT_TEMPERATURE,
     PRESENT_VELOCITY,
@@ -42,6 +44,8 @@ from rig.control_table import (
     TORQUE_ENABLE,
     VELOCITY_LIMIT,
 )
+
+XM430_CURRENT_LIMIT = 1193  # units of 2.69 mA (3.2 A): the XM430-W350's factory Current Limit
 
 
 class Servo:
@@ -59,7 +63,9 @@ class Servo:
         self._put(GOAL_POSITION, 4, position)
         self._put(PRESENT_VOLTAGE, 2, 120)
         self._put(PRESENT_TEMPERATURE, 1, 34)
+        self._put(CURRENT_LIMIT, 2, XM430_CURRENT_LIMIT)
         self.silent = False  # fault: no reply at all
+        self.blocked = False  # fault: something holds the joint where it is; it strains at its current limit
         self.corrupt = False  # fault: replies with a bad CRC
         self.late = 0  # fault: this many next replies come `late_by` s late (past the driver's timeout)
         self.late_by = 0.08
@@ -122,6 +128,12 @@ class Servo:
         self._move = (time.monotonic(), start, goal, total, ramp)
 
     def update(self) -> None:
+        if self.blocked:
+            straining = self._move is not None or self.get(GOAL_POSITION, 4, signed=True) != \
+                self.get(PRESENT_POSITION, 4, signed=True)
+            self._put(PRESENT_CURRENT, 2, self.get(CURRENT_LIMIT, 2) if straining else 0)
+            self._put(PRESENT_VELOCITY, 4, 0)
+            return
         if self._move is None:
             return
         began, start, goal, total, ramp = self._move

@@ -279,3 +279,29 @@ def test_a_servo_answering_late_at_connect_is_not_taken_for_a_hardware_error(lat
                 DynamixelArm(bus.port)
     finally:
         bus.close()
+
+
+def test_a_stalled_joint_is_held_and_named_after_0_3_s_of_straining_and_a_free_move_is_not(bus, arm):
+    import time
+
+    from rig.dynamixel import STALL_TIME
+
+    start = arm.state().q
+    target = start + np.array([0.0, 0.3, 0.0, 0.0])
+    arm.move(target, 0.5)  # a free move: the servos draw nothing like their limit
+    for _ in range(40):
+        arm.state()
+        time.sleep(0.02)
+    assert arm.faulted is None
+    bus.servos[12].blocked = True  # something holds joint 2 where it is
+    arm.move(start, 0.5)
+    began = time.monotonic()
+    with pytest.raises(DynamixelError, match=r"joint 2 \(servo 12\) is stalled: it draws 3.2 A"):
+        while time.monotonic() - began < 2.0:
+            arm.state()
+            time.sleep(0.02)
+    assert STALL_TIME <= time.monotonic() - began < STALL_TIME + 0.7  # the cycles after 0.3 s of straining
+    held = [bus.servos[i].get(table.GOAL_POSITION, 4, signed=True) for i in (11, 12, 13, 14)]
+    assert held == [bus.servos[i].get(table.PRESENT_POSITION, 4, signed=True) for i in (11, 12, 13, 14)]
+    with pytest.raises(DynamixelError, match="stopped after a fault"):
+        arm.move(start, 0.5)
