@@ -135,7 +135,8 @@ class Panel(QtWidgets.QWidget):
         self.lever_estimated.setText("-" if estimated_angle is None else f"{math.degrees(estimated_angle):+.1f} deg")
         report = tick.report
         clearance = "none near" if math.isinf(report.min_clearance) else f"{report.min_clearance * 1e3:.0f} mm"
-        self.safety.setText(f"{'INTERVENING' if report.intervened else 'passing'}; clearance {clearance}"
+        self.safety.setText(report.outside_note or
+                            f"{'INTERVENING' if report.intervened else 'passing'}; clearance {clearance}"
                             f"{'; BACKUP' if report.backup_used else ''}")
         self._show_bulb(tick.bulb)
         if arm_rgb is not None:

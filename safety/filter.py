@@ -126,6 +126,7 @@ class SafetyReport:
     # the arm was found outside its joint limits: the set point goes straight back inside them, at no
     # more than the velocity limit (the command's duration stretched to suit), and the plan restarts
     outside_limits: bool = False
+    outside_note: str | None = None  # which joints are out, by how much, and which way they come back
 
 
 class SafetyFilter:
@@ -221,7 +222,7 @@ class SafetyFilter:
         self._setpoint, self._plan, self._last_step = inside.copy(), None, np.zeros(JOINTS)
         report = SafetyReport(intervened=True, delta_norm=float(np.linalg.norm(inside - q - command.dq)),
                               min_clearance=math.inf, closest_pair=None, solve_time=time.perf_counter() - began,
-                              backup_used=False, infeasible=False, outside_limits=True)
+                              backup_used=False, infeasible=False, outside_limits=True, outside_note=_outside_note(q))
         return replace(command, dq=inside - q, duration=duration, setpoint=inside), report
 
     def _start(self, measured: np.ndarray) -> np.ndarray:
@@ -296,6 +297,17 @@ class SafetyFilter:
         solved = result.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,
                                             osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
         return (np.asarray(result.x) if solved else np.zeros(layout.n)), solved
+
+
+def _outside_note(q: np.ndarray) -> str:
+    """Which joints stand past their limits and which way the filter brings them back, in words."""
+    notes = []
+    for joint, (angle, low, high) in enumerate(zip(q, omx.LOWER, omx.UPPER), start=1):
+        if angle > high + LIMIT_TOLERANCE:
+            notes.append(f"joint {joint} is {math.degrees(angle - high):.0f} deg past its upper limit, coming back down")
+        elif angle < low - LIMIT_TOLERANCE:
+            notes.append(f"joint {joint} is {math.degrees(low - angle):.0f} deg past its lower limit, coming back up")
+    return "; ".join(notes) + ": only the way back inside is commanded"
 
 
 def _handle_radius(clearances: Clearances) -> np.ndarray:

@@ -361,7 +361,16 @@ def test_from_outside_the_limits_the_set_point_goes_back_inside_and_says_so(guar
     speed = np.abs(safe.dq).max() / safe.duration
     assert speed <= guard.config.velocity_limit + 1e-9 or safe.duration == pytest.approx(30.0)
     inside, report = guard.filter(at(safe.setpoint), step([0.0, 0.01, 0.0, 0.0]))  # back inside: planning again
-    assert not report.outside_limits and np.isfinite(inside.setpoint).all()
+    assert not report.outside_limits and np.isfinite(inside.setpoint).all() and report.outside_note is None
+
+
+def test_an_arm_switched_on_past_a_limit_is_told_which_joint_is_out_and_which_way_it_comes_back(guard):
+    guard.reset()
+    q = np.array([0.0, omx.UPPER[1] + math.radians(10.0), omx.LOWER[2] - math.radians(5.0), 0.0])
+    safe, report = guard.filter(at(q), step([0.0, 0.05, -0.05, 0.0]))  # the operator pushes it farther out
+    assert report.outside_note == ("joint 2 is 10 deg past its upper limit, coming back down; joint 3 is 5 deg past "
+                                   "its lower limit, coming back up: only the way back inside is commanded")
+    assert safe.dq[1] < 0 < safe.dq[2]  # inward, whatever was asked
 
 
 def test_whole_numbers_in_the_settings_and_the_command_filter_as_the_same_floats():
