@@ -10,7 +10,7 @@ from pathlib import Path
 
 from mimir.cli.common import add_fields, env_options, given_fields, path, positive_float, positive_int, seed, write_json
 from mimir.recipe import ENV_MODULE, TRAINING_DEFAULTS, her_config, read_recipe, training_settings
-from models.errors import UserError
+from models.errors import InvalidValue, UserError
 
 HER_HELP = {"epochs": "training epochs", "cycles": "cycles an epoch", "seed": "the run's seed",
             "demo_episodes": "record N successful episodes of --expert first and learn from them too (DDPG + "
@@ -144,12 +144,46 @@ def _options(args: argparse.Namespace) -> int:
     return 0
 
 
+def _record(args: argparse.Namespace) -> int:
+    from mimir.datasets import record
+
+    if args.out.exists() and any(args.out.iterdir()):
+        raise InvalidValue(f"{args.out} is not empty: give --out a new folder for the dataset")
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        raise InvalidValue("mimir record writes parquet through pyarrow: install the lerobot extra "
+                           "(pip install -e '.[lerobot]')") from None
+    env_kwargs = {"scene": str(args.scene)} if args.scene else {}
+    if args.lever_source:
+        env_kwargs["lever_source"] = args.lever_source
+
+    def progress(done: int) -> None:
+        print(f"\repisode {done}/{args.episodes}", end="", file=sys.stderr, flush=True)
+
+    figures = record(args.out, args.episodes, args.agent, args.policy, args.seed, env_kwargs, progress)
+    print(file=sys.stderr)
+    print(f"wrote a LeRobot v3.0 dataset of {figures['episodes']} episodes ({figures['frames']} frames, "
+          f"{figures['successes']} at their goal) by the {args.agent} in {args.out}")
+    return 0
+
+
 def add_commands(commands) -> None:
     from models import AGENT_LEVER_SOURCES
 
     options_cmd = commands.add_parser("options", help="print a recipe holding every LeverPull option and HER "
                                                       "setting with its default")
     options_cmd.set_defaults(run=_options)
+
+    record_cmd = commands.add_parser("record", help="LeverPull episodes through the filter as a LeRobot dataset")
+    record_cmd.add_argument("--agent", choices=("expert", "policy"), default="expert")
+    record_cmd.add_argument("--policy", type=path, help="with --agent policy: a saved policy (default: the shipped one)")
+    record_cmd.add_argument("--episodes", type=positive_int, default=100)
+    record_cmd.add_argument("--out", type=path, required=True, help="the dataset's folder (new, or empty)")
+    record_cmd.add_argument("--scene", type=path, help="among this scene file's obstacles")
+    record_cmd.add_argument("--lever-source", choices=("measured", "estimated"), help="what the agent sees the lever by")
+    record_cmd.add_argument("--seed", type=seed, default=0, help="episode i starts from seed + i")
+    record_cmd.set_defaults(run=_record)
 
     train_cmd = commands.add_parser("train", help="train DDPG + HER on a goal environment")
     add_training_options(train_cmd)

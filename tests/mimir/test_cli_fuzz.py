@@ -22,7 +22,7 @@ for _module in ("sympy.printing", "torch.utils._sympy.functions", "torch._dynamo
                 "stable_baselines3", "casadi", "cv2", "mediapipe", "ray",
                 "PySide6.QtWidgets", "matplotlib.pyplot", "mimir.bench.agent", "mimir.bench.safety", "mimir.bench.sim",
                 "mimir.bench.vision", "mimir.bench.hmi", "mimir.bench.rig", "mimir.bench.expert", "mimir.bench.lever_link",
-                "mimir.bench.robustness",
+                "mimir.bench.robustness", "mimir.datasets", "pyarrow.parquet",
                 "mimir.gui",
                 "mimir.envs", "agent.train", "hmi.report", "hmi.camera", "hmi.tracking", "safety.reference",
                 "safety.wrapper", "vision.calibration", "rig.dynamixel", "rig.lever_link", "sim.expert"):

@@ -1,0 +1,46 @@
+"""`mimir record`: LeverPull episodes as a LeRobot v3.0 dataset, read back with pyarrow against the layout."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from mimir.cli import main
+from mimir.datasets import DATA_FILE, EPISODES_FILE, TASK, record
+from sim.lever_pull import LeverPullEnv
+
+
+def test_a_recorded_dataset_has_lerobot_s_layout_and_every_frame_in_order(tmp_path):
+    out = tmp_path / "dataset"
+    figures = record(out, 2, "expert", seed=5, env_kwargs={"max_episode_steps": 20})
+    assert figures["frames"] == 40 and figures["episodes"] == 2
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["total_frames"] == 40 and info["total_episodes"] == 2
+    assert info["fps"] == 20 and info["data_path"].format(chunk_index=0, file_index=0) == str(DATA_FILE)
+    frames = pq.read_table(out / DATA_FILE).to_pydict()
+    assert set(frames) == set(info["features"])
+    for name, feature in info["features"].items():  # every column as its feature says
+        width = feature["shape"][0]
+        assert all((len(v) if isinstance(v, list) else 1) == width for v in frames[name]), name
+    assert frames["index"] == list(range(40)) and frames["frame_index"] == list(range(20)) * 2
+    assert frames["episode_index"] == [0] * 20 + [1] * 20 and set(frames["task_index"]) == {0}
+    assert [i for i, done in enumerate(frames["next.done"]) if done] == [19, 39]
+    assert np.allclose(frames["timestamp"], np.array(frames["frame_index"]) / 20.0)
+    assert np.abs(np.array(frames["action"])).max() <= 1.0
+    first = LeverPullEnv(max_episode_steps=20).reset(seed=5)[0]  # episode 0 starts from seed 5
+    assert np.allclose(frames["observation.state"][0], first["observation"].astype(np.float32))
+    episodes = pq.read_table(out / EPISODES_FILE).to_pylist()
+    assert [(e["dataset_from_index"], e["dataset_to_index"], e["length"]) for e in episodes] == [(0, 20, 20), (20, 40, 20)]
+    assert all(e["tasks"] == [TASK] for e in episodes)
+    assert pq.read_table(out / "meta" / "tasks.parquet").to_pylist() == [{"task": TASK, "task_index": 0}]
+    stats = json.loads((out / "meta" / "stats.json").read_text())
+    for name, s in stats.items():
+        assert s["count"] == [40] and np.all(np.array(s["min"]) <= np.array(s["mean"]) + 1e-9), name
+        assert np.all(np.array(s["mean"]) <= np.array(s["max"]) + 1e-9), name
+
+
+def test_record_refuses_a_folder_that_holds_something(tmp_path, capsys):
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "file").write_text("x")
+    assert main(["record", "--episodes", "1", "--out", str(tmp_path / "old")]) == 2
+    assert "is not empty" in capsys.readouterr().err
