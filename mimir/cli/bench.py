@@ -132,6 +132,15 @@ def _rig(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ros2(args: argparse.Namespace) -> int:
+    from mimir.bench.ros2 import benchmark, format_table
+
+    figures = benchmark(seconds=args.seconds, rate=args.rate)
+    print(format_table(figures))
+    write_json(args.json, figures)
+    return 0
+
+
 def _lever_link(args: argparse.Namespace) -> int:
     from mimir.bench.lever_link import benchmark, format_table
 
@@ -291,6 +300,11 @@ def add_commands(commands) -> None:
                      help="emulate a USB adapter's latency timer of MS ms (an FTDI adapter's default is 16)")
     rig.set_defaults(run=_rig)
 
+    ros2 = benches.add_parser("ros2", help="command-to-arm latency through the ROS 2 bridge on loopback")
+    ros2.add_argument("--seconds", type=positive_float, default=10.0)
+    ros2.add_argument("--rate", type=positive_float, default=20.0, help="trajectories a second")
+    ros2.set_defaults(run=_ros2)
+
     lever_link = benches.add_parser("lever-link", help="the sensor's readings taken under a flood of bad datagrams")
     lever_link.add_argument("--flood", type=positive_int, default=100_000, help="bad datagrams sent (default 100,000)")
     lever_link.add_argument("--rate", type=positive_float, default=200.0, help="the sensor's readings a second")
@@ -350,5 +364,5 @@ def add_commands(commands) -> None:
 
     for each in (sim, hmi, handover, vision, lever_link, expert, safety, ray_bench):
         each.add_argument("--seed", type=seed, default=0)
-    for each in (sim, hmi, handover, vision, rig, lever_link, expert, safety, agent, ray_bench):
+    for each in (sim, hmi, handover, vision, rig, ros2, lever_link, expert, safety, agent, ray_bench):
         each.add_argument("--json", type=path, help="write the figures to this JSON file")

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mimir.cli.common import add_fields, dataclass_from, path, positive_int, write_json
+import numpy as np
+
+from mimir.cli.common import add_fields, dataclass_from, path, positive_float, positive_int, write_json
 from mimir.gui import SCREENSHOT_TICKS
 from mimir.session import AGENTS, LOOP_LEVER_SOURCES, SessionOptions
 from models.errors import InvalidValue
@@ -93,7 +95,51 @@ def _recover(args: argparse.Namespace) -> int:
     return 0
 
 
+RIG_FIELDS = ("rig", "port", "baudrate", "lever_port", "lever_bind", "lever_allow", "key", "insecure", "lever_x",
+              "scene", "variation", "seed")  # the session options that choose and open a rig
+
+
+def _ros2_bridge(args: argparse.Namespace) -> int:
+    try:
+        import rclpy  # noqa: F401
+    except ImportError:
+        raise InvalidValue("mimir ros2 bridge needs ROS 2's rclpy: install the ros2 extra "
+                           "(pip install -e '.[ros2]')") from None
+    from mimir.rigs import open_rig
+    from mimir.ros2_bridge import COMMAND_TOPIC, Bridge
+
+    options = dataclass_from(args, SessionOptions)
+    rig = open_rig(options)
+    try:
+        bridge = Bridge(rig)
+    except BaseException:
+        rig.close()
+        raise
+    print(f"the safety filter between {COMMAND_TOPIC} and the {'real' if options.rig == 'omx' else 'simulated'} arm "
+          f"(Ctrl-C stops)", flush=True)
+    try:
+        bridge.run(args.seconds)
+    finally:
+        try:
+            bridge.close()
+        finally:
+            rig.close()
+        latency = np.percentile(bridge.latencies, [50, 99]) * 1e3 if bridge.latencies else None
+        print(f"{bridge.accepted} commands taken, dropped {dict(bridge.dropped) or 'none'}"
+              + (f"; command to arm p50 {latency[0]:.1f} ms, p99 {latency[1]:.1f} ms" if latency is not None else ""))
+    return 0
+
+
 def add_commands(commands) -> None:
+    ros2 = commands.add_parser("ros2", help="ROS 2: the safety filter for any ROS 2 command source")
+    ros2_parts = ros2.add_subparsers(dest="part", required=True)
+    bridge = ros2_parts.add_parser("bridge", help="/mimir/joint_command through the filter to the arm; "
+                                                  "/joint_states, /mimir/lever_angle, /mimir/safety back")
+    add_fields(bridge, SessionOptions, SESSION_HELP, SESSION_CHOICES,
+               skip=tuple(f for f in SessionOptions.__dataclass_fields__ if f not in RIG_FIELDS))
+    bridge.add_argument("--seconds", type=positive_float, help="stop after this long (default: at Ctrl-C)")
+    bridge.set_defaults(run=_ros2_bridge)
+
     demo = commands.add_parser("demo", help="the cooperation challenge on the simulated rig, scripted operator")
     add_fields(demo, SessionOptions, SESSION_HELP, SESSION_CHOICES)
     demo.add_argument("--json", type=path, help="write the summary here")

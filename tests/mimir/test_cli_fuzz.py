@@ -22,7 +22,8 @@ for _module in ("sympy.printing", "torch.utils._sympy.functions", "torch._dynamo
                 "stable_baselines3", "casadi", "cv2", "mediapipe", "ray",
                 "PySide6.QtWidgets", "matplotlib.pyplot", "mimir.bench.agent", "mimir.bench.safety", "mimir.bench.sim",
                 "mimir.bench.vision", "mimir.bench.hmi", "mimir.bench.rig", "mimir.bench.expert", "mimir.bench.lever_link",
-                "mimir.bench.robustness", "mimir.datasets", "pyarrow.parquet",
+                "mimir.bench.robustness", "mimir.datasets", "pyarrow.parquet", "mimir.ros2_bridge", "rclpy",
+                "sensor_msgs.msg", "std_msgs.msg", "trajectory_msgs.msg",
                 "mimir.gui",
                 "mimir.envs", "agent.train", "hmi.report", "hmi.camera", "hmi.tracking", "safety.reference",
                 "safety.wrapper", "vision.calibration", "rig.dynamixel", "rig.lever_link", "sim.expert"):
@@ -133,6 +134,8 @@ def command_lines(draw):
         argv += ["--num-envs", "1"]  # no worker processes for the interrupt to leave mid-step
     if words == ("bench", "robustness"):
         argv += ["--workers", "1"]
+    if words == ("ros2", "bridge"):
+        argv += ["--seconds", "0.5"]  # a bridge runs until told to stop
     if words == ("bench", "safety"):
         argv += ["--reference-samples", "0"]  # CasADi's callbacks would swallow the interrupt
     return argv
