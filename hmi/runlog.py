@@ -122,19 +122,26 @@ def claim(path: str | Path):
     return os.fdopen(descriptor, "wb")
 
 
+def schemas() -> dict[str, dict]:
+    """Each topic's JSON schema, as the run log and the live view (hmi.live) declare it."""
+    return {topic: {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties}
+            for topic, properties in {**TOPICS, SCENE_TOPIC: SCENE, OUTCOME_TOPIC: OUTCOME}.items()}
+
+
 class RunLog:
-    def __init__(self, path: str | Path, scene: dict | None = None, file=None):
+    def __init__(self, path: str | Path, scene: dict | None = None, file=None, live=None):
         """`scene`: the workspace's obstacles (models.workspace.Workspace.table), written first;
-        `file`: the log's file if it was claimed already."""
+        `file`: the log's file if it was claimed already; `live`: a live view (hmi.live.LiveView)
+        every record goes to as well."""
         self.path = Path(path)
         self._file = file or claim(self.path)
+        self.live = live
         self.failed: str | None = None  # why a write failed (a full disk): nothing more is written
         self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE)
         self._channels = {}
         with self._writing():
             self._writer.start(profile="", library="mimir")
-            for topic, properties in {**TOPICS, SCENE_TOPIC: SCENE, OUTCOME_TOPIC: OUTCOME}.items():
-                schema = {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties}
+            for topic, schema in schemas().items():
                 schema_id = self._writer.register_schema(topic.strip("/").replace("/", "."), "jsonschema",
                                                          json.dumps(schema).encode())
                 self._channels[topic] = self._writer.register_channel(topic, "json", schema_id)
@@ -175,10 +182,14 @@ class RunLog:
     def _add(self, topic: str, message: dict, stamp: int) -> None:
         data = json.dumps({k: _plain(v) for k, v in message.items()}, allow_nan=False).encode()
         self._writer.add_message(self._channels[topic], stamp, data, stamp, self._sequence)
+        if self.live is not None:
+            self.live.log(topic, data, stamp)
 
     def close(self) -> None:
         if self._file.closed:
             return
+        if self.live is not None:
+            self.live.close()
         try:
             if not self.failed:
                 with self._writing():

@@ -49,6 +49,7 @@ class SessionOptions:
     seed: int = 0
     run_dir: Path | None = None  # where the run log goes (default runs/<kind>-TIME)
     variation: bool = False  # the simulated rig varied as a built one may be (sim.variation.WIDE), drawn from the seed
+    live: int | None = None  # serve the run live to Foxglove on this WebSocket port (0: any free one)
 
     def __post_init__(self) -> None:
         check_fields(self, "session option")
@@ -143,11 +144,23 @@ class Session:
         try:
             self.loop, self.agent_name = build_loop(self.rig, options.agent, options.policy)
             self.loop.set_goal(math.radians(options.goal_deg))
-            self.log = RunLog(self.log_path, self.rig.workspace.table(), log_file)
+            self.log = RunLog(self.log_path, self.rig.workspace.table(), log_file, self._live(options.live))
         except BaseException:
             self._give_up(log_file)
             self.rig.close()
             raise
+
+    @staticmethod
+    def _live(port: int | None):
+        """The live view the options ask for, or None."""
+        if port is None:
+            return None
+        from hmi.live import LiveView
+        from hmi.runlog import schemas
+
+        view = LiveView(schemas(), port)
+        print(f"live view: in Foxglove, open connection ws://127.0.0.1:{view.port}", flush=True)
+        return view
 
     def _give_up(self, log_file) -> None:
         """A session that did not start leaves no log: the file it claimed is still empty."""

@@ -30,6 +30,7 @@ SESSION_HELP = {
     "goal_deg": "goal lever angle in degrees",
     "seed": "the scripted operator's jitter",
     "run_dir": "where the run log (run.mcap) and report go (default runs/<command>-TIME)",
+    "live": "serve the run live to Foxglove on this WebSocket port (0: any free one; the live extra)",
     "variation": "a simulated rig unlike the model (servos, friction, the lever, latency, where the lever stands, "
                  "its potentiometer), drawn from --seed within sim.variation.WIDE",
 }

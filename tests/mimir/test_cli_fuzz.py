@@ -23,7 +23,7 @@ for _module in ("sympy.printing", "torch.utils._sympy.functions", "torch._dynamo
                 "PySide6.QtWidgets", "matplotlib.pyplot", "mimir.bench.agent", "mimir.bench.safety", "mimir.bench.sim",
                 "mimir.bench.vision", "mimir.bench.hmi", "mimir.bench.rig", "mimir.bench.expert", "mimir.bench.lever_link",
                 "mimir.bench.robustness", "mimir.datasets", "pyarrow.parquet", "mimir.ros2_bridge", "rclpy",
-                "sensor_msgs.msg", "std_msgs.msg", "trajectory_msgs.msg",
+                "sensor_msgs.msg", "std_msgs.msg", "trajectory_msgs.msg", "hmi.live", "foxglove",
                 "mimir.gui",
                 "mimir.envs", "agent.train", "hmi.report", "hmi.camera", "hmi.tracking", "safety.reference",
                 "safety.wrapper", "vision.calibration", "rig.dynamixel", "rig.lever_link", "sim.expert"):
