@@ -87,14 +87,22 @@ def _driving_at(goal: np.ndarray, env) -> Acting:
     return Acting(act)
 
 
-def _reachable(target: np.ndarray, pitch: float) -> np.ndarray:
-    """Joints for the target at the pitch, or at the nearest pitch toward level that reaches it."""
-    for tried in np.linspace(pitch, 0.0, 15):
+def _at_first_pitch(target: np.ndarray, pitches) -> np.ndarray | None:
+    """Joints putting the tool at `target` at the first of `pitches` that reaches it (None: none does)."""
+    for pitch in pitches:
         try:
-            return omx.inverse_kinematics(target, float(tried))
+            return omx.inverse_kinematics(target, float(pitch))
         except omx.UnreachableError:
             continue
-    raise omx.UnreachableError(f"no pitch between {pitch:.2f} and 0 reaches {np.round(target, 3).tolist()}")
+    return None
+
+
+def _reachable(target: np.ndarray, pitch: float) -> np.ndarray:
+    """Joints for the target at the pitch, or at the nearest pitch toward level that reaches it."""
+    q = _at_first_pitch(target, np.linspace(pitch, 0.0, 15))
+    if q is None:
+        raise omx.UnreachableError(f"no pitch between {pitch:.2f} and 0 reaches {np.round(target, 3).tolist()}")
+    return q
 
 
 def _operator(env, rng):
@@ -155,12 +163,7 @@ def _into_obstacle(env, rng):
 
 def _reaching(target: np.ndarray) -> np.ndarray | None:
     """Joints putting the tool at `target` with joint 1 facing it, at the first pitch that does (None: none)."""
-    for pitch in np.linspace(-1.2, 1.2, 13):
-        try:
-            return omx.inverse_kinematics(target, float(pitch))
-        except omx.UnreachableError:
-            continue
-    return None
+    return _at_first_pitch(target, np.linspace(-1.2, 1.2, 13))
 
 
 def scene_streams(policy: Path | None = None) -> list[Stream]:
