@@ -34,6 +34,11 @@ def random_scene(rng: np.random.Generator, lever_x: float, index: int = 0, acros
     return Workspace(tuple(placed), lever_x, f"random scene {index}")
 
 
+def random_rig_scene(rng: np.random.Generator, index: int = 0, across: int = 2) -> Workspace:
+    """A random scene about a lever placed at random on its rail (scene.LEVER_BASE_X_RANGE)."""
+    return random_scene(rng, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), index, across)
+
+
 def _random_obstacle(rng: np.random.Generator, name: str, home_tool: np.ndarray, lever: np.ndarray,
                      across: bool) -> Obstacle:
     shape = str(rng.choice(RANDOM_SHAPES))

@@ -264,12 +264,11 @@ def handover(poses: int = 20, seed: int = 0, agent: str = "auto", goal_range: tu
 def _reachable_scene(rng: np.random.Generator, folder: Path, index: int) -> Path:
     """A random cluttered scene in which the scripted expert, through the agent's filter, pulls the
     lever to a goal from home; written to folder/scene.toml."""
-    from models import scene
     from models.workspace import scene_toml
-    from sim.scenes import random_scene
+    from sim.scenes import random_rig_scene
 
     while True:
-        workspace = random_scene(rng, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), index, across=0)
+        workspace = random_rig_scene(rng, index, across=0)
         if _expert_reaches(workspace, int(rng.integers(2 ** 31))):
             folder.mkdir(parents=True, exist_ok=True)
             path = folder / "scene.toml"

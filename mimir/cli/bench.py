@@ -172,8 +172,7 @@ def _bench_scenes(args: argparse.Namespace) -> list | None:
     import numpy as np
 
     from mimir import scenes
-    from models import scene
-    from sim.scenes import random_scene
+    from sim.scenes import random_rig_scene
 
     if args.scene is not None and args.scenes is not None:
         raise InvalidValue("give --scene FILE or --scenes random:N, not both")
@@ -185,7 +184,7 @@ def _bench_scenes(args: argparse.Namespace) -> list | None:
     if kind != "random" or not count.isdigit() or not 1 <= int(count) <= 10_000:
         raise InvalidValue(f"--scenes {args.scenes!r} is not random:N with N from 1 to 10000")
     rng = np.random.default_rng(args.seed)
-    return [random_scene(rng, float(rng.uniform(*scene.LEVER_BASE_X_RANGE)), i) for i in range(int(count))]
+    return [random_rig_scene(rng, i) for i in range(int(count))]
 
 
 def _robustness(args: argparse.Namespace) -> int:

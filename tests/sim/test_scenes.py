@@ -32,3 +32,12 @@ def test_a_random_scene_is_clutter_clear_of_the_arm_at_home_and_of_the_lever_s_s
 def test_the_same_generator_draws_the_same_scene():
     first, second = (random_scene(np.random.default_rng(7), 0.25) for _ in range(2))
     assert first == second
+
+
+def test_a_rig_scene_stands_its_lever_on_the_rail_and_draws_as_its_generator_says():
+    from sim.scenes import random_rig_scene
+
+    first, again = (random_rig_scene(np.random.default_rng(3), 4) for _ in range(2))
+    low, high = scene.LEVER_BASE_X_RANGE
+    assert low <= first.lever_x <= high and first == again
+    assert random_rig_scene(np.random.default_rng(4), 4) != first
