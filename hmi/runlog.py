@@ -2,6 +2,8 @@
 topic per kind of record, which Foxglove opens as it is (File > Open local file). First one `/scene`
 record, the obstacles the run stood among (as their scene file has them); as the run ends one
 `/outcome` record, the lever's final angle, the goal and the task's verdict on them (models.task).
+`/scene3d` has the rig in Foxglove's SceneUpdate (hmi.scene3d): the obstacles first, then each tick
+the arm and the lever.
 
 The writer writes unchunked and uncompressed and flushes after every tick, so a killed process
 loses at most the tick it was writing; `read_log` reads a log with or without its footer and
@@ -30,9 +32,11 @@ from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from hmi import scene3d
 from hmi.loop import Tick
 from models import lever, omx, task
 from models.errors import InvalidValue
+from models.workspace import scene_from_table
 
 _NUMBER = {"type": ["number", "null"]}
 _VECTOR = {"type": ["array", "null"], "items": {"type": "number"}}
@@ -93,6 +97,8 @@ def tick_messages(tick: Tick, let_go: bool, estimate=None) -> dict[str, dict]:
                     "infeasible": report.infeasible},
         "/arm": {"q": tick.arm.q, "dq": tick.arm.dq, "gripper": tick.arm.gripper, "tool": tick.tool,
                  "pitch": omx.tool_pitch(tick.arm.q)},
+        scene3d.TOPIC: scene3d.rig_update(tick.arm.q, reading.position if reading else None,
+                                          reading.angle if reading else None, int(round(tick.time * 1e9))),
         "/lever": {"angle_measured": reading.angle if reading else None,
                    "position_measured": reading.position if reading else None,
                    "angle_estimated": estimate[0] if estimate else None,
@@ -122,10 +128,13 @@ def claim(path: str | Path):
     return os.fdopen(descriptor, "wb")
 
 
-def schemas() -> dict[str, dict]:
-    """Each topic's JSON schema, as the run log and the live view (hmi.live) declare it."""
-    return {topic: {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties}
+def schemas() -> dict[str, tuple[str, dict]]:
+    """Each topic's schema, (name, JSON schema), as the run log and the live view (hmi.live) declare it;
+    the 3D scene's is Foxglove's own, which its 3D panel draws."""
+    ours = {topic: (topic.strip("/").replace("/", "."),
+                    {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties})
             for topic, properties in {**TOPICS, SCENE_TOPIC: SCENE, OUTCOME_TOPIC: OUTCOME}.items()}
+    return {**ours, scene3d.TOPIC: (scene3d.SCHEMA_NAME, scene3d.SCHEMA)}
 
 
 class RunLog:
@@ -141,12 +150,13 @@ class RunLog:
         self._channels = {}
         with self._writing():
             self._writer.start(profile="", library="mimir")
-            for topic, schema in schemas().items():
-                schema_id = self._writer.register_schema(topic.strip("/").replace("/", "."), "jsonschema",
-                                                         json.dumps(schema).encode())
+            for topic, (name, schema) in schemas().items():
+                schema_id = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
                 self._channels[topic] = self._writer.register_channel(topic, "json", schema_id)
             self._sequence = 0
-            self._add(SCENE_TOPIC, {"lever_x": None, "obstacle": [], **(scene or {})}, 0)
+            scene = {"lever_x": None, "obstacle": [], **(scene or {})}
+            self._add(SCENE_TOPIC, scene, 0)
+            self._add(scene3d.TOPIC, scene3d.obstacles_update(scene_from_table(scene, "the run's scene")), 0)
 
     @contextlib.contextmanager
     def _writing(self):

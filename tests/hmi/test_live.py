@@ -28,7 +28,7 @@ def watch(port: int, topic: str, got: list, ready: threading.Event) -> None:
                 text = json.loads(frame)
                 if text.get("op") == "advertise":
                     channel = next(c for c in text["channels"] if c["topic"] == topic)
-                    assert json.loads(channel["schema"]) == schemas()[topic]  # the run log's own schema
+                    assert json.loads(channel["schema"]) == schemas()[topic][1]  # the run log's own schema
                     socket.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 3, "channelId": channel["id"]}]}))
                     ready.set()
             elif frame[0] == MESSAGE_DATA:

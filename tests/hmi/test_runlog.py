@@ -55,9 +55,18 @@ def expert_demo(tmp_path_factory):
 def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(expert_demo, tmp_path):
     demo, run_dir = expert_demo
     log = read_log(run_dir / "run.mcap")
-    assert set(log) == set(TOPICS) | {OUTCOME_TOPIC, SCENE_TOPIC}
+    from hmi import scene3d
+
+    assert set(log) == set(TOPICS) | {OUTCOME_TOPIC, SCENE_TOPIC, scene3d.TOPIC}
     assert log[SCENE_TOPIC] == [{"lever_x": None, "obstacle": []}]  # the rig as it is: no scene
     assert all(len(log[topic]) == demo["ticks"] for topic in TOPICS)
+    # the rig in 3D: no obstacles first, then each tick the arm through its five frames and the lever
+    obstacles, *ticks3d = log[scene3d.TOPIC]
+    assert obstacles["entities"] == [] and len(ticks3d) == demo["ticks"]
+    arm, lever_line = ticks3d[-1]["entities"]
+    assert arm["id"] == "arm" and len(arm["lines"][0]["points"]) == 5 and lever_line["id"] == "lever"
+    tool = arm["lines"][0]["points"][-1]
+    assert [tool[k] for k in "xyz"] == pytest.approx(log["/arm"][-1]["tool"], abs=0.05)
     assert log["/tick"][-1]["let_go"] is True
     [outcome] = log[OUTCOME_TOPIC]
     assert outcome["success"] and outcome["judged_on"] == "the simulator's true lever angle"

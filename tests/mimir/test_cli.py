@@ -74,6 +74,12 @@ def test_a_demo_among_obstacles_logs_and_reports_its_scene(tmp_path):
     [record] = read_log(tmp_path / "run.mcap")[SCENE_TOPIC]
     assert record["lever_x"] == 0.25 and [o["name"] for o in record["obstacle"]] == ["shelf", "tripod"]
     assert summary(load(tmp_path / "run.mcap"))["obstacles"] == ["shelf", "tripod"]
+    from hmi import scene3d
+
+    first = read_log(tmp_path / "run.mcap")[scene3d.TOPIC][0]  # the obstacles in Foxglove's 3D shapes, once
+    shelf, tripod = first["entities"]
+    assert (shelf["id"], len(shelf["cubes"]), tripod["id"], len(tripod["cylinders"])) == ("shelf", 1, "tripod", 1)
+    assert [shelf["cubes"][0]["size"][k] for k in "xyz"] == pytest.approx([0.16, 0.30, 0.02])
 
 
 @pytest.mark.parametrize("command", [["demo", "--lever-source", "vision"],  # rendering makes it last seconds
