@@ -12,6 +12,8 @@ one the arm got: as the safety filter let it through.
 from __future__ import annotations
 
 import json
+import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -24,11 +26,19 @@ TASK = "pull the lever to the goal angle"
 DATA_FILE = Path("data/chunk-000/file-000.parquet")
 EPISODES_FILE = Path("meta/episodes/chunk-000/file-000.parquet")
 ACTION_NAMES = ("gripper", "joint2", "joint3", "joint4")  # models.task's action: finger and joint increments
-VECTORS = {  # feature: names of its entries
+VECTORS = {  # feature: names of its entries, for LeverPull's episodes
     "observation.state": task.OBSERVATION_NAMES,
     "observation.goal": ("lever_goal",),
     "observation.lever_angle": ("lever_angle",),
     "action": ACTION_NAMES,
+    "next.reward": ("reward",),
+}
+# for a session's run log (hmi.runlog): the arm as it stood, the lever as read, the filtered command
+LOG_VECTORS = {
+    "observation.state": ("joint1", "joint2", "joint3", "joint4", "gripper", "lever_angle", "tool_x", "tool_y", "tool_z"),
+    "observation.goal": ("lever_goal",),
+    "observation.lever_angle": ("lever_angle",),
+    "action": ("joint1_step", "joint2_step", "joint3_step", "joint4_step", "gripper_target"),
     "next.reward": ("reward",),
 }
 SCALARS = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
@@ -38,26 +48,30 @@ SCALARS = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int
 class LeRobotDataset:
     """Episodes added one by one (`add`), the dataset written as a whole by `write`."""
 
-    def __init__(self, folder: Path, fps: float):
-        self.folder, self.fps = Path(folder), fps
-        self.frames: dict[str, list] = {name: [] for name in (*VECTORS, *SCALARS)}
+    def __init__(self, folder: Path, fps: float, vectors: dict[str, tuple[str, ...]] = VECTORS):
+        """`vectors`: each vector feature and the names of its entries."""
+        self.folder, self.fps, self.vectors = Path(folder), fps, vectors
+        self.frames: dict[str, list] = {name: [] for name in (*vectors, *SCALARS)}
         self.episodes: list[dict] = []
 
-    def add(self, observations: list[dict], actions: list[np.ndarray], rewards: list[float], success: bool) -> None:
-        """One episode: the observation before each action, the action applied, the reward after it."""
-        if not actions or not len(observations) == len(actions) == len(rewards):
-            raise ValueError("an episode is as many observations, actions and rewards, at least one of each")
+    def add(self, frames: list[dict], success: bool, timestamps: list[float] | None = None) -> None:
+        """One episode: a frame a step, each the vector features' values (the observation before the
+        action, the action applied, the reward after it); `timestamps` (s from its start) if not
+        one step a 1/fps."""
+        if not frames or any(set(frame) != set(self.vectors) for frame in frames):
+            raise ValueError(f"an episode is at least one frame, each of {sorted(self.vectors)}")
         start, episode = len(self.frames["index"]), len(self.episodes)
-        for step, (obs, action, reward) in enumerate(zip(observations, actions, rewards)):
-            values = {"observation.state": obs["observation"], "observation.goal": obs["desired_goal"],
-                      "observation.lever_angle": obs["achieved_goal"], "action": action, "next.reward": [reward],
-                      "timestamp": step / self.fps, "frame_index": step, "episode_index": episode,
-                      "index": start + step, "task_index": 0, "next.done": step == len(actions) - 1}
-            for name, value in values.items():
-                self.frames[name].append(np.asarray(value, dtype=np.float32).tolist() if name in VECTORS else value)
-        self.episodes.append({"episode_index": episode, "length": len(actions), "tasks": [TASK],
+        for step, frame in enumerate(frames):
+            for name, value in frame.items():
+                self.frames[name].append(np.asarray(value, dtype=np.float32).reshape(-1).tolist())
+            scalars = {"timestamp": step / self.fps if timestamps is None else timestamps[step], "frame_index": step,
+                       "episode_index": episode, "index": start + step, "task_index": 0,
+                       "next.done": step == len(frames) - 1}
+            for name, value in scalars.items():
+                self.frames[name].append(value)
+        self.episodes.append({"episode_index": episode, "length": len(frames), "tasks": [TASK],
                               "data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": start,
-                              "dataset_to_index": start + len(actions), "meta/episodes/chunk_index": 0,
+                              "dataset_to_index": start + len(frames), "meta/episodes/chunk_index": 0,
                               "meta/episodes/file_index": 0, "success": success})
 
     def write(self) -> Path:
@@ -69,7 +83,7 @@ class LeRobotDataset:
         for relative in (DATA_FILE, EPISODES_FILE):
             (self.folder / relative).parent.mkdir(parents=True, exist_ok=True)
         arrow_types = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}
-        columns = {name: pa.array(values, type=pa.list_(pa.float32(), len(VECTORS[name]))) if name in VECTORS
+        columns = {name: pa.array(values, type=pa.list_(pa.float32(), len(self.vectors[name]))) if name in self.vectors
                    else pa.array(values, type=arrow_types[SCALARS[name]]) for name, values in self.frames.items()}
         pq.write_table(pa.table(columns), self.folder / DATA_FILE)
         pq.write_table(pa.Table.from_pylist(self.episodes), self.folder / EPISODES_FILE)
@@ -81,7 +95,7 @@ class LeRobotDataset:
 
     def info(self) -> dict:
         features = {name: {"dtype": "float32", "shape": [len(names)], "names": list(names)}
-                    for name, names in VECTORS.items()}
+                    for name, names in self.vectors.items()}
         features.update({name: {"dtype": dtype, "shape": [1], "names": None} for name, dtype in SCALARS.items()})
         frames = len(self.frames["index"])
         return {"codebase_version": CODEBASE_VERSION, "robot_type": "openmanipulator_x", "total_episodes": len(self.episodes),
@@ -97,8 +111,12 @@ class LeRobotDataset:
             if name == "next.done":
                 continue
             array = np.asarray(values, dtype=float).reshape(len(values), -1)
-            found[name] = {"mean": array.mean(0).tolist(), "std": array.std(0).tolist(), "min": array.min(0).tolist(),
-                           "max": array.max(0).tolist(), "count": [len(values)]}
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():  # an entry never read (NaN) has no stats
+                warnings.simplefilter("ignore", RuntimeWarning)
+                stats = {"mean": np.nanmean(array, 0), "std": np.nanstd(array, 0), "min": np.nanmin(array, 0),
+                         "max": np.nanmax(array, 0)}
+            found[name] = {**{k: [None if math.isnan(v) else float(v) for v in column] for k, column in stats.items()},
+                           "count": [len(values)]}
         return found
 
 
@@ -124,16 +142,17 @@ def record(out: Path, episodes: int, agent: str = "expert", policy: Path | None 
         for episode in range(episodes):
             obs, info = env.reset(seed=seed + episode)
             actor.reset(obs)
-            observations, actions, rewards, done = [], [], [], False
+            frames, done = [], False
             while not done:
-                observations.append(obs)
+                before = obs
                 obs, reward, terminated, truncated, info = env.step(np.asarray(actor.act(obs), dtype=np.float32))
                 actor.applied(env.applied)
-                actions.append(env.applied.copy())
-                rewards.append(float(reward))
+                frames.append({"observation.state": before["observation"], "observation.goal": before["desired_goal"],
+                               "observation.lever_angle": before["achieved_goal"], "action": env.applied.copy(),
+                               "next.reward": reward})
                 done = terminated or truncated
             successes += bool(info["is_success"])
-            dataset.add(observations, actions, rewards, bool(info["is_success"]))
+            dataset.add(frames, bool(info["is_success"]))
             if progress:
                 progress(episode + 1)
     finally:
@@ -141,3 +160,29 @@ def record(out: Path, episodes: int, agent: str = "expert", policy: Path | None 
     dataset.write()
     return {"out": str(out), "episodes": episodes, "frames": len(dataset.frames["index"]), "successes": successes,
             "agent": agent}
+
+
+def export_logs(logs: list[Path], out: Path) -> dict:
+    """Run logs (hmi.runlog) as a LeRobot dataset in `out`, a log an episode (LOG_VECTORS): each tick
+    the arm and the lever as they stood, the filtered command the arm got, the goal, the reward."""
+    from hmi.runlog import OUTCOME_TOPIC, read_log
+
+    dataset = LeRobotDataset(out, round(1.0 / task.CONTROL_PERIOD), LOG_VECTORS)
+    for path in logs:
+        log = read_log(path)
+        ticks = list(zip(log["/tick"], log["/arm"], log["/lever"], log["/command/filtered"]))
+        if not ticks:
+            raise InvalidValue(f"{path} holds no tick: give run logs (run.mcap) of sessions that ran")
+        frames = [{"observation.state": [*arm["q"], arm["gripper"], _or_nan(lever["angle_measured"]), *arm["tool"]],
+                   "observation.goal": [tick["goal"]], "observation.lever_angle": [_or_nan(lever["angle_measured"])],
+                   "action": [*command["dq"], command["gripper"]], "next.reward": [_or_nan(tick["reward"])]}
+                  for tick, arm, lever, command in ticks]
+        began = ticks[0][0]["time"]
+        outcome = log.get(OUTCOME_TOPIC) or [{}]
+        dataset.add(frames, bool(outcome[-1].get("success", False)), [t["time"] - began for t, *_ in ticks])
+    dataset.write()
+    return {"out": str(out), "episodes": len(logs), "frames": len(dataset.frames["index"])}
+
+
+def _or_nan(value) -> float:
+    return math.nan if value is None else float(value)

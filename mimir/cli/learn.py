@@ -168,6 +168,19 @@ def _record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from mimir.datasets import export_logs
+
+    if args.out.exists() and any(args.out.iterdir()):
+        raise InvalidValue(f"{args.out} is not empty: give --out a new folder for the dataset")
+    for log in args.logs:
+        if not log.is_file():
+            raise InvalidValue(f"no run log {log}; give the run.mcap files of sessions")
+    figures = export_logs(args.logs, args.out)
+    print(f"wrote a LeRobot v3.0 dataset of {figures['episodes']} runs ({figures['frames']} frames) in {args.out}")
+    return 0
+
+
 def add_commands(commands) -> None:
     from models import AGENT_LEVER_SOURCES
 
@@ -184,6 +197,13 @@ def add_commands(commands) -> None:
     record_cmd.add_argument("--lever-source", choices=("measured", "estimated"), help="what the agent sees the lever by")
     record_cmd.add_argument("--seed", type=seed, default=0, help="episode i starts from seed + i")
     record_cmd.set_defaults(run=_record)
+
+    export_cmd = commands.add_parser("export", help="run logs in another format")
+    formats = export_cmd.add_subparsers(dest="format", required=True)
+    lerobot_cmd = formats.add_parser("lerobot", help="run logs as a LeRobot v3.0 dataset, a log an episode")
+    lerobot_cmd.add_argument("logs", nargs="+", type=path, help="run logs (run.mcap)")
+    lerobot_cmd.add_argument("--out", type=path, required=True, help="the dataset's folder (new, or empty)")
+    lerobot_cmd.set_defaults(run=_export)
 
     train_cmd = commands.add_parser("train", help="train DDPG + HER on a goal environment")
     add_training_options(train_cmd)

@@ -44,3 +44,26 @@ def test_record_refuses_a_folder_that_holds_something(tmp_path, capsys):
     (tmp_path / "old" / "file").write_text("x")
     assert main(["record", "--episodes", "1", "--out", str(tmp_path / "old")]) == 2
     assert "is not empty" in capsys.readouterr().err
+
+
+def test_run_logs_export_as_a_dataset_a_log_an_episode(tmp_path):
+    from hmi.runlog import read_log
+    from mimir.datasets import LOG_VECTORS
+    from mimir.session import SessionOptions, run_demo
+
+    logs = []
+    for seed in (0, 1):
+        run_demo(SessionOptions(agent="expert", seed=seed, run_dir=tmp_path / f"run{seed}"))
+        logs.append(tmp_path / f"run{seed}" / "run.mcap")
+    assert main(["export", "lerobot", *map(str, logs), "--out", str(tmp_path / "dataset")]) == 0
+    out = tmp_path / "dataset"
+    info = json.loads((out / "meta" / "info.json").read_text())
+    ticks = [len(read_log(log)["/tick"]) for log in logs]
+    assert info["total_episodes"] == 2 and info["total_frames"] == sum(ticks)
+    assert info["features"]["observation.state"]["names"] == list(LOG_VECTORS["observation.state"])
+    frames = pq.read_table(out / DATA_FILE).to_pydict()
+    first = read_log(logs[0])
+    assert np.allclose(frames["observation.state"][0][:4], first["/arm"][0]["q"], atol=1e-6)
+    assert np.allclose(frames["action"][5][:4], first["/command/filtered"][5]["dq"], atol=1e-6)
+    assert [e["success"] for e in pq.read_table(out / EPISODES_FILE).to_pylist()] == [True, True]
+    assert json.loads((out / "meta" / "stats.json").read_text())["observation.state"]["count"] == [sum(ticks)]
