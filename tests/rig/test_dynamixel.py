@@ -301,7 +301,12 @@ def test_a_stalled_joint_is_held_and_named_after_0_3_s_of_straining_and_a_free_m
             arm.state()
             time.sleep(0.02)
     assert STALL_TIME <= time.monotonic() - began < STALL_TIME + 0.7  # the cycles after 0.3 s of straining
-    held = [bus.servos[i].get(table.GOAL_POSITION, 4, signed=True) for i in (11, 12, 13, 14)]
-    assert held == [bus.servos[i].get(table.PRESENT_POSITION, 4, signed=True) for i in (11, 12, 13, 14)]
+    def held() -> bool:  # a sync write has no reply: the emulator may take it a moment after the driver sent it
+        return all(bus.servos[i].get(table.GOAL_POSITION, 4, signed=True) ==
+                   bus.servos[i].get(table.PRESENT_POSITION, 4, signed=True) for i in (11, 12, 13, 14))
+    deadline = time.monotonic() + 2.0
+    while not held() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert held()
     with pytest.raises(DynamixelError, match="stopped after a fault"):
         arm.move(start, 0.5)
