@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hmi import scene3d
 from models import Command, CommandSource, omx, task
 from safety.filter import SafetyFilter
 
@@ -39,6 +40,10 @@ class Goal:
     gripper: float | None
     arrive_by: float
     stamped: float | None  # the command's stamp (ROS time, s), for its latency to the arm
+
+
+def _json(message: dict) -> bytes:
+    return json.dumps({k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in message.items()}).encode()
 
 
 def check_trajectory(message) -> tuple[Goal | None, str | None]:
@@ -67,7 +72,9 @@ def check_trajectory(message) -> tuple[Goal | None, str | None]:
 class Bridge:
     """A rig (mimir.rigs.Rig) behind the filter, on a ROS 2 node; `tick()` is one control period."""
 
-    def __init__(self, rig, period: float = task.CONTROL_PERIOD, node_name: str = "mimir_bridge"):
+    def __init__(self, rig, period: float = task.CONTROL_PERIOD, node_name: str = "mimir_bridge", live=None):
+        """`live`: a live view (hmi.live.LiveView) the arm, the filter's report and the rig in 3D go to
+        as well, on the run log's topics."""
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from sensor_msgs.msg import JointState
@@ -86,6 +93,9 @@ class Bridge:
         self.lever_pub = self.node.create_publisher(Float64, LEVER_TOPIC, 10)
         self.safety_pub = self.node.create_publisher(String, SAFETY_TOPIC, 10)
         self.node.create_subscription(JointTrajectory, COMMAND_TOPIC, self._on_command, 10)
+        self.live = live
+        if live is not None:
+            live.log(scene3d.TOPIC, _json(scene3d.obstacles_update(rig.workspace)), 0)
         self.goal: Goal | None = None
         self.dropped: Counter = Counter()
         self.accepted = 0
@@ -142,9 +152,16 @@ class Bridge:
         if reading is not None:
             self.lever_pub.publish(self._messages["float"](data=float(reading.angle)))
         clearance = None if math.isinf(report.min_clearance) else report.min_clearance
-        self.safety_pub.publish(self._messages["string"](data=json.dumps(
-            {"intervened": report.intervened, "clearance_m": clearance, "closest_pair": report.closest_pair,
-             "backup": report.backup_used, "dropped": dict(self.dropped), "accepted": self.accepted})))
+        safety = {"intervened": report.intervened, "clearance_m": clearance, "closest_pair": report.closest_pair,
+                  "backup": report.backup_used, "dropped": dict(self.dropped), "accepted": self.accepted}
+        self.safety_pub.publish(self._messages["string"](data=json.dumps(safety)))
+        if self.live is not None:
+            stamp = int(round(self.rig.clock() * 1e9))
+            tool = omx.forward_kinematics(state.q)[:3, 3]
+            self.live.log("/arm", _json({"q": state.q, "dq": state.dq, "gripper": state.gripper, "tool": tool,
+                                         "pitch": omx.tool_pitch(state.q)}), stamp)
+            self.live.log(scene3d.TOPIC, _json(scene3d.rig_update(
+                state.q, reading.position if reading else None, reading.angle if reading else None, stamp)), stamp)
 
     def run(self, seconds: float | None = None) -> None:
         """Tick until `seconds` have passed (None: until Ctrl-C); the simulated rig kept to the wall
@@ -164,6 +181,8 @@ class Bridge:
         try:
             self.rig.arm.stop()
         finally:
+            if self.live is not None:
+                self.live.close()
             self.executor.remove_node(self.node)
             self.node.destroy_node()
             if rclpy.ok():

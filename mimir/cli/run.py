@@ -97,7 +97,7 @@ def _recover(args: argparse.Namespace) -> int:
 
 
 RIG_FIELDS = ("rig", "port", "baudrate", "lever_port", "lever_bind", "lever_allow", "key", "insecure", "lever_x",
-              "scene", "variation", "seed")  # the session options that choose and open a rig
+              "scene", "variation", "seed", "live")  # the session options that choose and open a rig (and --live)
 
 
 def _ros2_bridge(args: argparse.Namespace) -> int:
@@ -112,7 +112,14 @@ def _ros2_bridge(args: argparse.Namespace) -> int:
     options = dataclass_from(args, SessionOptions)
     rig = open_rig(options)
     try:
-        bridge = Bridge(rig)
+        live = None
+        if options.live is not None:
+            from hmi.live import LiveView
+            from hmi.runlog import schemas
+
+            live = LiveView({t: s for t, s in schemas().items() if t in ("/arm", "/scene3d")}, options.live)
+            print(f"live view: in Foxglove, open connection ws://127.0.0.1:{live.port}", flush=True)
+        bridge = Bridge(rig, live=live)
     except BaseException:
         rig.close()
         raise

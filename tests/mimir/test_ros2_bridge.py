@@ -100,3 +100,35 @@ def test_bench_ros2_sends_trajectories_to_a_bridge_of_its_own_and_every_one_is_t
     figures = json.loads(path.read_text())
     assert figures["sent"] > 10 and figures["taken"] == figures["sent"] and figures["dropped"] == "none"
     assert 0 < figures["latency_ms"]["p50"] <= figures["latency_ms"]["p99"]
+
+
+def test_with_a_live_view_the_bridge_streams_the_arm_and_the_rig_in_3d(tmp_path):
+    import sys
+    import threading
+    import time
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from foxglove_client import watch
+
+    from hmi.live import LiveView
+    from hmi.runlog import schemas
+
+    live = LiveView({t: s for t, s in schemas().items() if t in ("/arm", "/scene3d")}, 0)
+    made = Bridge(sim_rig(), live=live)
+    got, ready = [], threading.Event()
+    client = threading.Thread(target=watch, args=(live.port, "/scene3d", got, ready), daemon=True)
+    try:
+        client.start()
+        assert ready.wait(20)
+        time.sleep(0.5)
+        for _ in range(100):
+            made.tick()
+            time.sleep(0.01)
+            if len(got) >= 3:
+                break
+        client.join(20)
+    finally:
+        made.rig.close()
+        made.close()
+    assert len(got) == 3 and {e["id"] for e in got[-1][2]["entities"]} == {"arm", "lever"}
