@@ -155,6 +155,10 @@ def record(out: Path, episodes: int, agent: str = "expert", policy: Path | None 
             dataset.add(frames, bool(info["is_success"]))
             if progress:
                 progress(episode + 1)
+    except KeyboardInterrupt:  # Ctrl-C: the whole episodes recorded so far are kept
+        if dataset.episodes:
+            dataset.write()
+        raise
     finally:
         env.close()
     dataset.write()

@@ -67,3 +67,21 @@ def test_run_logs_export_as_a_dataset_a_log_an_episode(tmp_path):
     assert np.allclose(frames["action"][5][:4], first["/command/filtered"][5]["dq"], atol=1e-6)
     assert [e["success"] for e in pq.read_table(out / EPISODES_FILE).to_pylist()] == [True, True]
     assert json.loads((out / "meta" / "stats.json").read_text())["observation.state"]["count"] == [sum(ticks)]
+
+
+def test_a_recording_interrupted_keeps_the_episodes_it_finished(tmp_path, monkeypatch):
+    import pytest
+
+    import mimir.datasets
+
+    added = mimir.datasets.LeRobotDataset.add
+
+    def add_then_stop(self, frames, success, timestamps=None):
+        added(self, frames, success, timestamps)
+        if len(self.episodes) == 2:
+            raise KeyboardInterrupt  # Ctrl-C as the third episode begins
+    monkeypatch.setattr(mimir.datasets.LeRobotDataset, "add", add_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        record(tmp_path / "dataset", 5, "expert", env_kwargs={"max_episode_steps": 10})
+    info = json.loads((tmp_path / "dataset" / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 2 and info["total_frames"] == 20
