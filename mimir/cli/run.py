@@ -139,15 +139,6 @@ def _ros2_bridge(args: argparse.Namespace) -> int:
 
 
 def add_commands(commands) -> None:
-    ros2 = commands.add_parser("ros2", help="ROS 2: the safety filter for any ROS 2 command source")
-    ros2_parts = ros2.add_subparsers(dest="part", required=True)
-    bridge = ros2_parts.add_parser("bridge", help="/mimir/joint_command through the filter to the arm; "
-                                                  "/joint_states, /mimir/lever_angle, /mimir/safety back")
-    add_fields(bridge, SessionOptions, SESSION_HELP, SESSION_CHOICES,
-               skip=tuple(f for f in SessionOptions.__dataclass_fields__ if f not in RIG_FIELDS))
-    bridge.add_argument("--seconds", type=positive_float, help="stop after this long (default: at Ctrl-C)")
-    bridge.set_defaults(run=_ros2_bridge)
-
     demo = commands.add_parser("demo", help="the cooperation challenge on the simulated rig, scripted operator")
     add_fields(demo, SessionOptions, SESSION_HELP, SESSION_CHOICES)
     demo.add_argument("--json", type=path, help="write the summary here")
@@ -176,3 +167,12 @@ def add_commands(commands) -> None:
     recover_cmd.add_argument("--out", type=path, dest="recovered_log",
                              help="where to write it (default LOG.recovered.mcap)")
     recover_cmd.set_defaults(run=_recover)
+
+    ros2 = commands.add_parser("ros2", help="ROS 2: the safety filter for any ROS 2 command source")
+    ros2_parts = ros2.add_subparsers(dest="part", required=True)
+    bridge = ros2_parts.add_parser("bridge", help="/mimir/joint_command through the filter to the arm; "
+                                                  "/joint_states, /mimir/lever_angle, /mimir/safety back")
+    add_fields(bridge, SessionOptions, SESSION_HELP, SESSION_CHOICES,
+               skip=tuple(f for f in SessionOptions.__dataclass_fields__ if f not in RIG_FIELDS))
+    bridge.add_argument("--seconds", type=positive_float, help="stop after this long (default: at Ctrl-C)")
+    bridge.set_defaults(run=_ros2_bridge)
