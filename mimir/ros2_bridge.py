@@ -5,8 +5,9 @@ Publishes, every control period: `/joint_states` (sensor_msgs/JointState, `joint
 (std_msgs/String of JSON: intervened, clearance, closest pair, backup, dropped commands). Takes
 `/mimir/joint_command` (trajectory_msgs/JointTrajectory with those names, any order or a subset: the
 first point's positions are the target, its `time_from_start` the time to get there) and passes every
-step toward it through the safety filter before the arm. A command stamped more than MAX_AGE ago, or
-malformed (unknown or repeated names, a NaN, lengths that differ, no point), is dropped and counted;
+step toward it through the safety filter before the arm. A command stamped more than MAX_AGE ago (an
+unstamped one is taken as it arrives), or malformed (unknown or repeated names, a NaN, lengths that
+differ, no point, a time to get there outside 0-30 s), is dropped and counted;
 the arm holds until a good one comes. Needs the `ros2` extra (ROS 2 Kilted's rclpy as wheels).
 """
 
