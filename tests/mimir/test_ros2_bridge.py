@@ -2,18 +2,25 @@
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
-import rclpy  # noqa: E402  (the ros2 extra is in the test environment)
-from builtin_interfaces.msg import Duration  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import String  # noqa: E402
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
+import rclpy  # the ros2 extra is in the test environment
+from builtin_interfaces.msg import Duration
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from mimir.rigs import sim_rig
 from mimir.ros2_bridge import COMMAND_TOPIC, SAFETY_TOPIC, STATE_TOPIC, Bridge
 from models import omx
+
+# each test process on a ROS 2 domain of its own (read when a node starts), on this machine only: two
+# test workers' bridges and commanders would otherwise hear each other, and anything on the network
+_worker = os.environ.get("PYTEST_XDIST_WORKER", "")  # gw0, gw1, ... under pytest-xdist
+os.environ["ROS_DOMAIN_ID"] = str(20 + (int(_worker[2:]) + 1 if _worker else 0))
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 
 @pytest.fixture
