@@ -1,6 +1,7 @@
 """The rig as a Foxglove 3D scene: `foxglove.SceneUpdate` messages (JSON), which Foxglove's 3D panel
 draws with no setup, live (hmi.live) or from a run log. Each tick: the arm as a line through its joint
-frames and the lever as a line from its hinge to its tip; once, first: the obstacles, which stay.
+frames, the lever as a line from its hinge to its tip, and the safety filter's closest pair as a
+line between its points; once, first: the obstacles, which stay.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ SCHEMA_NAME = "foxglove.SceneUpdate"
 FRAME = "world"  # the arm's base frame
 LINE_STRIP = 0
 ARM_RGBA, LEVER_RGBA, OBSTACLE_RGBA = (0.2, 0.45, 0.85, 1.0), (0.85, 0.3, 0.2, 1.0), (0.62, 0.55, 0.47, 0.8)
+CLOSEST_RGBA = (1.0, 0.85, 0.1, 1.0)
 # enough of Foxglove's JSON schema of foxglove.SceneUpdate to say what the messages hold: Foxglove
 # knows the schema by its name
 SCHEMA = {"type": "object", "title": SCHEMA_NAME,
@@ -70,10 +72,13 @@ def _line(points, rgba, thickness: float) -> dict:
             "points": [_point(p) for p in points], "color": _color(rgba), "colors": [], "indices": []}
 
 
-def rig_update(q: np.ndarray, lever_hinge, lever_angle: float | None, stamp_ns: int) -> dict:
-    """The arm at joints `q` and the lever at `lever_angle` (None: unread) about its hinge."""
+def rig_update(q: np.ndarray, lever_hinge, lever_angle: float | None, stamp_ns: int, closest=None) -> dict:
+    """The arm at joints `q`, the lever at `lever_angle` (None: unread) about its hinge, and `closest`,
+    the safety filter's closest pair as its two points (None: no pair near), as a line between them."""
     arm = _entity("arm", stamp_ns, lines=[_line([f[:3, 3] for f in omx.joint_frames(q)], ARM_RGBA, 0.02)])
     entities = [arm]
+    if closest is not None:
+        entities.append(_entity("closest pair", stamp_ns, lines=[_line(closest, CLOSEST_RGBA, 0.003)]))
     if lever_angle is not None and lever_hinge is not None:
         hinge = np.asarray(lever_hinge, dtype=float)
         entities.append(_entity("lever", stamp_ns, lines=[_line([hinge, lever.handle_tip(hinge, lever_angle)],

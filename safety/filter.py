@@ -127,6 +127,7 @@ class SafetyReport:
     # more than the velocity limit (the command's duration stretched to suit), and the plan restarts
     outside_limits: bool = False
     outside_note: str | None = None  # which joints are out, by how much, and which way they come back
+    closest_points: tuple[np.ndarray, np.ndarray] | None = None  # the closest pair's points (world, m): arm's first
 
 
 class SafetyFilter:
@@ -209,7 +210,8 @@ class SafetyFilter:
         closest, pair = problem.closest
         report = SafetyReport(
             intervened=delta > 1e-6, delta_norm=delta, min_clearance=closest, closest_pair=pair,
-            solve_time=time.perf_counter() - began, backup_used=backup, infeasible=infeasible)
+            solve_time=time.perf_counter() - began, backup_used=backup, infeasible=infeasible,
+            closest_points=problem.closest_points)
         return Command(step, gripper, command.source, command.duration, self._setpoint.copy()), report
 
     def _back_inside(self, state: ArmState, command: Command, began: float) -> tuple[Command, SafetyReport]:
@@ -274,9 +276,11 @@ class SafetyFilter:
         # an arm held off its set point (by the lever it grips, a load) stands where the set point is not:
         # each pair keeps d_safe plus how much nearer the lag puts it, to first order, so the arm keeps it too
         floor = floor + np.maximum(clearances.gradient @ (q0 - measured), 0.0)
-        return _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
-                        self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
-                        clearances.gradient, _tool_constraints(q0, cfg), clearances.closest())
+        problem = _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
+                           self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
+                           clearances.gradient, _tool_constraints(q0, cfg), clearances.closest())
+        problem.closest_points = clearances.closest_points()
+        return problem
 
     def _solve(self, problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:
         """(the QP's offsets, solved)."""
@@ -464,6 +468,7 @@ class _Problem:
         cfg = layout.cfg
         self._layout = layout
         self.closest = closest
+        self.closest_points = None  # the closest pair's points (world), set by whoever measured the pairs
         self.change_bound = accel_bound
         self.lower, self.upper, self._pairs, self._tool_gradient, self.demands_recovery = kernels.plan_bounds(
             cfg.horizon, active, q0, measured, omx.LOWER, omx.UPPER, cfg.limit_margin, max_lag, step_bound, accel_bound,

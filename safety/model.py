@@ -51,6 +51,18 @@ class Clearances:
     witnesses: np.ndarray
     arm_first: np.ndarray
     geometry_in_body: np.ndarray
+    geometry_in_world: np.ndarray  # (G, 4, 4): every geometry's pose as the pairs were measured
+
+    def closest_points(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The closest pair's closest points (world, m): on the arm's geometry, then on what it faces."""
+        if not len(self.distance):
+            return None
+        i = int(np.argmin(self.distance))
+        first, second = ((self.arm_rows[i], self.faced_rows[i]) if self.arm_first[i]
+                         else (self.faced_rows[i], self.arm_rows[i]))
+        on_first = self.geometry_in_world[first] @ np.append(self.witnesses[i, 0], 1.0)
+        on_second = self.geometry_in_world[second] @ np.append(self.witnesses[i, 1], 1.0)
+        return (on_first[:3], on_second[:3]) if self.arm_first[i] else (on_second[:3], on_first[:3])
 
     @functools.cached_property
     def faced_points(self) -> np.ndarray:
@@ -285,7 +297,7 @@ class SafetyModel:
                 gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
         flip = self._slot[a] < 0  # name the arm geometry first
         return Clearances(np.where(flip, b, a), np.where(flip, a, b), distances, gradient, self._names, witnesses,
-                          ~flip, self._in_body)
+                          ~flip, self._in_body, poses)
 
     def _drake_pair(self, a: int, b: int) -> tuple[float, np.ndarray]:
         """Drake's signed distance and witnesses (as pair_distances gives them) of geometry rows a, b."""

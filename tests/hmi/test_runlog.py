@@ -6,6 +6,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
@@ -67,6 +68,14 @@ def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(expert_dem
     assert arm["id"] == "arm" and len(arm["lines"][0]["points"]) == 5 and lever_line["id"] == "lever"
     tool = arm["lines"][0]["points"][-1]
     assert [tool[k] for k in "xyz"] == pytest.approx(log["/arm"][-1]["tool"], abs=0.05)
+    # and the filter's closest pair, where one is near, as a line as long as its clearance
+    near = [(update, safety) for update, safety in zip(ticks3d, log["/safety"]) if safety["closest_points"]]
+    assert near
+    for update, safety in near[:20]:
+        [line] = next(e for e in update["entities"] if e["id"] == "closest pair")["lines"]
+        ends = np.array([[p[k] for k in "xyz"] for p in line["points"]])
+        if safety["min_clearance"] > 0:
+            assert np.linalg.norm(ends[0] - ends[1]) == pytest.approx(safety["min_clearance"], abs=1e-6)
     assert log["/tick"][-1]["let_go"] is True
     [outcome] = log[OUTCOME_TOPIC]
     assert outcome["success"] and outcome["judged_on"] == "the simulator's true lever angle"

@@ -267,3 +267,15 @@ def _least_over_box(distance, lower: np.ndarray, upper: np.ndarray, claim: float
         split[widest] = centre[widest]
         boxes.append((split, high))
     return least
+
+
+@pytest.mark.parametrize("q", [omx.HOME, np.array([0.3, -0.5, 0.9, 1.2])])
+def test_the_closest_pair_s_points_are_that_far_apart_the_first_on_the_arm(model, q):
+    model.set_configuration(q, omx.GRIPPER_RANGE[1], 0.0)
+    clearances = model.clearances()
+    on_arm, on_other = clearances.closest_points()
+    distance, (arm_geometry, other) = clearances.closest()
+    assert distance > 0 and np.linalg.norm(on_arm - on_other) == pytest.approx(distance, abs=1e-6)
+    if other in ("floor", "platform"):  # flat and level: the arm's point straight above the other's
+        assert on_arm[2] - on_other[2] == pytest.approx(distance, abs=1e-6)
+        assert on_arm[:2] == pytest.approx(on_other[:2], abs=1e-6)
