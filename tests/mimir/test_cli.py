@@ -149,7 +149,7 @@ def _mimir_on_a_small_disk(argv: list[str], room: int, cwd: Path):
 def test_a_full_disk_during_a_demo_is_one_line_and_the_log_reads_to_its_last_whole_tick(tmp_path):
     from hmi.runlog import read_log
 
-    result = _mimir_on_a_small_disk(["demo", "--run-dir", str(tmp_path / "run")], 300_000, tmp_path)
+    result = _mimir_on_a_small_disk(["demo", "--run-dir", str(tmp_path / "run")], 600_000, tmp_path)  # half a demo's log
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert result.stderr.count("\n") == 1 and "could not be written" in result.stderr
     assert len(read_log(tmp_path / "run" / "run.mcap")["/tick"]) > 100
