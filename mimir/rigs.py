@@ -70,16 +70,18 @@ def _as_told(reading: LeverReading, told_x: float, varied) -> LeverReading:
 
 
 class Pacer:
-    """Waits out the rest of each control period on the wall clock (a late tick is not made up)."""
+    """Waits out the rest of each control period on the wall clock: ticks a period apart however long
+    each one's work took, as long as it took less than a period; a late tick is not made up (the next
+    starts at once, and the periods count on from it)."""
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic):
-        self.clock = clock
+    def __init__(self, clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+        self.clock, self.sleep = clock, sleep
         self._next: float | None = None
 
     def __call__(self, period: float) -> None:
         now = self.clock()
-        self._next = now + period if self._next is None or self._next < now else self._next + period
-        time.sleep(max(0.0, self._next - now))
+        self._next = now + period if self._next is None else max(self._next + period, now)
+        self.sleep(self._next - now)
 
 
 class SilenceReport:

@@ -301,3 +301,49 @@ def _clear_at(scene_file: Path, q: np.ndarray) -> bool:
     clearances = model.clearances()
     return all(d >= SafetyConfig().d_safe for d, (_, faced) in zip(clearances.distance, clearances.pairs)
                if faced.startswith("obstacle_"))
+
+
+def command_intervals(seconds: float = 5.0, tracker_ms: float = 80.0, run_dir: Path | None = None) -> dict:
+    """The wall-clock interval between the arm's commands in a session on the simulated rig kept to
+    the wall clock, its operator camera a stand-in whose frame and tracking take `tracker_ms` (a
+    slowed MediaPipe): read in the tick, as before, and in a thread of its own (hmi.latest), as a live
+    camera is now. p50, p99 and max of each, in ms, against the control period."""
+    from hmi.latest import LatestFrame
+    from hmi.loop import HandFrame
+    from mimir.rigs import Pacer
+
+    figures = {"seconds": seconds, "tracker_ms": tracker_ms}
+    for way in ("in the tick", "in a thread"):
+        folder = (run_dir or default_run_dir("bench-intervals")) / way.replace(" ", "-")
+        with Session(SessionOptions(agent="expert", run_dir=folder), "bench-intervals") as session:
+            period = session.loop.settings.period
+
+            def camera():
+                time.sleep(tracker_ms / 1000.0)  # the camera's frame and the hand tracker
+                return HandFrame(None, session.rig.clock(), *CAMERA_SIZE)
+            source = LatestFrame(camera) if way == "in a thread" else camera
+            pace, stamps = Pacer(), []
+            try:
+                began = time.monotonic()
+                while time.monotonic() - began < seconds:
+                    session.tick(source())
+                    stamps.append(time.perf_counter())
+                    pace(period)
+            finally:
+                if isinstance(source, LatestFrame):
+                    source.close()
+        intervals = np.diff(stamps) * 1e3
+        figures[way] = {"ticks": len(stamps), "p50": float(np.percentile(intervals, 50)),
+                        "p99": float(np.percentile(intervals, 99)), "max": float(intervals.max())}
+    figures["period_ms"] = period * 1e3
+    return figures
+
+
+def format_intervals(figures: dict) -> str:
+    lines = [f"interval between arm commands, the camera and tracker taking {figures['tracker_ms']:g} ms a frame "
+             f"(period {figures['period_ms']:g} ms):"]
+    for way in ("in the tick", "in a thread"):
+        m = figures[way]
+        lines.append(f"  camera {way:<12} p50 {m['p50']:6.1f} ms  p99 {m['p99']:6.1f} ms  max {m['max']:6.1f} ms  "
+                     f"({m['ticks']} ticks)")
+    return "\n".join(lines)

@@ -30,6 +30,13 @@ def _hmi(args: argparse.Namespace) -> int:
 
     if args.landmarks is not None:
         return _hand_model(args)
+    if args.intervals is not None:
+        from mimir.bench.hmi import command_intervals, format_intervals
+
+        figures = command_intervals(args.intervals, args.tracker_ms, args.run_dir)
+        print(format_intervals(figures))
+        write_json(args.json, figures)
+        return 0
     if args.photos is not None:
         from mimir.bench.hmi import photo_tracking
 
@@ -263,6 +270,11 @@ def add_commands(commands) -> None:
     hmi.add_argument("--landmarks", type=path, metavar="FILE",
                      help="instead: finger states and gestures on a landmark file (a JSON list as "
                           "shared/testdata/real_hands/landmarks.json), by the world and the image rule")
+    hmi.add_argument("--intervals", type=positive_float, metavar="SECONDS",
+                     help="instead: the interval between arm commands on the wall clock for SECONDS, the camera "
+                          "read in the tick and in a thread of its own")
+    hmi.add_argument("--tracker-ms", type=positive_float, default=80.0,
+                     help="with --intervals: how long the camera's frame and its tracking take")
     hmi.add_argument("--photos", type=path, metavar="FOLDER",
                      help="instead: hands found in a folder of photos, as stills and as one video stream")
     hmi.set_defaults(run=_hmi)

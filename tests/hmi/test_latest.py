@@ -58,3 +58,17 @@ def test_a_camera_that_never_gives_a_frame_is_one_clear_error():
             latest()
     finally:
         latest._stop.set()
+
+
+def test_bench_hmi_intervals_times_the_arm_s_commands_with_the_camera_in_the_tick_and_in_a_thread(tmp_path):
+    import json
+
+    from mimir.cli import main
+
+    path = tmp_path / "intervals.json"
+    assert main(["bench", "hmi", "--intervals", "1", "--tracker-ms", "80", "--run-dir", str(tmp_path / "runs"),
+                 "--json", str(path)]) == 0
+    figures = json.loads(path.read_text())
+    ticked, threaded = figures["in the tick"], figures["in a thread"]
+    assert ticked["p50"] >= 80.0  # each tick waited for the camera
+    assert threaded["p50"] < 80.0 and threaded["ticks"] > ticked["ticks"]  # none did

@@ -109,3 +109,22 @@ def test_a_bus_too_slow_for_the_control_period_stops_the_session_in_one_line_nam
         assert not (tmp_path / "run" / "run.mcap").exists()
     finally:
         slow.close()
+
+
+def test_the_pacer_keeps_ticks_a_period_apart_whatever_their_work_and_does_not_make_up_a_late_one():
+    from mimir.rigs import Pacer
+
+    now, sleeps = [0.0], []
+
+    def sleep(seconds):
+        sleeps.append(round(seconds, 6))
+        now[0] += seconds
+    pace = Pacer(clock=lambda: now[0], sleep=sleep)
+    ends = []
+    for work in (0.002, 0.010, 0.003, 0.080, 0.004, 0.001):  # s of each tick's work; the fourth is late
+        now[0] += work
+        pace(0.05)
+        ends.append(round(now[0], 6))
+    # on the grid 0.052, 0.102, 0.152; the late tick ends at 0.232 with no wait, and the grid goes on from it
+    assert ends == [0.052, 0.102, 0.152, 0.232, 0.282, 0.332]
+    assert sleeps[3] == 0.0
