@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from hmi.loop import state_name, visited
-from hmi.runlog import OUTCOME_TOPIC, SCENE_TOPIC, TOPICS, read_log
+from hmi.runlog import OUTCOME_TOPIC, RIG_TOPIC, SCENE_TOPIC, TOPICS, read_log
 from models import omx, task
 from models.errors import InvalidValue
 from models.workspace import EMPTY, Obstacle, Workspace, scene_from_table
@@ -51,8 +51,10 @@ def load(path: Path) -> dict:
     outcome = log.get(OUTCOME_TOPIC, [])
     if outcome and not (isinstance(outcome[-1], dict) and set(OUTCOME_FIELDS) <= set(outcome[-1])):
         raise InvalidValue(f"{path} is not a mimir run log: its {OUTCOME_TOPIC} record lacks {', '.join(OUTCOME_FIELDS)}")
+    rig = log.get(RIG_TOPIC, [])  # a log written before rigs varied has none
     return {**{topic: log[topic][:ticks] for topic in TOPICS}, OUTCOME_TOPIC: outcome[-1:],
-            SCENE_TOPIC: _workspace(log.get(SCENE_TOPIC, []), path)}
+            SCENE_TOPIC: _workspace(log.get(SCENE_TOPIC, []), path),
+            RIG_TOPIC: rig[0].get("variation") if rig and isinstance(rig[0], dict) else None}
 
 
 def _workspace(records: list, path: Path) -> Workspace:
@@ -98,6 +100,7 @@ def summary(log: dict) -> dict:
         "backup_used": int(sum(s["backup_used"] for s in safety)),
         "min_clearance_m": round(float(np.nanmin(clearance)), 4) if np.any(np.isfinite(clearance)) else None,
         "obstacles": [o.name for o in log[SCENE_TOPIC].obstacles],
+        "rig_variation": log[RIG_TOPIC],
         "ticks": len(ticks),
         "duration_s": round(ticks[-1]["time"] - ticks[0]["time"] + task.CONTROL_PERIOD, 2),
         "filter_ms_p50": round(float(np.nanpercentile(solve_ms, 50)), 3),

@@ -3,7 +3,7 @@ topic per kind of record, which Foxglove opens as it is (File > Open local file)
 record, the obstacles the run stood among (as their scene file has them); as the run ends one
 `/outcome` record, the lever's final angle, the goal and the task's verdict on them (models.task).
 `/scene3d` has the rig in Foxglove's SceneUpdate (hmi.scene3d): the obstacles first, then each tick
-the arm and the lever.
+the arm and the lever. `/rig` says once how a simulated rig differed from the model (sim.variation).
 
 The writer writes unchunked and uncompressed and flushes after every tick, so a killed process
 loses at most the tick it was writing; `read_log` reads a log with or without its footer and
@@ -58,6 +58,8 @@ TOPICS = {
 }
 SCENE_TOPIC = "/scene"  # once, first: the obstacles the run stood among, as their scene file has them
 SCENE = {"lever_x": _NUMBER, "obstacle": {"type": "array", "items": {"type": "object"}}}
+RIG_TOPIC = "/rig"  # once, first: how a simulated rig differed from the model (sim.variation), if it did
+RIG = {"variation": {"type": ["object", "null"]}}
 OUTCOME_TOPIC = "/outcome"
 OUTCOME = {"time": _NUMBER, "final_angle": _NUMBER, "judged_on": _TEXT, "goal": _NUMBER, "success": _FLAG,
            "agent": _TEXT}
@@ -135,15 +137,15 @@ def schemas() -> dict[str, tuple[str, dict]]:
     the 3D scene's is Foxglove's own, which its 3D panel draws."""
     ours = {topic: (topic.strip("/").replace("/", "."),
                     {"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": properties})
-            for topic, properties in {**TOPICS, SCENE_TOPIC: SCENE, OUTCOME_TOPIC: OUTCOME}.items()}
+            for topic, properties in {**TOPICS, SCENE_TOPIC: SCENE, RIG_TOPIC: RIG, OUTCOME_TOPIC: OUTCOME}.items()}
     return {**ours, scene3d.TOPIC: (scene3d.SCHEMA_NAME, scene3d.SCHEMA)}
 
 
 class RunLog:
-    def __init__(self, path: str | Path, scene: dict | None = None, file=None, live=None):
+    def __init__(self, path: str | Path, scene: dict | None = None, file=None, live=None, variation: dict | None = None):
         """`scene`: the workspace's obstacles (models.workspace.Workspace.table), written first;
         `file`: the log's file if it was claimed already; `live`: a live view (hmi.live.LiveView)
-        every record goes to as well."""
+        every record goes to as well; `variation`: how the simulated rig varied (DrawnRig.table())."""
         self.path = Path(path)
         self._file = file or claim(self.path)
         self.live = live
@@ -158,6 +160,7 @@ class RunLog:
             self._sequence = 0
             scene = {"lever_x": None, "obstacle": [], **(scene or {})}
             self._add(SCENE_TOPIC, scene, 0)
+            self._add(RIG_TOPIC, {"variation": variation}, 0)
             self._add(scene3d.TOPIC, scene3d.obstacles_update(scene_from_table(scene, "the run's scene")), 0)
 
     @contextlib.contextmanager

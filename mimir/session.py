@@ -144,7 +144,8 @@ class Session:
         try:
             self.loop, self.agent_name = build_loop(self.rig, options.agent, options.policy)
             self.loop.set_goal(math.radians(options.goal_deg))
-            self.log = RunLog(self.log_path, self.rig.workspace.table(), log_file, self._live(options.live))
+            self.log = RunLog(self.log_path, self.rig.workspace.table(), log_file, self._live(options.live),
+                              None if self.rig.varied is None else self.rig.varied.table())
         except BaseException:
             self._give_up(log_file)
             self.rig.close()
@@ -222,7 +223,6 @@ class Session:
         figures = summary(load(self.log_path))
         figures["wall_time_s"] = round(time.perf_counter() - self.began, 2)
         figures["run_log"] = str(self.log_path)
-        figures["rig_variation"] = None if self.rig.varied is None else self.rig.varied.table()
         return figures
 
 

@@ -58,7 +58,7 @@ def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(expert_dem
     log = read_log(run_dir / "run.mcap")
     from hmi import scene3d
 
-    assert set(log) == set(TOPICS) | {OUTCOME_TOPIC, SCENE_TOPIC, scene3d.TOPIC}
+    assert set(log) == set(TOPICS) | {OUTCOME_TOPIC, SCENE_TOPIC, scene3d.TOPIC, "/rig"}
     assert log[SCENE_TOPIC] == [{"lever_x": None, "obstacle": []}]  # the rig as it is: no scene
     assert all(len(log[topic]) == demo["ticks"] for topic in TOPICS)
     # the rig in 3D: no obstacles first, then each tick the arm through its five frames and the lever
@@ -87,10 +87,9 @@ def test_a_demo_run_logs_every_tick_and_the_report_draws_every_figure(expert_dem
         assert figure.read_bytes()[:4] == b"\x89PNG" and figure.stat().st_size > 10_000
         assert name in page.read_text()
     facts = json.loads((tmp_path / "report" / "summary.json").read_text())
-    # one summary: the demo's is the report's of the same log, plus the time it took, where the log is
-    # and how the simulated rig varied (none here)
-    assert facts == {k: v for k, v in demo.items() if k not in ("wall_time_s", "run_log", "rig_variation")}
-    assert demo["rig_variation"] is None
+    # one summary: the demo's is the report's of the same log, plus the time it took and where the log is
+    assert facts == {k: v for k, v in demo.items() if k not in ("wall_time_s", "run_log")}
+    assert facts["rig_variation"] is None  # the model's rig
     assert facts["success"] and facts["final_angle_deg"] == round(math.degrees(outcome["final_angle"]), 2)
 
 

@@ -159,6 +159,8 @@ def test_a_demo_on_a_varied_rig_says_how_it_varied_and_its_arm_gets_commands_lat
         rig.close()
     summary = run_demo(options)
     assert summary["rig_variation"] == drawn.table() and summary["collision_ticks"] == 0
+    [record] = read_log(tmp_path / "run" / "run.mcap")["/rig"]  # the log says how its rig varied
+    assert record == {"variation": drawn.table()}
 
 
 def test_the_real_arm_is_not_varied():
