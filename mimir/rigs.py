@@ -42,13 +42,15 @@ def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASUR
     from sim.variation import DelayedArm
 
     told_x = float(scene.lever_base_position()[0] if lever_x is None else lever_x)
-    true_x = told_x if varied is None else float(np.clip(told_x + varied.hinge_offset, *scene.LEVER_BASE_X_RANGE))
+    true_x = told_x if varied is None else varied.lever_x(told_x)
     arm = SimArm(lever_base_x=true_x, workspace=workspace)
     if varied is not None:
         arm.vary(varied)
     arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], 0.0)
     arm.advance(RESET_REST)
-    read_lever = lambda: _as_told(arm.lever_reading(LeverSource.MEASURED), told_x, varied)  # noqa: E731
+    read_lever = lambda: arm.lever_reading(LeverSource.MEASURED)  # noqa: E731
+    if varied is not None:
+        read_lever = lambda: varied.as_told(arm.lever_reading(LeverSource.MEASURED), told_x)  # noqa: E731
     if lever_source == LeverSource.VISION.value:
         from mimir.sim_vision import LeverCameraLever
 
@@ -58,15 +60,6 @@ def sim_rig(lever_x: float | None = None, lever_source: str = LeverSource.MEASUR
     return Rig(commanded, read_lever, lambda: arm.time, arm.advance,
                told_x, lambda: arm.render(scene.OPERATOR_CAMERA, 320, 240), arm.close, simulated=arm,
                workspace=workspace, varied=varied)
-
-
-def _as_told(reading: LeverReading, told_x: float, varied) -> LeverReading:
-    """The potentiometer of a varied rig: off by its offset, the hinge where it is said to stand."""
-    if varied is None:
-        return reading
-    position = np.array(reading.position, dtype=float)
-    position[0] = told_x
-    return replace(reading, angle=reading.angle + varied.pot_offset, position=position)
 
 
 class Pacer:

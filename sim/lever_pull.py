@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
@@ -271,9 +271,7 @@ class LeverPullEnv(gym.Env):
         if rig is not None or self.rig is not None:
             self.arm.vary(rig or DrawnRig.nominal())
         self.rig, self._told_x = rig, told_x
-        if rig is None:
-            return told_x
-        return float(np.clip(told_x + rig.hinge_offset, *scene.LEVER_BASE_X_RANGE))
+        return told_x if rig is None else rig.lever_x(told_x)
 
     def _latency(self) -> int:
         return self.rig.latency_steps if self.rig is not None else 0
@@ -282,9 +280,7 @@ class LeverPullEnv(gym.Env):
         """The potentiometer on a varied rig: read off by its offset, the hinge where it is said to stand."""
         if self.rig is None or reading.source is not LeverSource.MEASURED:
             return reading
-        position = np.array(reading.position, dtype=float)
-        position[0] = self._told_x
-        return replace(reading, angle=reading.angle + self.rig.pot_offset, position=position)
+        return self.rig.as_told(reading, self._told_x)
 
     def _stand_among(self, workspace: Workspace) -> None:
         """A simulated rig with these obstacles in place of the one before (a few ms to build)."""

@@ -13,6 +13,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from models import LeverReading, scene
 from models.errors import InvalidValue, check_fields
 
 MAX_SCALE = 10.0  # a factor of more than this on a physical constant is a typo, not a rig
@@ -91,6 +92,16 @@ class DrawnRig:
     latency_steps: int
     hinge_offset: float
     pot_offset: float
+
+    def lever_x(self, told_x: float) -> float:
+        """Where the lever's hinge stands on this rig when it is said to stand at `told_x` (on its rail)."""
+        return float(np.clip(told_x + self.hinge_offset, *scene.LEVER_BASE_X_RANGE))
+
+    def as_told(self, reading: LeverReading, told_x: float) -> LeverReading:
+        """The potentiometer's reading on this rig: off by its offset, the hinge where it is said to stand."""
+        position = np.array(reading.position, dtype=float)
+        position[0] = told_x
+        return replace(reading, angle=reading.angle + self.pot_offset, position=position)
 
     @classmethod
     def nominal(cls) -> "DrawnRig":
