@@ -34,7 +34,7 @@ from mcap.writer import CompressionType, Writer
 
 from hmi import scene3d
 from hmi.loop import Tick
-from models import lever, omx, task
+from models import ArmState, lever, omx, task
 from models.errors import InvalidValue
 from models.workspace import scene_from_table
 
@@ -98,8 +98,7 @@ def tick_messages(tick: Tick, let_go: bool, estimate=None) -> dict[str, dict]:
                     "min_clearance": report.min_clearance, "closest_pair": report.closest_pair,
                     "solve_time": report.solve_time, "backup_used": report.backup_used,
                     "infeasible": report.infeasible, "closest_points": report.closest_points},
-        "/arm": {"q": tick.arm.q, "dq": tick.arm.dq, "gripper": tick.arm.gripper, "tool": tick.tool,
-                 "pitch": omx.tool_pitch(tick.arm.q)},
+        "/arm": arm_message(tick.arm, tick.tool),
         scene3d.TOPIC: scene3d.rig_update(tick.arm.q, reading.position if reading else None,
                                           reading.angle if reading else None, int(round(tick.time * 1e9)),
                                           report.closest_points),
@@ -110,6 +109,16 @@ def tick_messages(tick: Tick, let_go: bool, estimate=None) -> dict[str, dict]:
                    "tip": lever.handle_tip(reading.position, reading.angle) if reading else None,
                    "age": reading.age(tick.time) if reading else None},
     }
+
+
+def arm_message(arm: ArmState, tool: np.ndarray) -> dict:
+    """The /arm record of the arm's state, `tool` its tool point (world)."""
+    return {"q": arm.q, "dq": arm.dq, "gripper": arm.gripper, "tool": tool, "pitch": omx.tool_pitch(arm.q)}
+
+
+def encode(message: dict) -> bytes:
+    """A record as its JSON, as the run log and the live view carry it."""
+    return json.dumps({k: _plain(v) for k, v in message.items()}, allow_nan=False).encode()
 
 
 def claim(path: str | Path):
@@ -195,7 +204,7 @@ class RunLog:
         return outcome
 
     def _add(self, topic: str, message: dict, stamp: int) -> None:
-        data = json.dumps({k: _plain(v) for k, v in message.items()}, allow_nan=False).encode()
+        data = encode(message)
         self._writer.add_message(self._channels[topic], stamp, data, stamp, self._sequence)
         if self.live is not None:
             self.live.log(topic, data, stamp)

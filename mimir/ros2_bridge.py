@@ -22,12 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from hmi import scene3d
+from hmi.runlog import arm_message, encode
 from models import Command, CommandSource, omx, task
 from safety.filter import SafetyFilter
 
 JOINT_NAMES = ("joint1", "joint2", "joint3", "joint4")
 GRIPPER_NAME = "gripper"
 MAX_AGE = 0.2  # s: a command stamped longer ago than this is stale
+LIVE_TOPICS = ("/arm", scene3d.TOPIC)  # what the bridge streams to a live view: the arm, the rig in 3D
 CALLBACKS_A_TICK = 10  # messages taken a control period, at most (the subscription keeps 10)
 COMMAND_TOPIC, STATE_TOPIC, LEVER_TOPIC, SAFETY_TOPIC = ("/mimir/joint_command", "/joint_states",
                                                          "/mimir/lever_angle", "/mimir/safety")
@@ -41,10 +43,6 @@ class Goal:
     gripper: float | None
     arrive_by: float
     stamped: float | None  # the command's stamp (ROS time, s), for its latency to the arm
-
-
-def _json(message: dict) -> bytes:
-    return json.dumps({k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in message.items()}).encode()
 
 
 def check_trajectory(message) -> tuple[Goal | None, str | None]:
@@ -96,7 +94,7 @@ class Bridge:
         self.node.create_subscription(JointTrajectory, COMMAND_TOPIC, self._on_command, 10)
         self.live = live
         if live is not None:
-            live.log(scene3d.TOPIC, _json(scene3d.obstacles_update(rig.workspace)), 0)
+            live.log(scene3d.TOPIC, encode(scene3d.obstacles_update(rig.workspace)), 0)
         self.goal: Goal | None = None
         self.dropped: Counter = Counter()
         self.accepted = 0
@@ -158,10 +156,8 @@ class Bridge:
         self.safety_pub.publish(self._messages["string"](data=json.dumps(safety)))
         if self.live is not None:
             stamp = int(round(self.rig.clock() * 1e9))
-            tool = omx.forward_kinematics(state.q)[:3, 3]
-            self.live.log("/arm", _json({"q": state.q, "dq": state.dq, "gripper": state.gripper, "tool": tool,
-                                         "pitch": omx.tool_pitch(state.q)}), stamp)
-            self.live.log(scene3d.TOPIC, _json(scene3d.rig_update(
+            self.live.log("/arm", encode(arm_message(state, omx.forward_kinematics(state.q)[:3, 3])), stamp)
+            self.live.log(scene3d.TOPIC, encode(scene3d.rig_update(
                 state.q, reading.position if reading else None, reading.angle if reading else None, stamp)), stamp)
 
     def run(self, seconds: float | None = None) -> None:

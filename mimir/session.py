@@ -109,6 +109,18 @@ def build_loop(rig: Rig, agent: str = "auto", policy: Path | None = None) -> tup
     return loop, agent_name
 
 
+def live_view(port: int | None, topics: tuple[str, ...] | None = None):
+    """A live view on `port` (hmi.live) of the run log's topics, or of `topics` only; None without a port."""
+    if port is None:
+        return None
+    from hmi.live import LiveView
+    from hmi.runlog import schemas
+
+    view = LiveView({t: s for t, s in schemas().items() if topics is None or t in topics}, port)
+    print(f"live view: in Foxglove, open connection ws://127.0.0.1:{view.port}", flush=True)
+    return view
+
+
 def default_run_dir(kind: str) -> Path:
     """runs/KIND-DATE-TIME, made here so that it is this run's alone: a second run in the same
     second gets KIND-DATE-TIME-2, and so on."""
@@ -144,24 +156,12 @@ class Session:
         try:
             self.loop, self.agent_name = build_loop(self.rig, options.agent, options.policy)
             self.loop.set_goal(math.radians(options.goal_deg))
-            self.log = RunLog(self.log_path, self.rig.workspace.table(), log_file, self._live(options.live),
+            self.log = RunLog(self.log_path, self.rig.workspace.table(), log_file, live_view(options.live),
                               None if self.rig.varied is None else self.rig.varied.table())
         except BaseException:
             self._give_up(log_file)
             self.rig.close()
             raise
-
-    @staticmethod
-    def _live(port: int | None):
-        """The live view the options ask for, or None."""
-        if port is None:
-            return None
-        from hmi.live import LiveView
-        from hmi.runlog import schemas
-
-        view = LiveView(schemas(), port)
-        print(f"live view: in Foxglove, open connection ws://127.0.0.1:{view.port}", flush=True)
-        return view
 
     def _give_up(self, log_file) -> None:
         """A session that did not start leaves no log: the file it claimed is still empty."""

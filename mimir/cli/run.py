@@ -107,19 +107,13 @@ def _ros2_bridge(args: argparse.Namespace) -> int:
         raise InvalidValue("mimir ros2 bridge needs ROS 2's rclpy: install the ros2 extra "
                            "(pip install -e '.[ros2]')") from None
     from mimir.rigs import open_rig
-    from mimir.ros2_bridge import COMMAND_TOPIC, Bridge
+    from mimir.ros2_bridge import COMMAND_TOPIC, LIVE_TOPICS, Bridge
+    from mimir.session import live_view
 
     options = dataclass_from(args, SessionOptions)
     rig = open_rig(options)
     try:
-        live = None
-        if options.live is not None:
-            from hmi.live import LiveView
-            from hmi.runlog import schemas
-
-            live = LiveView({t: s for t, s in schemas().items() if t in ("/arm", "/scene3d")}, options.live)
-            print(f"live view: in Foxglove, open connection ws://127.0.0.1:{live.port}", flush=True)
-        bridge = Bridge(rig, live=live)
+        bridge = Bridge(rig, live=live_view(options.live, LIVE_TOPICS))
     except BaseException:
         rig.close()
         raise

@@ -118,10 +118,10 @@ def test_with_a_live_view_the_bridge_streams_the_arm_and_the_rig_in_3d(tmp_path)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from foxglove_client import watch
 
-    from hmi.live import LiveView
-    from hmi.runlog import schemas
+    from mimir.ros2_bridge import LIVE_TOPICS
+    from mimir.session import live_view
 
-    live = LiveView({t: s for t, s in schemas().items() if t in ("/arm", "/scene3d")}, 0)
+    live = live_view(0, LIVE_TOPICS)
     made = Bridge(sim_rig(), live=live)
     got, ready = [], threading.Event()
     client = threading.Thread(target=watch, args=(live.port, "/scene3d", got, ready), daemon=True)
