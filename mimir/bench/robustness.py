@@ -7,7 +7,6 @@ episodes, the arm's closest approach to anything it may not touch, and the filte
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Callable
 
@@ -16,8 +15,8 @@ import numpy as np
 from agent.episodes import import_env_module, in_processes
 from agent.evaluation import policy_env
 from agent.policy import Policy, wilson_interval
+from mimir.bench.safety import measure_episode
 from mimir.recipe import ENV_MODULE
-from safety.model import SafetyModel
 from sim.variation import WIDE, DrawnRig, RigVariation
 
 NOMINAL = "nominal"
@@ -57,33 +56,10 @@ def summarise(records: list[dict]) -> dict:
 def _episodes(policy: Policy, overrides: dict, rig: DrawnRig | None, seeds: range) -> list[dict]:
     """Each episode of these seeds on `rig` (None: the env draws one), in a process of its own."""
     env = policy_env(policy, overrides)
-    records = []
     try:
-        for seed in seeds:
-            records.append(_episode(env, policy, seed, rig))
+        return [measure_episode(env, lambda _: policy, seed, True, rig) for seed in seeds]
     finally:
         env.close()
-    return records
-
-
-def _episode(env, policy: Policy, seed: int, rig: DrawnRig | None) -> dict:
-    obs, info = env.reset(seed=seed, options={"rig": rig} if rig is not None else None)
-    lever_env = env.unwrapped
-    arm = lever_env.arm
-    measure = SafetyModel(float(arm.lever_base[0]), influence=0.3, workspace=lever_env.workspace)
-    record = {"collision_steps": 0, "min_clearance": math.inf, "interventions": 0}
-    done = False
-    while not done:
-        obs, _, terminated, truncated, info = env.step(policy.act(obs))
-        done = terminated or truncated
-        report = env.get_wrapper_attr("report")
-        record["interventions"] += bool(report is not None and report.intervened)
-        record["collision_steps"] += bool(info["collisions"])
-        state = arm.state()
-        measure.set_configuration(state.q, state.gripper, info["lever_angle"])
-        record["min_clearance"] = min(record["min_clearance"], measure.clearances().closest()[0])
-    record["success"] = bool(info["is_success"])
-    return record
 
 
 def _plain(variation: RigVariation) -> dict:

@@ -179,23 +179,36 @@ def run_episode(stream: Stream, filtered: bool, seed: int, solver: str = SafetyC
                        **stream.env_options)
     if filtered:
         env = SafetyFilterWrapper(env, solver)
+    try:
+        return measure_episode(env, lambda made: stream.make(made, rng), seed, filtered, rig)
+    finally:
+        env.close()
+
+
+def measure_episode(env, make_agent: Callable[[LeverPullEnv], Agent], seed: int, filtered: bool,
+                    rig: DrawnRig | None = None) -> dict:
+    """One episode on a LeverPull env (behind the agent's filter if `filtered`) from `seed`, on `rig`,
+    by the agent `make_agent(env)` makes once it is reset: what touched, the joints at their limits,
+    the closest approach, and what the filter did step by step."""
     obs, info = env.reset(seed=seed, options=None if rig is None else {"rig": rig})
-    agent = stream.make(env, rng)
+    agent = make_agent(env)
     agent.reset(obs)
     arm = env.unwrapped.arm
-    measure = SafetyModel(float(arm.lever_base[0]), influence=0.3, workspace=workspace)
+    measure = SafetyModel(float(arm.lever_base[0]), influence=0.3, workspace=env.unwrapped.workspace)
     record = {"collision_steps": 0, "limit_violations": 0, "min_clearance": math.inf, "deltas": [],
-              "backup_used": 0, "infeasible": 0, "latency": [], "step_time": []}
-    truncated = False
-    while not truncated:
+              "interventions": 0, "backup_used": 0, "infeasible": 0, "latency": [], "step_time": []}
+    done = False
+    while not done:
         action = np.asarray(agent.act(obs), dtype=np.float32)
         began = time.perf_counter()
-        obs, _, _, truncated, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(action)
         record["step_time"].append(time.perf_counter() - began)
+        done = terminated or truncated
         if filtered:
-            report = env.report
-            agent.applied(env.applied)
+            report = env.get_wrapper_attr("report")
+            agent.applied(env.get_wrapper_attr("applied"))
             record["deltas"].append(report.delta_norm)
+            record["interventions"] += report.intervened
             record["backup_used"] += report.backup_used
             record["infeasible"] += report.infeasible
             record["latency"].append(report.solve_time)
@@ -205,7 +218,6 @@ def run_episode(stream: Stream, filtered: bool, seed: int, solver: str = SafetyC
         measure.set_configuration(q, arm.state().gripper, info["lever_angle"])
         record["min_clearance"] = min(record["min_clearance"], measure.clearances().closest()[0])
     record["success"] = bool(info["is_success"])
-    env.close()
     return record
 
 
