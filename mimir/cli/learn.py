@@ -144,11 +144,16 @@ def _options(args: argparse.Namespace) -> int:
     return 0
 
 
+def _new_dataset_folder(out: Path) -> None:
+    """Refuse a dataset's folder that holds something already: a dataset is written whole, not into another."""
+    if out.exists() and any(out.iterdir()):
+        raise InvalidValue(f"{out} is not empty: give --out a new folder for the dataset")
+
+
 def _record(args: argparse.Namespace) -> int:
     from mimir.datasets import record
 
-    if args.out.exists() and any(args.out.iterdir()):
-        raise InvalidValue(f"{args.out} is not empty: give --out a new folder for the dataset")
+    _new_dataset_folder(args.out)
     try:
         import pyarrow  # noqa: F401
     except ImportError:
@@ -171,8 +176,7 @@ def _record(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from mimir.datasets import export_logs
 
-    if args.out.exists() and any(args.out.iterdir()):
-        raise InvalidValue(f"{args.out} is not empty: give --out a new folder for the dataset")
+    _new_dataset_folder(args.out)
     for log in args.logs:
         if not log.is_file():
             raise InvalidValue(f"no run log {log}; give the run.mcap files of sessions")

@@ -100,27 +100,16 @@ layers = 1
     assert (out / "tiny-s1.pt").stat().st_mtime_ns == stamp  # done: read back, not trained again
 
 
-def test_a_bad_sweep_file_is_one_clear_error(tmp_path):
-    from mimir.sweep import read_sweep
-    from models.errors import InvalidValue as Invalid
-
-    sweep = tmp_path / "sweep.toml"
-    sweep.write_text('seeds = [1, -2]\n')
-    with pytest.raises(Invalid, match="seeds must be a list of whole numbers"):
-        read_sweep(sweep)
-    sweep.write_text('seeds = [1]\n[[settings]]\nname = "a"\n[[settings]]\nname = "a"\n')
-    with pytest.raises(Invalid, match="setting names must differ"):
-        read_sweep(sweep)
-
-
 @pytest.mark.parametrize("text, message", [
+    ('seeds = [1, -2]\n', "seeds must be a list of whole numbers"),
+    ('seeds = [1]\n[[settings]]\nname = "a"\n[[settings]]\nname = "a"\n', "setting names must differ"),
     ('seeds = [3, 1, 3]\n', "seeds must differ"),
     ('seeds = [true]\n', "seeds must be a list of whole numbers"),
     ('[[settings]]\nname = "../../escaped"\n', "is not a file name's part"),
     ('[[settings]]\nname = "/tmp/x"\n', "is not a file name's part"),
     ('[[settings]]\nname = ""\n', "is not a file name's part"),
 ])
-def test_a_sweep_whose_trials_would_share_files_or_write_outside_out_is_refused(tmp_path, text, message):
+def test_a_bad_sweep_file_is_one_clear_error(tmp_path, text, message):  # trials sharing files, outside --out too
     from mimir.sweep import read_sweep
     from models.errors import InvalidValue as Invalid
 
