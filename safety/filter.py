@@ -276,11 +276,10 @@ class SafetyFilter:
         # an arm held off its set point (by the lever it grips, a load) stands where the set point is not:
         # each pair keeps d_safe plus how much nearer the lag puts it, to first order, so the arm keeps it too
         floor = floor + np.maximum(clearances.gradient @ (q0 - measured), 0.0)
-        problem = _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
-                           self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
-                           clearances.gradient, _tool_constraints(q0, cfg), clearances.closest())
-        problem.closest_points = clearances.closest_points()
-        return problem
+        return _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
+                        self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
+                        clearances.gradient, _tool_constraints(q0, cfg), clearances.closest(),
+                        clearances.closest_points())
 
     def _solve(self, problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:
         """(the QP's offsets, solved)."""
@@ -464,11 +463,10 @@ class _Problem:
     and tool rows on q_k alone), which costs a tenth as much."""
 
     def __init__(self, layout: _Layout, active, q0, measured, max_lag, step_bound, accel_bound, last_step, distance,
-                 floor, gradient, tool, closest):
+                 floor, gradient, tool, closest, closest_points=None):
         cfg = layout.cfg
         self._layout = layout
-        self.closest = closest
-        self.closest_points = None  # the closest pair's points (world), set by whoever measured the pairs
+        self.closest, self.closest_points = closest, closest_points  # the closest pair, and its points (world)
         self.change_bound = accel_bound
         self.lower, self.upper, self._pairs, self._tool_gradient, self.demands_recovery = kernels.plan_bounds(
             cfg.horizon, active, q0, measured, omx.LOWER, omx.UPPER, cfg.limit_margin, max_lag, step_bound, accel_bound,
