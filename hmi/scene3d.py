@@ -6,7 +6,8 @@ line between its points; once, first: the obstacles, which stay.
 
 from __future__ import annotations
 
-import mujoco
+import math
+
 import numpy as np
 
 from models import lever, omx
@@ -41,11 +42,21 @@ def _pose(position, rotation: np.ndarray | None = None) -> dict:
 
 
 def _quaternion(r: np.ndarray) -> dict:
-    """A rotation matrix as a unit quaternion (MuJoCo's conversion, as the simulated rig's obstacles have it)."""
-    quaternion = np.zeros(4)
-    mujoco.mju_mat2Quat(quaternion, np.asarray(r, dtype=float).flatten())
-    w, x, y, z = map(float, quaternion)
-    return {"x": x, "y": y, "z": z, "w": w}
+    """A rotation matrix as a unit quaternion, from its largest diagonal term (exact at half turns too)."""
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    if trace > max(r[0, 0], r[1, 1], r[2, 2]):
+        s = 2.0 * math.sqrt(1.0 + trace)
+        w, x, y, z = s / 4, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
+    elif r[0, 0] >= r[1, 1] and r[0, 0] >= r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        w, x, y, z = (r[2, 1] - r[1, 2]) / s, s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
+    elif r[1, 1] >= r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4
+    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
 
 
 def _entity(name: str, stamp_ns: int, **primitives) -> dict:
