@@ -18,6 +18,8 @@ with w_1 largest, subject to
     creep in, sliding along a curved surface or after a jittering lever reading), or, when no plan
     can, may at least get no closer; facing the lever handle, d_safe plus how far the handle may be
     from where the lever reading has it,
+  - while the gripper touches the handle (that is the task) with an obstacle near, no set point
+    leading its joint by more than `touching_lag`: a bound on how hard the arm pushes the lever,
   - the tool point inside the original's workspace: below the ceiling, outside the inner and
     inside the outer cylinder about joint 1's axis, linearised the same way.
 If the nominal step followed by the quickest stop the limits allow already satisfies all of this,
@@ -71,6 +73,7 @@ LIMIT_TOLERANCE = 0.01
 LONGEST_MOVE = 30.0  # s: the servos' longest profiled move; a command lasts no longer, nor the move back inside the limits
 ARM_CHAIN = np.array([omx.BASE_X, omx.D1, omx.A2, omx.UPPER_ARM_OFFSET, omx.A3, omx.A4])  # as kernels.tool_rows takes it
 HANDLE = scene.Touches.LEVER_HANDLE.value  # the geometry that may be nearer by the lever reading's uncertainty
+TOUCHING = 0.004  # m: the gripper this near the handle touches it (with a lever reading's error to spare)
 
 
 @dataclass(frozen=True)
@@ -92,6 +95,11 @@ class SafetyConfig:
     inner_radius: float = omx.WORKSPACE_INNER_RADIUS  # m, tool point outside this cylinder about joint 1's axis
     outer_radius: float = omx.WORKSPACE_OUTER_RADIUS  # m, and inside this one
     max_lag: float = 0.1  # rad the next set point may lead the measured joints by (a following error)
+    # rad a set point may lead its joint by while the gripper touches the handle with an obstacle within
+    # `near_obstacle` of the arm: how hard the arm may push on the lever there. A lever pushed harder
+    # shoves the arm off its set point by more than d_safe, onto the obstacle
+    touching_lag: float = 0.02
+    near_obstacle: float = 0.03  # m
     resync_tolerance: float = 0.4  # rad
     tolerance: float = 1e-5  # constraint slack accepted when checking a plan
     solver: str = "daqp"  # or "osqp"
@@ -103,7 +111,8 @@ class SafetyConfig:
                 object.__setattr__(self, setting.name, float(getattr(self, setting.name)))
         if self.horizon < 2:
             raise InvalidValue(f"horizon must be at least 2 steps, got {self.horizon}")
-        for name in ("d_safe", "influence", "velocity_limit", "acceleration_limit", "first_step_weight"):
+        for name in ("d_safe", "influence", "velocity_limit", "acceleration_limit", "first_step_weight",
+                     "touching_lag", "near_obstacle"):
             if getattr(self, name) <= 0:
                 raise InvalidValue(f"safety setting {name} must be positive, got {getattr(self, name)}")
         if self.solver not in QP_SOLVERS:
@@ -276,10 +285,18 @@ class SafetyFilter:
         # an arm held off its set point (by the lever it grips, a load) stands where the set point is not:
         # each pair keeps d_safe plus how much nearer the lag puts it, to first order, so the arm keeps it too
         floor = floor + np.maximum(clearances.gradient @ (q0 - measured), 0.0)
+        if self._pushing_the_lever_by_an_obstacle(clearances, measured):
+            max_lag = np.minimum(max_lag, cfg.touching_lag)
         return _Problem(self._layout, self.active, q0, measured, max_lag, cfg.velocity_limit * dt,
                         self._acceleration_bound(dt), self._last_step, clearances.distance, floor,
                         clearances.gradient, _tool_constraints(q0, cfg), clearances.closest(),
                         clearances.closest_points())
+
+    def _pushing_the_lever_by_an_obstacle(self, clearances: Clearances, measured: np.ndarray) -> bool:
+        """An obstacle is within near_obstacle, and the arm as measured touches the lever handle (most
+        calls stop at the first test)."""
+        return bool(kernels.any_below(clearances.distance, clearances.facing_obstacle, self.config.near_obstacle)
+                    and self.model.handle_gap(measured) < TOUCHING)
 
     def _solve(self, problem: "_Problem", nominal: np.ndarray) -> tuple[np.ndarray, bool]:
         """(the QP's offsets, solved)."""

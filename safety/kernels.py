@@ -124,6 +124,15 @@ def all_finite(values):
 
 
 @compiled
+def any_below(values, chosen, bound):
+    """Whether any of the `chosen` values is below `bound`."""
+    for i in range(values.shape[0]):
+        if chosen[i] and values[i] < bound:
+            return True
+    return False
+
+
+@compiled
 def outside_bounds(values, lower, upper, tolerance):
     """Whether a value lies outside its [lower, upper] by more than `tolerance` (a joint past its
     limit, a plan's row past its bound)."""

@@ -20,6 +20,7 @@ cores overlap.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -32,7 +33,7 @@ from pydrake.multibody.tree import FixedOffsetFrame, JacobianWrtVariable, Prisma
 from pydrake.systems.framework import DiagramBuilder
 
 from models import omx, scene
-from models.workspace import EMPTY, Obstacle, Workspace
+from models.workspace import EMPTY, OBSTACLE_PREFIX, Obstacle, Workspace
 from safety import distance, kernels
 
 
@@ -52,6 +53,7 @@ class Clearances:
     arm_first: np.ndarray
     geometry_in_body: np.ndarray
     geometry_in_world: np.ndarray  # (G, 4, 4): every geometry's pose as the pairs were measured
+    facing_obstacle: np.ndarray  # (P,) the pairs whose other geometry is one of the workspace's obstacles
 
     def closest_points(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The closest pair's closest points (world, m): on the arm's geometry, then on what it faces."""
@@ -173,6 +175,10 @@ class SafetyModel:
         self._place_bodies(bodies, slot_of_body)
         by_name = dict(zip(self._names, ids))
         gripper = [by_name[n] for n in scene.GRIPPER_GEOMS]
+        self._obstacle = np.array([name.startswith(OBSTACLE_PREFIX) for name in self._names])
+        # the gripper against the lever handle: the task's contact, never kept clear, but measured apart
+        self._gripper_rows = np.array([self._row_of_id[geometry.get_value()] for geometry in gripper])
+        self._handle_rows = np.full(len(gripper), self._names.index("lever_handle"))
         # link2 only turns about the vertical, so its distance to the ground never changes; the two
         # fingers move only with each other; link1 and the lever base are both fixed to the world
         # (the base's rail joint only places it)
@@ -296,8 +302,19 @@ class SafetyModel:
             for row in np.flatnonzero(~np.isfinite(gradient).all(axis=1)):
                 gradient[row] = self._numeric_gradient(self._ids[a[row]], self._ids[b[row]])  # touching: no normal
         flip = self._slot[a] < 0  # name the arm geometry first
-        return Clearances(np.where(flip, b, a), np.where(flip, a, b), distances, gradient, self._names, witnesses,
-                          ~flip, self._in_body, poses)
+        faced = np.where(flip, a, b)
+        return Clearances(np.where(flip, b, a), faced, distances, gradient, self._names, witnesses,
+                          ~flip, self._in_body, poses, self._obstacle[faced])
+
+    def handle_gap(self, q: np.ndarray) -> float:
+        """m from the gripper to the lever handle with the arm at `q` and the rest as set last (0 when
+        they overlap, inf beyond the influence distance): the filter's pairs leave this contact out."""
+        positions = self._positions.copy()
+        positions[self._arm_index] = q
+        poses = distance.geometry_poses(kernels.body_poses(positions, *self._chain), self._posed_by, self._in_body)
+        kept, distances, _, _ = distance.pair_distances(poses, self._half, self._radius, self._disc, self._gripper_rows,
+                                                        self._handle_rows, self.influence)
+        return max(float(distances.min()), 0.0) if len(kept) else math.inf
 
     def _drake_pair(self, a: int, b: int) -> tuple[float, np.ndarray]:
         """Drake's signed distance and witnesses (as pair_distances gives them) of geometry rows a, b."""

@@ -279,3 +279,28 @@ def test_the_closest_pair_s_points_are_that_far_apart_the_first_on_the_arm(model
     if other in ("floor", "platform"):  # flat and level: the arm's point straight above the other's
         assert on_arm[2] - on_other[2] == pytest.approx(distance, abs=1e-6)
         assert on_arm[:2] == pytest.approx(on_other[:2], abs=1e-6)
+
+
+def test_the_gripper_s_gap_to_the_handle_is_drake_s_distance_and_never_a_pair_to_keep_clear(model):
+    """The filter asks how far the gripper is from the lever handle (it may touch it: that is the task)."""
+    unfiltered = model.diagram.CreateDefaultContext()  # the model's own context filters the pair out
+    plant_context = model.plant.GetMyContextFromRoot(unfiltered)
+    ids = {model._names[row]: model._ids[row] for row in range(len(model._ids))}
+    rng = np.random.default_rng(11)
+    gaps = []
+    for _ in range(40):
+        q = np.clip(omx.HOME + rng.normal(0.0, 0.4, 4), omx.LOWER + 0.1, omx.UPPER - 0.1)
+        model.set_configuration(omx.HOME, rng.uniform(*omx.GRIPPER_RANGE), rng.uniform(-0.8, 0.8))
+        found = model.handle_gap(q)
+        assert not any(faced == "lever_handle" and arm in scene.GRIPPER_GEOMS for arm, faced in model.clearances().pairs)
+        model.set_arm(q)
+        model.plant.SetPositions(plant_context, model._positions)
+        query = model.plant.get_geometry_query_input_port().Eval(plant_context)
+        drake = min(query.ComputeSignedDistancePairClosestPoints(ids[g], ids["lever_handle"]).distance
+                    for g in scene.GRIPPER_GEOMS)
+        if drake < model.influence:
+            assert found == pytest.approx(max(drake, 0.0), abs=2e-4)
+            gaps.append(drake)
+        else:
+            assert found == np.inf
+    assert len(gaps) >= 5

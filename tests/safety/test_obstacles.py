@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from hmi.operator import FASTEST, OperatorRates, operator_command
-from models import ArmState, omx
-from models.workspace import read_scene, scene_from_table
+from models import ArmState, Command, CommandSource, LeverReading, LeverSource, lever, omx
+from models.workspace import EMPTY, read_scene, scene_from_table
 from safety import SafetyFilter
 from safety.model import SafetyModel
 
@@ -159,3 +159,44 @@ def test_a_simplex_with_a_repeated_vertex_gives_weights_not_a_division_by_zero()
     simplex = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [2.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
     weights = _on_triangle(simplex, 0, 1, 2)
     assert np.all(np.isfinite(weights)) and sum(weights) == pytest.approx(1.0)
+
+
+def touching_the_handle() -> tuple[np.ndarray, np.ndarray]:
+    """(joints, tool point) with the shut gripper's fingertips on the upright lever handle's face (at 0.25 m)."""
+    model = SafetyModel(0.25, influence=0.08)
+    model.set_configuration(omx.HOME, omx.GRIPPER_RANGE[0], 0.0)
+    tool = np.array([0.20, 0.0, 0.04 + lever.HANDLE_LENGTH / 2])
+    while True:
+        q = omx.inverse_kinematics(tool, 0.0)
+        if model.handle_gap(q) < 0.002:
+            return q, tool
+        tool = tool + [0.001, 0.0, 0.0]
+
+
+def lead_pushing_the_handle(workspace) -> float:
+    """The shut gripper pushed on into the handle, which does not give: how far the set points come to
+    lead the joints (rad, the most of any joint)."""
+    q, tool = touching_the_handle()
+    guard = SafetyFilter(lever_base_x=0.25, workspace=workspace)
+    guard.set_lever(LeverReading(0.0, np.array([0.25, 0.0, 0.04]), LeverSource.MEASURED, 0.0, 0.0))
+    held = ArmState(q=q, dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[0], timestamp=0.0)
+    setpoint, lead = q.copy(), 0.0
+    for _ in range(15):
+        tool = omx.forward_kinematics(setpoint)[:3, 3] + [0.005, 0.0, 0.0]
+        push = Command(omx.inverse_kinematics(tool, 0.0, seed=setpoint) - setpoint, held.gripper,
+                       CommandSource.AGENT, PERIOD)
+        setpoint = guard.filter(held, push)[0].setpoint
+        lead = max(lead, float(np.abs(setpoint - q).max()))
+    return lead
+
+
+def test_beside_an_obstacle_the_arm_pushes_the_lever_no_harder_than_touching_lag():
+    """A pushed lever shoves the arm off its set point; beside an obstacle that could be onto it, so
+    there the set point may lead the arm by touching_lag at most (how hard the servos push)."""
+    q, tool = touching_the_handle()
+    ball = scene_from_table({"obstacle": [  # 25 mm above the wrist
+        {"name": "ball", "shape": "sphere", "center": [float(tool[0] - 0.06), 0.0, float(tool[2] + 0.06)],
+         "radius": 0.02}]})
+    config = SafetyFilter(lever_base_x=0.25).config
+    assert lead_pushing_the_handle(ball) <= config.touching_lag + 1e-6
+    assert lead_pushing_the_handle(EMPTY) > 2 * config.touching_lag  # away from obstacles it pushes as before
