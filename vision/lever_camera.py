@@ -30,6 +30,11 @@ MIN_CALIBRATION_VIEWS = 3
 # px that OpenCV's AprilTag corner refinement puts corners right and down of where its other methods do (it
 # counts pixel centres at +0.5): on rendered frames 0.42 px in x and in y, sub-pixel corners 0.00
 APRILTAG_PIXEL_OFFSET = 0.5
+# px searched about the box of marker 5's last corners before the whole frame: between frames at the
+# 20 Hz control rate a corner 28 mm from the hinge moves 2-6 px, at the lever's fastest 8, and the
+# marker's white border (6 mm, 8 px at 0.43 m) must be in the window for the marker to be found
+TRACK_MARGIN_PX = 24
+COARSE_SCALE = 0.5  # a frame with no marker to follow is searched at this scale first, then near what it shows
 
 
 def model_camera_pose() -> np.ndarray:
@@ -103,6 +108,8 @@ class LeverCameraEstimator:
     last: LeverReading | None = None
     last_fit_mm: float = math.nan
     rejected: int = 0
+    whole_frame_searches: int = 0  # frames the marker had to be looked for beyond where it was
+    _followed: np.ndarray | None = field(default=None, repr=False)  # marker 5's last corners (px, full frame)
 
     def __post_init__(self) -> None:
         parameters = cv2.aruco.DetectorParameters()
@@ -116,6 +123,35 @@ class LeverCameraEstimator:
         """Marker 5's corners (px in the full frame) in `image`, a window of the frame whose top-left
         pixel is at `offset`; None when it is not seen."""
         return self.find_markers(image, offset).get(markers.HINGE_MARKER_ID)
+
+    def follow_marker(self, image: np.ndarray, offset: tuple[int, int] = (0, 0)) -> np.ndarray | None:
+        """Marker 5's corners as `find_marker` gives them, found near where they were last (a small
+        window, a fraction of a full frame's work), else in the frame at COARSE_SCALE and then near
+        what that shows, else in the whole frame."""
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        found = None if self._followed is None else self._find_near(gray, offset, self._followed)
+        if found is None:
+            self.whole_frame_searches += 1
+            found = self._find_coarse_first(gray, offset)
+        self._followed = found
+        return found
+
+    def forget_marker(self) -> None:
+        """Look for marker 5 in the whole of the next frame (the camera or the lever moved)."""
+        self._followed = None
+
+    def _find_near(self, gray: np.ndarray, offset: tuple[int, int], corners: np.ndarray) -> np.ndarray | None:
+        low = np.floor(corners.min(axis=0) - offset - TRACK_MARGIN_PX).astype(int).clip(0)
+        high = np.ceil(corners.max(axis=0) - offset + TRACK_MARGIN_PX).astype(int).clip(None, gray.shape[::-1])
+        if np.any(high - low < 2 * TRACK_MARGIN_PX):  # the marker left the image
+            return None
+        return self.find_marker(gray[low[1]:high[1], low[0]:high[0]], (offset[0] + low[0], offset[1] + low[1]))
+
+    def _find_coarse_first(self, gray: np.ndarray, offset: tuple[int, int]) -> np.ndarray | None:
+        small = cv2.resize(gray, None, fx=COARSE_SCALE, fy=COARSE_SCALE, interpolation=cv2.INTER_AREA)
+        rough = self.find_marker(small)
+        found = None if rough is None else self._find_near(gray, offset, (rough + 0.5) / COARSE_SCALE + offset)
+        return found if found is not None else self.find_marker(gray, offset)
 
     def find_markers(self, image: np.ndarray, offset: tuple[int, int] = (0, 0)) -> dict[int, np.ndarray]:
         """Every marker's corners (px in the full frame) in `image`, by id."""
@@ -140,9 +176,10 @@ class LeverCameraEstimator:
         return LeverReading(angle, hinge, LeverSource.VISION, timestamp)
 
     def estimate(self, image: np.ndarray, timestamp: float, offset: tuple[int, int] = (0, 0)) -> LeverReading | None:
-        """The lever as this frame (or window of it) shows it; when it shows nothing usable, the last
-        estimate with its own (older) timestamp; None before any."""
-        pixels = self.find_marker(image, offset)
+        """The lever as this frame (or window of it) shows it, the marker followed from the last frame
+        (follow_marker); when it shows nothing usable, the last estimate with its own (older)
+        timestamp; None before any."""
+        pixels = self.follow_marker(image, offset)
         reading = None if pixels is None else self.reading_from_corners(pixels, timestamp)
         if reading is not None:
             self.last = reading

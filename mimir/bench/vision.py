@@ -12,6 +12,7 @@ loop: the scripted expert, or a saved policy, on each camera's lever source.
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -19,7 +20,7 @@ import cv2
 import numpy as np
 
 from mimir.sim_vision import HEIGHT, WIDTH, LeverCameraLever, VisionLever, place_in_view
-from models import lever, omx, scene
+from models import lever, omx, scene, task
 from models.errors import InvalidValue
 from sim.arm import SimArm
 from vision.estimator import LeverEstimator
@@ -91,6 +92,7 @@ def lever_camera_benchmark(frames: int = 300, seed: int = 0) -> dict:
         arm.model.light_diffuse[:] = base_light * light
         image, variation = vary(arm.render(scene.LEVER_CAMERA, WIDTH, HEIGHT), rng)
         estimator.last = None
+        estimator.forget_marker()  # every frame searched from cold: nothing to follow
         began = time.perf_counter()
         reading = estimator.estimate(image, 0.0)
         elapsed = time.perf_counter() - began
@@ -107,6 +109,82 @@ def lever_camera_benchmark(frames: int = 300, seed: int = 0) -> dict:
     figures["during_grip"] = {"frames": frames, "detection_rate": float(np.mean([r["detected"] for r in records
                                                                                  if r["gripping"]]))}
     return figures
+
+
+TRACK_FRAMES = 20  # frames in a followed sequence, at the control rate
+TRACK_SPEED = (0.3, 1.5)  # rad/s the lever turns at in a sequence (either way)
+SEARCHES = ("followed", "cold", "whole_frame")
+
+
+def tracking_benchmark(frames: int = 300, seed: int = 0) -> dict:
+    """The lever camera's estimate per full frame while it follows marker 5 from frame to frame (the
+    lever turning at 0.3-1.5 rad/s, 20 frames a second, sequences of TRACK_FRAMES at random lever
+    positions, lights, noise and blur), against the same frames each searched from cold (the frame at
+    COARSE_SCALE, then near what it shows) and each searched whole (as every frame was before)."""
+    rng = np.random.default_rng(seed)
+    arm = SimArm()
+    base_light = arm.model.light_diffuse.copy()
+    estimators = {search: LeverCameraEstimator() for search in SEARCHES}
+    records, followed_cold = {search: [] for search in SEARCHES}, 0
+    while len(records["cold"]) < frames:
+        x = float(rng.uniform(*scene.LEVER_BASE_X_RANGE))
+        angle = float(rng.uniform(-lever.LEVER_RANGE, lever.LEVER_RANGE))
+        speed = float(rng.uniform(*TRACK_SPEED) * rng.choice([-1.0, 1.0]))
+        arm.model.light_diffuse[:] = base_light * float(rng.uniform(0.4, 1.2))
+        estimators["followed"].forget_marker()
+        for _ in range(TRACK_FRAMES):
+            angle = float(np.clip(angle + speed * task.CONTROL_PERIOD, -lever.LEVER_RANGE, lever.LEVER_RANGE))
+            arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], angle, lever_base_x=x)
+            image, _ = vary(arm.render(scene.LEVER_CAMERA, WIDTH, HEIGHT), rng)
+            for search, estimator in estimators.items():
+                estimator.last = None
+                if search == "cold":
+                    estimator.forget_marker()
+                searches = estimator.whole_frame_searches
+                began = time.perf_counter()
+                if search == "whole_frame":
+                    pixels = estimator.find_marker(image)
+                    reading = None if pixels is None else estimator.reading_from_corners(pixels, 0.0)
+                else:
+                    reading = estimator.estimate(image, 0.0)
+                records[search].append(_tracked_record(reading, time.perf_counter() - began, arm))
+                if search == "followed" and estimator.whole_frame_searches > searches:
+                    records[search].pop()  # a sequence's first frame, or one the window lost: a cold search
+                    followed_cold += 1
+    arm.close()
+    figures = {search: _tracking_summary(found) for search, found in records.items()}
+    figures["followed_frames_searched_cold"] = followed_cold  # each sequence's first, and any the window lost
+    return figures
+
+
+def _tracked_record(reading, seconds: float, arm: SimArm) -> dict:
+    return {"ms": seconds * 1e3, "detected": reading is not None,
+            "angle_err": None if reading is None else reading.angle - arm.lever_angle()}
+
+
+def _tracking_summary(records: list[dict]) -> dict:
+    ms = np.array([r["ms"] for r in records])
+    errors = np.degrees(np.abs([r["angle_err"] for r in records if r["detected"]]))
+    return {"frames": len(records), "detection_rate": float(np.mean([r["detected"] for r in records])),
+            "ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())},
+            "angle_err_deg": {"median": float(np.median(errors)), "p95": float(np.percentile(errors, 95)),
+                              "max": float(errors.max())} if errors.size else None}
+
+
+def format_tracking(figures: dict) -> str:
+    whole = figures["whole_frame"]["ms"]["median"]
+    lines = [f"the lever camera following marker 5: {figures['cold']['frames']} frames at {WIDTH}x{HEIGHT}, "
+             f"the lever turning {TRACK_SPEED[0]}-{TRACK_SPEED[1]} rad/s; each frame searched three ways"]
+    for search in SEARCHES:
+        f = figures[search]
+        a = f["angle_err_deg"] or {"median": math.nan, "p95": math.nan, "max": math.nan}
+        lines.append(f"  {search:<12} ms median {f['ms']['median']:6.2f}  p95 {f['ms']['p95']:6.2f}  max "
+                     f"{f['ms']['max']:6.2f}  ({f['ms']['median'] / whole:.2f}x whole)  detection "
+                     f"{f['detection_rate']:.1%}  angle error deg median {a['median']:.2f} p95 {a['p95']:.2f} "
+                     f"max {a['max']:.2f}")
+    lines.append(f"  frames the follower searched cold (each sequence's first, any the window lost; not in its row): "
+                 f"{figures['followed_frames_searched_cold']}")
+    return "\n".join(lines)
 
 
 def _sensor(source: str):

@@ -85,7 +85,16 @@ def _handover(args: argparse.Namespace) -> int:
 
 
 def _vision(args: argparse.Namespace) -> int:
-    from mimir.bench.vision import benchmark, format_in_loop, format_table, in_loop, lever_camera_benchmark, plot
+    from mimir.bench.vision import (
+        benchmark,
+        format_in_loop,
+        format_table,
+        format_tracking,
+        in_loop,
+        lever_camera_benchmark,
+        plot,
+        tracking_benchmark,
+    )
 
     cameras = ("lever", "ee") if args.camera == "both" else (args.camera,)
     figures = {}
@@ -93,6 +102,9 @@ def _vision(args: argparse.Namespace) -> int:
         run = lever_camera_benchmark if camera == "lever" else benchmark
         figures[f"{camera}_camera"] = run(frames=args.frames, seed=args.seed)
         print(format_table(figures[f"{camera}_camera"], camera))
+        if camera == "lever":
+            figures["lever_camera_following"] = tracking_benchmark(frames=args.frames, seed=args.seed)
+            print(format_tracking(figures["lever_camera_following"]))
     if args.in_loop:
         figures["in_loop"] = {}
         for camera in cameras:

@@ -85,6 +85,25 @@ def test_the_turn_fit_recovers_a_rotation_and_shift_exactly_and_scores_a_distort
     assert fit_turn(square, seen)[2] > 0.001
 
 
+def test_the_marker_followed_from_frame_to_frame_is_found_as_in_the_whole_frame_with_a_window_s_work():
+    """A turning lever followed from frame to frame: the same corners as a search of the whole frame
+    gives, found without one after the first; a frame without the marker, then one with it, found again."""
+    arm, estimator = SimArm(), LeverCameraEstimator()
+    windows = []
+    searched = estimator.find_markers
+    estimator.find_markers = lambda image, offset=(0, 0): windows.append(image.shape) or searched(image, offset)
+    for angle in np.linspace(0.3, 0.6, 7):
+        arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], float(angle), lever_base_x=0.25)
+        image = arm.render(scene.LEVER_CAMERA, 640, 480)
+        followed = estimator.follow_marker(image)
+        np.testing.assert_allclose(followed, searched(image)[markers.HINGE_MARKER_ID], atol=0.05)
+    assert estimator.whole_frame_searches == 1
+    assert all(shape[0] * shape[1] < 0.1 * 640 * 480 for shape in windows[2:])  # after the first: a window
+    assert estimator.follow_marker(np.zeros_like(image)) is None and estimator.whole_frame_searches == 2
+    assert estimator.follow_marker(image) is not None
+    arm.close()
+
+
 def test_corners_that_do_not_fit_the_marker_are_refused_and_the_last_reading_kept(frames):
     estimator = LeverCameraEstimator()
     image, angle, _ = frames[2]

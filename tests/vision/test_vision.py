@@ -135,6 +135,11 @@ def test_calibrate_and_bench_commands_write_their_files(tmp_path):
             assert key in figures[camera]
         assert set(figures[camera]["angle_err_deg"]) >= {"median", "p95", "max"}
     assert figures["lever_camera"]["during_grip"]["frames"] == 6
+    following = figures["lever_camera_following"]  # a followed marker is read as well as a whole frame's
+    assert following["followed_frames_searched_cold"] == 1  # the sequence's first frame only
+    assert following["followed"]["detection_rate"] == following["whole_frame"]["detection_rate"] == 1.0
+    assert following["followed"]["angle_err_deg"]["max"] == pytest.approx(
+        following["whole_frame"]["angle_err_deg"]["max"], abs=0.02)
     from sim.lever_pull import LeverPullConfig
 
     fitted = LeverPullConfig.from_toml(config).estimate  # fitted to the lever camera's errors
