@@ -88,10 +88,10 @@ class ImageFolder:
 
 
 class RealSense:
-    """A D435's colour stream with depth aligned to it (pyrealsense2)."""
+    """A D435's colour stream with depth aligned to it (pyrealsense2); the one with `serial` when given."""
 
     def __init__(self, width: int = OPERATOR_IMAGE[0], height: int = OPERATOR_IMAGE[1], fps: int = 30, mirror: bool = False,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, serial: str | None = None):
         try:
             import pyrealsense2 as rs
         except ImportError:
@@ -99,12 +99,16 @@ class RealSense:
         self._rs, self.mirror, self.clock = rs, mirror, clock
         self._pipeline = rs.pipeline()
         config = rs.config()
+        if serial:
+            config.enable_device(serial)
         config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
         config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
         try:
             profile = self._pipeline.start(config)
         except RuntimeError as error:
-            raise CameraError(f"cannot start the RealSense camera ({error}); is it plugged into USB 3?") from None
+            raise CameraError(f"cannot start the RealSense camera{' ' + serial if serial else ''} ({error}); is it "
+                              f"plugged into USB 3{', and is that its serial number' if serial else ''}?") from None
+        self._profile = profile
         self._scale = profile.get_device().first_depth_sensor().get_depth_scale()
         self._align = rs.align(rs.stream.color)
 
@@ -119,19 +123,34 @@ class RealSense:
             rgb, depth = rgb[:, ::-1].copy(), depth[:, ::-1].copy()
         return Frame(rgb, self.clock(), depth)
 
+    def color_intrinsics(self) -> tuple:
+        """(fx, fy, cx, cy, width, height, distortion) of the colour stream, as the camera was calibrated
+        at the factory (OpenCV's distortion order: the D435's colour stream uses Brown-Conrady)."""
+        found = self._profile.get_stream(self._rs.stream.color).as_video_stream_profile().get_intrinsics()
+        return found.fx, found.fy, found.ppx, found.ppy, found.width, found.height, tuple(found.coeffs)
+
     def close(self) -> None:
         self._pipeline.stop()
 
 
+def is_live(spec: str) -> bool:
+    """A camera that films now (a webcam, a RealSense), not a recording (a video file, an image folder)."""
+    return spec == "realsense" or spec.startswith("realsense:") or spec.isdigit() or spec.startswith("/dev/video")
+
+
 def open_camera(spec: str, mirror: bool = True, clock: Callable[[], float] = time.monotonic):
-    """A source from its name: a webcam index ("0"), "realsense", a video file or an image folder."""
-    if spec == "realsense":
-        return RealSense(mirror=mirror, clock=clock)
+    """A source from its name: a webcam index ("0") or device (/dev/video2), "realsense" (the first
+    one) or "realsense:SERIAL", a video file or an image folder."""
+    if spec == "realsense" or spec.startswith("realsense:"):
+        return RealSense(mirror=mirror, clock=clock, serial=spec.partition(":")[2] or None)
     if spec.isdigit():
         return _OpenCvSource(int(spec), f"webcam {spec}", mirror, clock)
+    if spec.startswith("/dev/video"):
+        return _OpenCvSource(spec, f"camera {spec}", mirror, clock)
     path = Path(spec)
     if path.is_dir():
         return ImageFolder(path, mirror, clock)
     if path.is_file():
         return _OpenCvSource(str(path), f"video file {path}", mirror, clock)
-    raise CameraError(f"no camera {spec!r}: give a webcam index (0), 'realsense', a video file or an image folder")
+    raise CameraError(f"no camera {spec!r}: give a webcam index (0) or device (/dev/video0), 'realsense' or "
+                      f"'realsense:SERIAL', a video file or an image folder")

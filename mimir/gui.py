@@ -41,7 +41,7 @@ def frame_source(session: Session, camera: str, closing: contextlib.ExitStack):
         frames = session.scripted_frames()
         background = np.full((CAMERA_SIZE[1], CAMERA_SIZE[0], 3), 48, np.uint8)
         return lambda: (next(frames), background)
-    from hmi.camera import open_camera
+    from hmi.camera import is_live, open_camera
     from hmi.latest import LatestFrame
     from hmi.tracking import HandTracker, hand_frame
 
@@ -57,11 +57,6 @@ def frame_source(session: Session, camera: str, closing: contextlib.ExitStack):
     latest = LatestFrame(read)  # a live camera's ticks never wait for a frame or for MediaPipe
     closing.callback(latest.close)  # first of the three: the thread stops before its camera and tracker
     return latest
-
-
-def is_live(camera: str) -> bool:
-    """A camera that films now (a webcam index, a RealSense), not a recording (a video file, an image folder)."""
-    return camera == "realsense" or camera.isdigit()
 
 
 def run_panel(options: SessionOptions, camera: str = "scripted", screenshot: Path | None = None,

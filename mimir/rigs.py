@@ -128,27 +128,56 @@ def check_bus_cycle(arm: Arm, port: str, period: float = task.CONTROL_PERIOD) ->
 def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
             lever_x: float | None = None, lever_bind: str = "0.0.0.0", lever_allow: tuple[str, ...] = (),
             key=None, insecure: bool = False, workspace: Workspace = EMPTY,
-            warn: Callable[[str], None] = _to_stderr) -> Rig:
+            warn: Callable[[str], None] = _to_stderr, lever_camera=None) -> Rig:
     """The real arm on `port`, the lever potentiometer heard on UDP `lever_bind`:`lever_port` (from
     `lever_allow` only, if given; authenticated by `key`); why the lever is silent, if it is, to `warn`.
     The potentiometer gives the angle only; the hinge's position is where the rig's lever stands
-    (`lever_x`)."""
+    (`lever_x`). With `lever_camera` (a mimir.rig_vision.LeverCameraSetup), the lever is read by that
+    camera instead, angle and hinge."""
     from rig.dynamixel import DynamixelArm
-    from rig.lever_link import PORT, LeverReceiver
 
     hinge = scene.lever_base_position().copy()
     if lever_x is not None:
         hinge[0] = scene.check_lever_base_x(lever_x)
     link = dict(allowed_senders=list(lever_allow) or None, key=key, insecure=insecure)
-    LeverReceiver.check(lever_bind, **link)  # before the arm is touched
+    if lever_camera is None:
+        from rig.lever_link import LeverReceiver
+
+        LeverReceiver.check(lever_bind, **link)  # before the arm is touched
     arm = DynamixelArm(port, baudrate)
     try:
         check_bus_cycle(arm, port)
-        receiver = LeverReceiver((lever_bind, PORT if lever_port is None else lever_port), **link)
+        if lever_camera is None:
+            read_lever, close_lever = _potentiometer(lever_bind, lever_port, link, hinge, warn)
+        else:
+            from mimir.rig_vision import LeverCamera
+
+            camera = LeverCamera(lever_camera, warn=warn)
+            read_lever, close_lever = camera.read_lever, camera.close
     except BaseException:
         arm.close()
         raise
+    return Rig(arm, read_lever, time.monotonic, Pacer(), float(hinge[0]), lambda: None,
+               _closing(close_lever, arm.close), workspace=workspace)
 
+
+def _closing(*closers: Callable[[], None]) -> Callable[[], None]:
+    """One close of several, each run whatever the ones before raised."""
+    def close(remaining=closers) -> None:
+        if remaining:
+            try:
+                remaining[0]()
+            finally:
+                close(remaining[1:])
+    return close
+
+
+def _potentiometer(lever_bind: str, lever_port: int | None, link: dict, hinge: np.ndarray,
+                   warn: Callable[[str], None]) -> tuple[Callable[[], LeverReading | None], Callable[[], None]]:
+    """(read, close) of the lever sensor's link: its readings placed at the rig's hinge."""
+    from rig.lever_link import PORT, LeverReceiver
+
+    receiver = LeverReceiver((lever_bind, PORT if lever_port is None else lever_port), **link)
     silent = SilenceReport(receiver.why_silent, warn)
 
     def read_lever() -> LeverReading | None:
@@ -156,11 +185,7 @@ def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
         silent(reading is None)
         return None if reading is None else replace(reading, position=hinge.copy())
 
-    def close() -> None:
-        receiver.close()
-        arm.close()
-
-    return Rig(arm, read_lever, time.monotonic, Pacer(), float(hinge[0]), lambda: None, close, workspace=workspace)
+    return read_lever, receiver.close
 
 
 def open_rig(options) -> Rig:
@@ -172,8 +197,13 @@ def open_rig(options) -> Rig:
     if options.rig == "omx":
         if not options.port:
             raise InvalidValue("--rig omx needs --port, the arm's serial port (e.g. /dev/ttyUSB0)")
+        camera = None
+        if options.lever_source == LeverSource.VISION.value:
+            from mimir.rig_vision import load_setup
+
+            camera = load_setup(options.lever_camera, options.lever_camera_calibration, options.lever_camera_pose)
         return omx_rig(options.port, options.baudrate, options.lever_port, lever_x, options.lever_bind,
-                       options.lever_allow, options.key, options.insecure, workspace)
+                       options.lever_allow, options.key, options.insecure, workspace, lever_camera=camera)
     if options.rig != "sim":
         raise InvalidValue(f"rig {options.rig!r} is not 'sim' or 'omx'")
     varied = None

@@ -43,6 +43,9 @@ class SessionOptions:
     lever_x: float | None = None  # m, the lever hinge's x on the rig
     scene: Path | None = None  # the obstacles standing around the rig (a scene file, models.workspace)
     lever_source: str = LeverSource.MEASURED.value  # what the loop reads the lever by: the potentiometer or the lever camera
+    lever_camera: str | None = None  # the real rig's lever camera (hmi.camera.open_camera's names)
+    lever_camera_calibration: Path | None = None  # its intrinsics (mimir vision calibrate); a RealSense has its own
+    lever_camera_pose: Path | None = None  # its pose in the world (mimir vision locate-lever-camera)
     agent: str = "auto"
     policy: Path | None = None  # a saved policy instead of the shipped one
     goal_deg: float = -45.0
@@ -61,9 +64,13 @@ class SessionOptions:
             raise InvalidValue("--variation varies the simulated rig; the real arm varies by itself")
         if self.lever_source not in LOOP_LEVER_SOURCES:
             raise InvalidValue(f"lever source {self.lever_source!r} is not one of {', '.join(LOOP_LEVER_SOURCES)}")
-        if self.rig == "omx" and self.lever_source != LeverSource.MEASURED.value:
-            raise InvalidValue("the real rig reads the lever by its potentiometer only: the lever camera's driver is "
-                               "not built yet; leave --lever-source measured")
+        camera_given = self.lever_camera is not None
+        if self.rig == "omx" and (self.lever_source == LeverSource.VISION.value) != camera_given:
+            raise InvalidValue("on the real rig --lever-source vision and --lever-camera DEVICE go together: the "
+                               "lever camera is read only when the lever is read by vision")
+        if self.rig == "sim" and (camera_given or self.lever_camera_calibration or self.lever_camera_pose):
+            raise InvalidValue("--lever-camera and its calibration and pose are the real rig's (--rig omx): the "
+                               "simulated rig renders its own lever camera")
         if self.agent not in AGENTS:
             raise InvalidValue(f"agent {self.agent!r} is not one of {', '.join(AGENTS)}")
         if self.lever_port is not None and not 0 <= self.lever_port <= 65535:

@@ -5,6 +5,9 @@ the mount with a ruler and blamed its ~5 cm position errors on that.
 
 A set of views is a folder of images with a `poses.json` beside them: {"image name": [q1, q2, q3, q4]}
 (joint angles in radians when the image was taken; the lever must not move between views).
+
+A camera that is not on the arm (the lever camera) is calibrated alone, from views of a printed
+chessboard (`calibrate_chessboard`).
 """
 
 from __future__ import annotations
@@ -137,14 +140,51 @@ def _four_angles(q) -> bool:
         isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in q)
 
 
-def save(path: Path, intrinsics: Intrinsics, mount: np.ndarray) -> None:
+MIN_CHESSBOARD_VIEWS = 6  # Zhang's method wants the board at several tilts; fewer leave the focal length loose
+
+
+def calibrate_chessboard(images: list[np.ndarray], pattern: tuple[int, int], square: float
+                         ) -> tuple[Intrinsics, float, int]:
+    """(intrinsics, rms reprojection px, views used) from images of a chessboard with `pattern` inner
+    corners (columns, rows) and squares `square` m wide; images where the whole board is not found
+    are skipped."""
+    board = np.zeros((pattern[0] * pattern[1], 3), np.float32)
+    board[:, :2] = np.mgrid[0:pattern[0], 0:pattern[1]].T.reshape(-1, 2) * square
+    objects, pixels, size = [], [], None
+    for image in images:
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if size is not None and gray.shape[::-1] != size:
+            raise InvalidValue(f"the chessboard views differ in size ({gray.shape[1]}x{gray.shape[0]} against "
+                               f"{size[0]}x{size[1]}): take them all with the camera at one resolution")
+        size = gray.shape[::-1]
+        found, corners = cv2.findChessboardCorners(gray, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH
+                                                   | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if not found:
+            continue
+        corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1),
+                                   (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3))
+        objects.append(board)
+        pixels.append(corners)
+    if len(objects) < MIN_CHESSBOARD_VIEWS:
+        raise InvalidValue(f"the whole {pattern[0]}x{pattern[1]} chessboard was found in {len(objects)} of "
+                           f"{len(images)} views; {MIN_CHESSBOARD_VIEWS} are needed: check --pattern counts the inner "
+                           f"corners, and tilt the board between views")
+    rms, matrix, distortion, _, _ = cv2.calibrateCamera(objects, pixels, size, None, None)
+    intrinsics = Intrinsics(float(matrix[0, 0]), float(matrix[1, 1]), float(matrix[0, 2]), float(matrix[1, 2]),
+                            int(size[0]), int(size[1]), tuple(float(d) for d in distortion.ravel()[:5]))
+    return intrinsics, float(rms), len(objects)
+
+
+def save(path: Path, intrinsics: Intrinsics, mount: np.ndarray | None) -> None:
+    """The intrinsics, and the end-effector camera's mount if found (None: a camera calibrated alone)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"intrinsics": asdict(intrinsics), "mount": mount.tolist()}, indent=2) + "\n")
+    path.write_text(json.dumps({"intrinsics": asdict(intrinsics), "mount": None if mount is None else mount.tolist()},
+                               indent=2) + "\n")
 
 
-def load(path: Path) -> tuple[Intrinsics, np.ndarray]:
+def load(path: Path) -> tuple[Intrinsics, np.ndarray | None]:
     data = json.loads(Path(path).read_text())
     values = dict(data["intrinsics"])
     values["distortion"] = tuple(values["distortion"])
-    return Intrinsics(**values), np.array(data["mount"])
+    return Intrinsics(**values), None if data["mount"] is None else np.array(data["mount"])

@@ -23,7 +23,12 @@ SESSION_HELP = {
     "insecure": "take unauthenticated lever readings from off this machine",
     "lever_x": "the lever hinge's x in metres, within [0.23, 0.28]",
     "scene": "a scene file of the obstacles around the rig (TOML; models/scenes/ has two, docs/rig.md says how)",
-    "lever_source": "what the loop reads the lever by: the potentiometer, or the fixed lever camera (simulated rig)",
+    "lever_source": "what the loop reads the lever by: the potentiometer, or the fixed lever camera",
+    "lever_camera": "the real rig's lever camera: a webcam index (0) or device (/dev/video2), realsense[:SERIAL], "
+                    "or a video file or image folder (a recording)",
+    "lever_camera_calibration": "the lever camera's intrinsics (mimir vision calibrate --chessboard; a RealSense "
+                                "gives its own)",
+    "lever_camera_pose": "the lever camera's pose in the world (mimir vision locate-lever-camera --views)",
     "agent": "who acts in AI control: the policy (models/policies/lever_pull, or --policy), the scripted "
              "expert, or auto: the policy if it was trained through the safety filter, else the expert",
     "policy": "a saved policy to use instead of the shipped one",
@@ -97,7 +102,8 @@ def _recover(args: argparse.Namespace) -> int:
 
 
 RIG_FIELDS = ("rig", "port", "baudrate", "lever_port", "lever_bind", "lever_allow", "key", "insecure", "lever_x",
-              "scene", "variation", "seed", "live")  # the session options that choose and open a rig (and --live)
+              "scene", "variation", "seed", "live", "lever_source", "lever_camera", "lever_camera_calibration",
+              "lever_camera_pose")  # the session options that choose and open a rig (and --live)
 
 
 def _ros2_bridge(args: argparse.Namespace) -> int:

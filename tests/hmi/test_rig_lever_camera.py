@@ -1,0 +1,90 @@
+"""The lever camera on the real rig's path: the arm on the Dynamixel bus emulator, the camera a
+recording of frames rendered by the simulator, read off the control tick."""
+
+import json
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from mimir.rigs import open_rig
+from mimir.session import SessionOptions, build_loop
+from models import omx, scene
+from models.errors import InvalidValue
+from rig.dynamixel import ALL_IDS
+from rig.emulator import BusEmulator, Servo
+from vision import calibration
+from vision.estimator import Intrinsics
+from vision.lever_camera import model_camera_pose
+
+LEVER_X = 0.25
+ANGLES = np.radians(np.linspace(20.0, 40.0, 40))  # the lever turned half a degree a frame: 2 s at 20 Hz
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """(folder of lever camera frames, calibration file, pose file) as the simulator renders and knows them."""
+    from sim.arm import SimArm
+
+    folder = tmp_path_factory.mktemp("lever_camera")
+    frames = folder / "frames"
+    frames.mkdir()
+    arm = SimArm(lever_base_x=LEVER_X)
+    for i, angle in enumerate(ANGLES):
+        arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], float(angle))
+        cv2.imwrite(str(frames / f"{i:03d}.png"), cv2.cvtColor(arm.render(scene.LEVER_CAMERA, 640, 480), cv2.COLOR_RGB2BGR))
+    arm.close()
+    calibration.save(folder / "intrinsics.json", Intrinsics.simulated(camera=scene.LEVER_CAMERA), None)
+    (folder / "pose.json").write_text(json.dumps({"camera_pose": model_camera_pose().tolist()}))
+    return frames, folder / "intrinsics.json", folder / "pose.json"
+
+
+def options(port, recording, **changes):
+    frames, intrinsics, pose = recording
+    given = dict(rig="omx", port=port, lever_x=LEVER_X, lever_source="vision", lever_camera=str(frames),
+                 lever_camera_calibration=intrinsics, lever_camera_pose=pose, agent="expert")
+    return SessionOptions(**{**given, **changes})
+
+
+def within_half_a_degree_of_a_recorded_angle(reading) -> bool:
+    return reading is not None and np.degrees(np.abs(ANGLES - reading.angle).min()) < 0.5 \
+        and abs(reading.position[0] - LEVER_X) < 0.002
+
+
+def test_the_real_rig_reads_the_lever_by_its_camera_off_the_tick(recording):
+    from hmi.loop import HandFrame
+
+    bus = BusEmulator([Servo(i) for i in ALL_IDS])
+    rig = open_rig(options(bus.port, recording))
+    try:
+        first = rig.read_lever()
+        assert within_half_a_degree_of_a_recorded_angle(first)
+        later = first
+        deadline = time.monotonic() + 2.0
+        while later.timestamp == first.timestamp and time.monotonic() < deadline:
+            time.sleep(0.01)
+            later = rig.read_lever()  # at once: the camera's thread keeps it new
+        assert later.timestamp > first.timestamp and within_half_a_degree_of_a_recorded_angle(later)
+        loop, _ = build_loop(rig, agent="expert")
+        tick = loop.tick(HandFrame(None, rig.clock(), 640, 480))
+        assert within_half_a_degree_of_a_recorded_angle(tick.lever)
+    finally:
+        rig.close()
+        bus.close()
+
+
+def test_the_real_rig_s_lever_camera_needs_its_pose_and_intrinsics_before_the_arm_is_touched(recording, tmp_path):
+    frames, intrinsics, pose = recording
+    with pytest.raises(InvalidValue, match="locate-lever-camera"):
+        open_rig(options("/dev/nonexistent", recording, lever_camera_pose=None))
+    with pytest.raises(InvalidValue, match="vision calibrate"):
+        open_rig(options("/dev/nonexistent", recording, lever_camera_calibration=None))
+    bent = tmp_path / "bent.json"
+    bent.write_text(json.dumps({"camera_pose": (2 * np.eye(4)).tolist()}))
+    with pytest.raises(InvalidValue, match="rigid transform"):
+        open_rig(options("/dev/nonexistent", recording, lever_camera_pose=bent))
+    with pytest.raises(InvalidValue, match="go together"):
+        SessionOptions(rig="omx", port="/dev/ttyUSB0", lever_source="vision")
+    with pytest.raises(InvalidValue, match="real rig"):
+        SessionOptions(lever_camera="0")
