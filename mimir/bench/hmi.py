@@ -22,6 +22,7 @@ from hmi.scripted_operator import CAMERA_SIZE
 from hmi.tracking import HandTracker
 from hmi.zones import zone_of
 from mimir.session import Session, SessionOptions, default_run_dir
+from models import omx, scene, task
 from models.errors import InvalidValue
 
 # the signs of the real-hands landmark files (shared/testdata/real_hands/README.md): each finger's state,
@@ -305,23 +306,29 @@ def _clear_at(scene_file: Path, q: np.ndarray) -> bool:
 
 def command_intervals(seconds: float = 5.0, tracker_ms: float = 80.0, run_dir: Path | None = None) -> dict:
     """The wall-clock interval between the arm's commands in a session on the simulated rig kept to
-    the wall clock, its operator camera a stand-in whose frame and tracking take `tracker_ms` (a
-    slowed MediaPipe): read in the tick, as before, and in a thread of its own (hmi.latest), as a live
-    camera is now. p50, p99 and max of each, in ms, against the control period."""
+    the wall clock, with both cameras on: the operator camera a stand-in whose frame and tracking take
+    `tracker_ms` (MediaPipe, slowed at will), and the lever camera the real rig's (mimir.rig_vision),
+    a recording of the simulator's frames searched for marker 5. Each read in the tick, as before, and
+    each in a thread of its own, as the real rig's are now. p50, p99 and max of each, in ms, against
+    the control period."""
     from hmi.latest import LatestFrame
     from hmi.loop import HandFrame
     from mimir.rigs import Pacer
 
     figures = {"seconds": seconds, "tracker_ms": tracker_ms}
+    folder = run_dir or default_run_dir("bench-intervals")
+    recording = _lever_camera_recording(folder / "lever-camera", int(seconds / task.CONTROL_PERIOD) + 40)
     for way in ("in the tick", "in a thread"):
-        folder = (run_dir or default_run_dir("bench-intervals")) / way.replace(" ", "-")
-        with Session(SessionOptions(agent="expert", run_dir=folder), "bench-intervals") as session:
+        with Session(SessionOptions(agent="expert", run_dir=folder / way.replace(" ", "-")), "bench-intervals") as session:
             period = session.loop.settings.period
 
             def camera():
                 time.sleep(tracker_ms / 1000.0)  # the camera's frame and the hand tracker
                 return HandFrame(None, session.rig.clock(), *CAMERA_SIZE)
-            source = LatestFrame(camera) if way == "in a thread" else camera
+            threaded = way == "in a thread"
+            source = LatestFrame(camera) if threaded else camera
+            lever_camera = _lever_camera(recording, threaded)
+            session.loop.read_lever = lever_camera.read_lever
             pace, stamps = Pacer(), []
             try:
                 began = time.monotonic()
@@ -330,6 +337,7 @@ def command_intervals(seconds: float = 5.0, tracker_ms: float = 80.0, run_dir: P
                     stamps.append(time.perf_counter())
                     pace(period)
             finally:
+                lever_camera.close()
                 if isinstance(source, LatestFrame):
                     source.close()
         intervals = np.diff(stamps) * 1e3
@@ -339,11 +347,52 @@ def command_intervals(seconds: float = 5.0, tracker_ms: float = 80.0, run_dir: P
     return figures
 
 
+def _lever_camera_recording(folder: Path, frames: int) -> Path:
+    """`frames` lever camera frames rendered by the simulator, the lever turning, as PNGs in `folder`."""
+    import cv2
+
+    from sim.arm import SimArm
+
+    folder.mkdir(parents=True, exist_ok=True)
+    arm = SimArm()
+    for i, angle in enumerate(np.linspace(-0.8, 0.8, frames)):
+        arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], float(angle))
+        cv2.imwrite(str(folder / f"{i:05d}.png"), cv2.cvtColor(arm.render(scene.LEVER_CAMERA, 640, 480), cv2.COLOR_RGB2BGR))
+    arm.close()
+    return folder
+
+
+def _lever_camera(recording: Path, threaded: bool):
+    """The real rig's lever camera on a recording: in its thread (mimir.rig_vision.LeverCamera), or a
+    stand-in reading and searching a frame in the tick, as a camera without a thread of its own would."""
+    from hmi.camera import ImageFolder
+    from mimir.rig_vision import LeverCamera, LeverCameraSetup
+    from vision.estimator import Intrinsics
+    from vision.lever_camera import LeverCameraEstimator, model_camera_pose
+
+    intrinsics = Intrinsics.simulated(camera=scene.LEVER_CAMERA)
+    if threaded:
+        return LeverCamera(LeverCameraSetup(str(recording), intrinsics, model_camera_pose()))
+    return _LeverCameraInTheTick(ImageFolder(recording), LeverCameraEstimator(intrinsics=intrinsics))
+
+
+class _LeverCameraInTheTick:
+    def __init__(self, frames, estimator):
+        self.frames, self.estimator = frames, estimator
+
+    def read_lever(self):
+        frame = self.frames.read()
+        return self.estimator.estimate(frame.rgb, frame.timestamp)
+
+    def close(self) -> None:
+        self.frames.close()
+
+
 def format_intervals(figures: dict) -> str:
-    lines = [f"interval between arm commands, the camera and tracker taking {figures['tracker_ms']:g} ms a frame "
-             f"(period {figures['period_ms']:g} ms):"]
+    lines = [f"interval between arm commands, both cameras on, the operator camera and its tracker taking "
+             f"{figures['tracker_ms']:g} ms a frame (period {figures['period_ms']:g} ms):"]
     for way in ("in the tick", "in a thread"):
         m = figures[way]
-        lines.append(f"  camera {way:<12} p50 {m['p50']:6.1f} ms  p99 {m['p99']:6.1f} ms  max {m['max']:6.1f} ms  "
+        lines.append(f"  cameras {way:<12} p50 {m['p50']:6.1f} ms  p99 {m['p99']:6.1f} ms  max {m['max']:6.1f} ms  "
                      f"({m['ticks']} ticks)")
     return "\n".join(lines)
