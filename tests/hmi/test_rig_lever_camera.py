@@ -24,25 +24,30 @@ ANGLES = np.radians(np.linspace(20.0, 40.0, 40))  # the lever turned half a degr
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    """(folder of lever camera frames, calibration file, pose file) as the simulator renders and knows them."""
+    """(a video and a folder of the same lever camera frames, calibration file, pose file) as the
+    simulator renders and knows them; the video lossless (FFV1), at the control rate."""
     from sim.arm import SimArm
 
     folder = tmp_path_factory.mktemp("lever_camera")
-    frames = folder / "frames"
+    frames, video_path = folder / "frames", folder / "lever.mkv"
     frames.mkdir()
+    video = cv2.VideoWriter(str(video_path), cv2.VideoWriter_fourcc(*"FFV1"), 20, (640, 480))
     arm = SimArm(lever_base_x=LEVER_X)
     for i, angle in enumerate(ANGLES):
         arm.reset(omx.HOME, omx.GRIPPER_RANGE[1], float(angle))
-        cv2.imwrite(str(frames / f"{i:03d}.png"), cv2.cvtColor(arm.render(scene.LEVER_CAMERA, 640, 480), cv2.COLOR_RGB2BGR))
+        bgr = cv2.cvtColor(arm.render(scene.LEVER_CAMERA, 640, 480), cv2.COLOR_RGB2BGR)
+        cv2.imwrite(str(frames / f"{i:03d}.png"), bgr)
+        video.write(bgr)
+    video.release()
     arm.close()
     calibration.save(folder / "intrinsics.json", Intrinsics.simulated(camera=scene.LEVER_CAMERA), None)
     (folder / "pose.json").write_text(json.dumps({"camera_pose": model_camera_pose().tolist()}))
-    return frames, folder / "intrinsics.json", folder / "pose.json"
+    return {"video": video_path, "folder": frames}, folder / "intrinsics.json", folder / "pose.json"
 
 
-def options(port, recording, **changes):
-    frames, intrinsics, pose = recording
-    given = dict(rig="omx", port=port, lever_x=LEVER_X, lever_source="vision", lever_camera=str(frames),
+def options(port, recording, device="video", **changes):
+    recorded, intrinsics, pose = recording
+    given = dict(rig="omx", port=port, lever_x=LEVER_X, lever_source="vision", lever_camera=str(recorded[device]),
                  lever_camera_calibration=intrinsics, lever_camera_pose=pose, agent="expert")
     return SessionOptions(**{**given, **changes})
 
@@ -52,11 +57,12 @@ def within_half_a_degree_of_a_recorded_angle(reading) -> bool:
         and abs(reading.position[0] - LEVER_X) < 0.002
 
 
-def test_the_real_rig_reads_the_lever_by_its_camera_off_the_tick(recording):
+@pytest.mark.parametrize("device", ["video", "folder"])
+def test_the_real_rig_reads_the_lever_by_its_camera_off_the_tick(recording, device):
     from hmi.loop import HandFrame
 
     bus = BusEmulator([Servo(i) for i in ALL_IDS])
-    rig = open_rig(options(bus.port, recording))
+    rig = open_rig(options(bus.port, recording, device))
     try:
         first = rig.read_lever()
         assert within_half_a_degree_of_a_recorded_angle(first)
@@ -75,7 +81,6 @@ def test_the_real_rig_reads_the_lever_by_its_camera_off_the_tick(recording):
 
 
 def test_the_real_rig_s_lever_camera_needs_its_pose_and_intrinsics_before_the_arm_is_touched(recording, tmp_path):
-    frames, intrinsics, pose = recording
     with pytest.raises(InvalidValue, match="locate-lever-camera"):
         open_rig(options("/dev/nonexistent", recording, lever_camera_pose=None))
     with pytest.raises(InvalidValue, match="vision calibrate"):
