@@ -6,7 +6,9 @@ The layout LeRobot's own reader takes: every frame of every episode in data/chun
 version "v3.0", fps, each feature's dtype, shape and names, the path templates); meta/stats.json
 (each numeric feature's mean, std, min, max, count); meta/tasks.parquet; and meta/episodes/chunk-000/
 file-000.parquet (a row an episode: its length, tasks, and where its frames are). The action is the
-one the arm got: as the safety filter let it through.
+one the arm got: as the safety filter let it through. With a camera (`--video`), its frames as one
+MPEG-4 video of every episode one after another, videos/observation.images.lever_camera/chunk-000/
+file-000.mp4, each episode's stretch of it in its row of the episodes table.
 """
 
 from __future__ import annotations
@@ -41,6 +43,9 @@ LOG_VECTORS = {
     "action": ("joint1_step", "joint2_step", "joint3_step", "joint4_step", "gripper_target"),
     "next.reward": ("reward",),
 }
+VIDEO_KEY = "observation.images.lever_camera"
+VIDEO_FILE = Path("videos") / VIDEO_KEY / "chunk-000" / "file-000.mp4"
+VIDEO_SIZE = (640, 480)  # px, the lever camera's frames
 SCALARS = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
            "task_index": "int64", "next.done": "bool"}
 
@@ -48,18 +53,30 @@ SCALARS = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int
 class LeRobotDataset:
     """Episodes added one by one (`add`), the dataset written as a whole by `write`."""
 
-    def __init__(self, folder: Path, fps: float, vectors: dict[str, tuple[str, ...]] = VECTORS):
-        """`vectors`: each vector feature and the names of its entries."""
+    def __init__(self, folder: Path, fps: float, vectors: dict[str, tuple[str, ...]] = VECTORS, video: bool = False):
+        """`vectors`: each vector feature and the names of its entries; `video`: each frame has an image."""
         self.folder, self.fps, self.vectors = Path(folder), fps, vectors
         self.frames: dict[str, list] = {name: [] for name in (*vectors, *SCALARS)}
         self.episodes: list[dict] = []
+        self._video = None
+        if video:
+            import cv2
 
-    def add(self, frames: list[dict], success: bool, timestamps: list[float] | None = None) -> None:
+            (self.folder / VIDEO_FILE).parent.mkdir(parents=True, exist_ok=True)
+            self._video = cv2.VideoWriter(str(self.folder / VIDEO_FILE), cv2.VideoWriter_fourcc(*"mp4v"), fps, VIDEO_SIZE)
+            if not self._video.isOpened():
+                raise InvalidValue(f"cannot write the video {self.folder / VIDEO_FILE} (OpenCV's MPEG-4 writer)")
+            self._cv2 = cv2
+
+    def add(self, frames: list[dict], success: bool, timestamps: list[float] | None = None,
+            images: list[np.ndarray] | None = None) -> None:
         """One episode: a frame a step, each the vector features' values (the observation before the
         action, the action applied, the reward after it); `timestamps` (s from its start) if not
-        one step a 1/fps."""
+        one step a 1/fps; with a video, `images`, the camera's RGB frame at each step's observation."""
         if not frames or any(set(frame) != set(self.vectors) for frame in frames):
             raise ValueError(f"an episode is at least one frame, each of {sorted(self.vectors)}")
+        if (self._video is not None) != (images is not None) or (images is not None and len(images) != len(frames)):
+            raise ValueError("a dataset with a video takes an image a frame, one without takes none")
         start, episode = len(self.frames["index"]), len(self.episodes)
         for step, frame in enumerate(frames):
             for name, value in frame.items():
@@ -69,10 +86,16 @@ class LeRobotDataset:
                        "next.done": step == len(frames) - 1}
             for name, value in scalars.items():
                 self.frames[name].append(value)
-        self.episodes.append({"episode_index": episode, "length": len(frames), "tasks": [TASK],
-                              "data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": start,
-                              "dataset_to_index": start + len(frames), "meta/episodes/chunk_index": 0,
-                              "meta/episodes/file_index": 0, "success": success})
+        row = {"episode_index": episode, "length": len(frames), "tasks": [TASK], "data/chunk_index": 0,
+               "data/file_index": 0, "dataset_from_index": start, "dataset_to_index": start + len(frames),
+               "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, "success": success}
+        if images is not None:  # the video holds every episode's frames, one after another, at fps
+            for image in images:
+                self._video.write(self._cv2.cvtColor(image, self._cv2.COLOR_RGB2BGR))
+            row.update({f"videos/{VIDEO_KEY}/chunk_index": 0, f"videos/{VIDEO_KEY}/file_index": 0,
+                        f"videos/{VIDEO_KEY}/from_timestamp": start / self.fps,
+                        f"videos/{VIDEO_KEY}/to_timestamp": (start + len(frames)) / self.fps})
+        self.episodes.append(row)
 
     def write(self) -> Path:
         import pyarrow as pa
@@ -80,6 +103,8 @@ class LeRobotDataset:
 
         if not self.episodes:
             raise InvalidValue("no episode to write: record at least one")
+        if self._video is not None:
+            self._video.release()
         for relative in (DATA_FILE, EPISODES_FILE):
             (self.folder / relative).parent.mkdir(parents=True, exist_ok=True)
         arrow_types = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}
@@ -97,11 +122,20 @@ class LeRobotDataset:
         features = {name: {"dtype": "float32", "shape": [len(names)], "names": list(names)}
                     for name, names in self.vectors.items()}
         features.update({name: {"dtype": dtype, "shape": [1], "names": None} for name, dtype in SCALARS.items()})
+        if self._video is not None:
+            features[VIDEO_KEY] = {"dtype": "video", "shape": [VIDEO_SIZE[1], VIDEO_SIZE[0], 3],
+                                   "names": ["height", "width", "channels"],
+                                   "info": {"video.height": VIDEO_SIZE[1], "video.width": VIDEO_SIZE[0],
+                                            "video.codec": "mpeg4", "video.pix_fmt": "yuv420p",
+                                            "video.is_depth_map": False, "video.fps": self.fps, "video.channels": 3,
+                                            "has_audio": False}}
         frames = len(self.frames["index"])
         return {"codebase_version": CODEBASE_VERSION, "robot_type": "openmanipulator_x", "total_episodes": len(self.episodes),
                 "total_frames": frames, "total_tasks": 1, "chunks_size": 1000, "data_files_size_in_mb": 100,
                 "video_files_size_in_mb": 200, "fps": self.fps, "splits": {"train": f"0:{len(self.episodes)}"},
-                "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
+                "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+                "video_path": None if self._video is None else
+                "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
                 "features": features}
 
     def stats(self) -> dict:
@@ -121,9 +155,11 @@ class LeRobotDataset:
 
 
 def record(out: Path, episodes: int, agent: str = "expert", policy: Path | None = None, seed: int = 0,
-           env_kwargs: dict | None = None, progress=None) -> dict:
+           env_kwargs: dict | None = None, progress=None, video: bool = False) -> dict:
     """`episodes` LeverPull episodes through the agent's safety filter, episode i from seed + i, by
-    the scripted expert or a saved policy, as a LeRobot dataset in `out`; what was written."""
+    the scripted expert or a saved policy, as a LeRobot dataset in `out` (with `video`, the lever
+    camera's frames too); what was written."""
+    from models import scene
     from safety.wrapper import SafetyFilterWrapper
     from sim.expert import ScriptedExpert
     from sim.lever_pull import LeverPullEnv
@@ -136,15 +172,17 @@ def record(out: Path, episodes: int, agent: str = "expert", policy: Path | None 
         actor.check_env(env)
     else:
         actor = ScriptedExpert(env.unwrapped)
-    dataset = LeRobotDataset(out, round(1.0 / env.unwrapped.config.control_period))
-    successes = 0
+    dataset = LeRobotDataset(out, round(1.0 / env.unwrapped.config.control_period), video=video)
+    arm, successes = env.unwrapped.arm, 0
     try:
         for episode in range(episodes):
             obs, info = env.reset(seed=seed + episode)
             actor.reset(obs)
-            frames, done = [], False
+            frames, images, done = [], [] if video else None, False
             while not done:
                 before = obs
+                if video:
+                    images.append(arm.render(scene.LEVER_CAMERA, *VIDEO_SIZE))
                 obs, reward, terminated, truncated, info = env.step(np.asarray(actor.act(obs), dtype=np.float32))
                 actor.applied(env.applied)
                 frames.append({"observation.state": before["observation"], "observation.goal": before["desired_goal"],
@@ -152,7 +190,7 @@ def record(out: Path, episodes: int, agent: str = "expert", policy: Path | None 
                                "next.reward": reward})
                 done = terminated or truncated
             successes += bool(info["is_success"])
-            dataset.add(frames, bool(info["is_success"]))
+            dataset.add(frames, bool(info["is_success"]), images=images)
             if progress:
                 progress(episode + 1)
     except KeyboardInterrupt:  # Ctrl-C: the whole episodes recorded so far are kept
@@ -163,7 +201,7 @@ def record(out: Path, episodes: int, agent: str = "expert", policy: Path | None 
         env.close()
     dataset.write()
     return {"out": str(out), "episodes": episodes, "frames": len(dataset.frames["index"]), "successes": successes,
-            "agent": agent}
+            "agent": agent, "video": str(Path(out) / VIDEO_FILE) if video else None}
 
 
 def export_logs(logs: list[Path], out: Path) -> dict:

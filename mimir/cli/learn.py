@@ -166,10 +166,11 @@ def _record(args: argparse.Namespace) -> int:
     def progress(done: int) -> None:
         print(f"\repisode {done}/{args.episodes}", end="", file=sys.stderr, flush=True)
 
-    figures = record(args.out, args.episodes, args.agent, args.policy, args.seed, env_kwargs, progress)
+    figures = record(args.out, args.episodes, args.agent, args.policy, args.seed, env_kwargs, progress, args.video)
     print(file=sys.stderr)
     print(f"wrote a LeRobot v3.0 dataset of {figures['episodes']} episodes ({figures['frames']} frames, "
-          f"{figures['successes']} at their goal) by the {args.agent} in {args.out}")
+          f"{figures['successes']} at their goal) by the {args.agent} in {args.out}"
+          + (f", the lever camera's frames in {figures['video']}" if figures["video"] else ""))
     return 0
 
 
@@ -200,6 +201,7 @@ def add_commands(commands) -> None:
     record_cmd.add_argument("--scene", type=path, help="among this scene file's obstacles")
     record_cmd.add_argument("--lever-source", choices=("measured", "estimated"), help="what the agent sees the lever by")
     record_cmd.add_argument("--seed", type=seed, default=0, help="episode i starts from seed + i")
+    record_cmd.add_argument("--video", action="store_true", help="the lever camera's frames too, as an MPEG-4 video")
     record_cmd.set_defaults(run=_record)
 
     export_cmd = commands.add_parser("export", help="run logs in another format")

@@ -39,6 +39,31 @@ def test_a_recorded_dataset_has_lerobot_s_layout_and_every_frame_in_order(tmp_pa
         assert np.all(np.array(s["mean"]) <= np.array(s["max"]) + 1e-9), name
 
 
+def test_with_video_the_lever_camera_s_frames_are_one_mpeg4_video_each_episode_its_stretch(tmp_path):
+    import cv2
+
+    from mimir.datasets import VIDEO_FILE, VIDEO_KEY
+    from models import scene
+
+    out = tmp_path / "dataset"
+    record(out, 2, "expert", seed=5, env_kwargs={"max_episode_steps": 12}, video=True)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    feature = info["features"][VIDEO_KEY]
+    assert feature["dtype"] == "video" and feature["shape"] == [480, 640, 3] and feature["info"]["video.fps"] == 20
+    assert info["video_path"].format(video_key=VIDEO_KEY, chunk_index=0, file_index=0) == str(VIDEO_FILE)
+    episodes = pq.read_table(out / EPISODES_FILE).to_pylist()
+    video = cv2.VideoCapture(str(out / VIDEO_FILE))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == info["total_frames"]
+    assert episodes[1][f"videos/{VIDEO_KEY}/from_timestamp"] == episodes[0][f"videos/{VIDEO_KEY}/to_timestamp"] \
+        == episodes[0]["length"] / 20
+    arm = LeverPullEnv(max_episode_steps=12)
+    arm.reset(seed=5)  # episode 0's first frame is the lever camera's view of its first observation
+    expected = arm.unwrapped.arm.render(scene.LEVER_CAMERA, 640, 480)
+    arm.close()
+    ok, first = video.read()
+    assert ok and np.abs(cv2.cvtColor(first, cv2.COLOR_BGR2RGB).astype(float) - expected).mean() < 6.0  # MPEG-4's loss
+
+
 def test_record_refuses_a_folder_that_holds_something(tmp_path, capsys):
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "file").write_text("x")
@@ -76,8 +101,8 @@ def test_a_recording_interrupted_keeps_the_episodes_it_finished(tmp_path, monkey
 
     added = mimir.datasets.LeRobotDataset.add
 
-    def add_then_stop(self, frames, success, timestamps=None):
-        added(self, frames, success, timestamps)
+    def add_then_stop(self, frames, success, timestamps=None, images=None):
+        added(self, frames, success, timestamps, images)
         if len(self.episodes) == 2:
             raise KeyboardInterrupt  # Ctrl-C as the third episode begins
     monkeypatch.setattr(mimir.datasets.LeRobotDataset, "add", add_then_stop)
