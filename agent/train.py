@@ -38,6 +38,8 @@ class TrainOptions:
     state_dir: Path | None = None
     resume: bool = False
     expert: str | None = None  # MODULE:NAME recording config.demo_episodes first (agent.demonstrations)
+    # demonstrations given instead (episodes as agent.episodes.rollout records them, e.g. read from a dataset)
+    demonstrations: list[dict] | None = None
     until: float | None = None  # stop after the first epoch whose test success reaches it
     budget_s: float = math.inf  # stop after the first epoch that ends past this much training time
     # stop after the first epoch that reaches this many training env steps (the test episodes not counted):
@@ -140,17 +142,36 @@ class _Run:
 def _demonstration_buffer(run: _Run) -> EpisodeBuffer | None:
     """The expert's demonstrations in their own buffer (and in the observation normaliser), if asked for."""
     options, config = run.options, run.options.config
-    if not config.demo_episodes:
+    if options.demonstrations is not None:
+        demos = options.demonstrations
+        _check_demonstrations(demos, run.dims)
+    elif not config.demo_episodes:
         return None
-    if not options.expert:
+    elif not options.expert:
         raise InvalidValue("demo_episodes needs an expert (MODULE:NAME, e.g. sim.expert:ScriptedExpert)")
-    demos = demonstrations(options.env_id, options.env_kwargs, options.expert, config.demo_episodes,
-                           seed=10_000_000 + 1000 * config.seed, env_module=options.env_module, workers=config.num_envs)
+    else:
+        demos = demonstrations(options.env_id, options.env_kwargs, options.expert, config.demo_episodes,
+                               seed=10_000_000 + 1000 * config.seed, env_module=options.env_module,
+                               workers=config.num_envs)
     buffer = EpisodeBuffer(len(demos), demos[0]["action"].shape[1], run.dims, list(demos[0]["info"]))
     for episode in demos:
         buffer.store(episode)
         run.agent.obs_norm.update(episode["obs"])
     return buffer
+
+
+def _check_demonstrations(demos: list[dict], dims: dict[str, int]) -> None:
+    """Given demonstrations: some, all of one length, of this env's observation, goal and action sizes."""
+    if not demos:
+        raise InvalidValue("no demonstrations given: give at least one successful episode")
+    shapes = {(d["obs"].shape, d["goal"].shape, d["action"].shape) for d in demos}
+    if len(shapes) != 1:
+        raise InvalidValue("the demonstrations differ in length or size: give episodes of one length, of one env")
+    obs, goal, action = shapes.pop()
+    wanted = (dims["observation"], dims["goal"], dims["action"])
+    if (obs[-1], goal[-1], action[-1]) != wanted:
+        raise InvalidValue(f"the demonstrations have {obs[-1]} observation, {goal[-1]} goal and {action[-1]} action "
+                           f"values; this env {wanted[0]}, {wanted[1]} and {wanted[2]}: record them in this env")
 
 
 def _rollout_workers(options: TrainOptions):

@@ -226,5 +226,80 @@ def export_logs(logs: list[Path], out: Path) -> dict:
     return {"out": str(out), "episodes": len(logs), "frames": len(dataset.frames["index"])}
 
 
+DATASET_LIMIT = 1 << 30  # bytes of a dataset's frames read as demonstrations: far past any recording here
+
+
+def read_demonstrations(folder: Path) -> tuple[list[dict], int]:
+    """The successful episodes of a dataset `mimir record` wrote, as agent.train takes demonstrations
+    (the arrays agent.episodes.rollout records, a batch of one): each frame's observation and lever
+    angle, and the action and goal of every frame but the last, whose next observation the dataset
+    does not hold. Only episodes of the commonest length are kept (a buffer holds one length); the
+    step infos are not in a dataset, so a reward that needs them cannot be relabelled. (episodes,
+    episodes left out)."""
+    import pyarrow.parquet as pq
+
+    folder = Path(folder)
+    info = _dataset_info(folder)
+    data = folder / DATA_FILE
+    if not data.is_file() or not (folder / EPISODES_FILE).is_file():
+        raise InvalidValue(f"{folder} has no {DATA_FILE} and {EPISODES_FILE}: give a dataset `mimir record` wrote")
+    if data.stat().st_size > DATASET_LIMIT:
+        raise InvalidValue(f"{data} is {data.stat().st_size / 2**20:.0f} MiB, more than the "
+                           f"{DATASET_LIMIT / 2**20:.0f} MiB read as demonstrations: record fewer episodes")
+    columns = ["observation.state", "observation.goal", "observation.lever_angle", "action", "episode_index"]
+    try:
+        frames = pq.read_table(data, columns=columns).to_pydict()
+        episodes = pq.read_table(folder / EPISODES_FILE, columns=["episode_index", "length", "success"]).to_pylist()
+    except Exception as error:  # pyarrow's errors have no common base: a damaged or foreign file
+        raise InvalidValue(f"{folder}'s parquet files do not read as `mimir record` writes them ({error})") from None
+    if len(frames["episode_index"]) != info["total_frames"]:
+        raise InvalidValue(f"{data} holds {len(frames['episode_index'])} frames, meta/info.json says "
+                           f"{info['total_frames']}: the dataset is damaged")
+    return _episodes_as_demonstrations(frames, episodes)
+
+
+def _dataset_info(folder: Path) -> dict:
+    """meta/info.json, checked to be a v3.0 dataset of LeverPull's observation and action."""
+    path = folder / "meta" / "info.json"
+    try:
+        if path.stat().st_size > 1 << 20:
+            raise InvalidValue(f"{path} is {path.stat().st_size} bytes, not a dataset's info")
+        info = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InvalidValue(f"no {path}: give the folder of a LeRobot dataset `mimir record` wrote") from None
+    except (OSError, ValueError) as error:
+        raise InvalidValue(f"{path} is not a dataset's info ({error})") from None
+    features = info.get("features", {}) if isinstance(info, dict) else {}
+    if info.get("codebase_version") != CODEBASE_VERSION or not isinstance(info.get("total_frames"), int):
+        raise InvalidValue(f"{folder} is not a LeRobot {CODEBASE_VERSION} dataset")
+    for name, names in VECTORS.items():
+        if name != "next.reward" and (features.get(name) or {}).get("names") != list(names):
+            raise InvalidValue(f"{folder}'s {name} is not LeverPull's ({', '.join(names)}): demonstrations come from "
+                               f"`mimir record`, not from run logs (their state and action are the arm's)")
+    return info
+
+
+def _episodes_as_demonstrations(frames: dict, episodes: list[dict]) -> tuple[list[dict], int]:
+    lengths = [e["length"] for e in episodes if e["success"] and e["length"] >= 2]
+    if not lengths:
+        raise InvalidValue("the dataset has no successful episode of two frames or more to learn from")
+    length = max(set(lengths), key=lengths.count)
+    by_episode = np.asarray(frames["episode_index"])
+    arrays = {name: np.asarray(frames[name], dtype=np.float64) for name in frames if name != "episode_index"}
+    found = []
+    for episode in episodes:
+        if not episode["success"] or episode["length"] != length:
+            continue
+        rows = np.flatnonzero(by_episode == episode["episode_index"])
+        if len(rows) != length:
+            raise InvalidValue(f"episode {episode['episode_index']} has {len(rows)} frames, the episodes table says "
+                               f"{length}: the dataset is damaged")
+        take = lambda name, upto=None: arrays[name][rows[:upto]][None]  # noqa: E731
+        found.append({"obs": take("observation.state"), "achieved": take("observation.lever_angle"),
+                      "goal": take("observation.goal", -1), "action": take("action", -1), "info": {},
+                      "success": np.array([1.0])})
+    return found, len(episodes) - len(found)
+
+
 def _or_nan(value) -> float:
     return math.nan if value is None else float(value)

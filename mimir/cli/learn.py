@@ -30,8 +30,8 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env-module", help=f"module that registers it (default {ENV_MODULE})")
     parser.add_argument("--env-option", action="append", help="KEY=VALUE passed to gymnasium.make (repeat)")
     add_fields(parser, HerConfig, HER_HELP)
-    parser.add_argument("--demos", type=int, metavar="N", dest="demo_episodes", help="the same as --demo-episodes")
-    parser.add_argument("--expert", help="MODULE:NAME of the expert for --demos (default: LeverPull's scripted expert)")
+    parser.add_argument("--expert", help="MODULE:NAME of the expert for --demo-episodes (default: LeverPull's "
+                        "scripted expert)")
     parser.add_argument("--scene", type=path, help="train among this scene file's obstacles (the env option scene)")
 
 
@@ -84,11 +84,20 @@ def _train(args: argparse.Namespace) -> int:
             policy.save(f"{args.out}.e{history[-1]['epoch']}")
 
     state_dir = Path(str(args.out) + ".state")
-    if config.demo_episodes:  # minutes of expert episodes before the first cycle: say so
+    args.recipe_settings["demos"] = None if args.demos is None else str(args.demos)
+    demos = None
+    if args.demos is not None:
+        from mimir.datasets import read_demonstrations
+
+        demos, left_out = read_demonstrations(args.demos)
+        print(f"{len(demos)} demonstrations from {args.demos}" + (f" ({left_out} episodes left out: failed, or "
+              f"of another length)" if left_out else ""), file=sys.stderr, flush=True)
+    elif config.demo_episodes:  # minutes of expert episodes before the first cycle: say so
         print(f"recording {config.demo_episodes} demonstrations of {args.expert} ...", file=sys.stderr, flush=True)
     options = TrainOptions(args.env, config, args.env_kwargs, args.env_module, state_dir=state_dir, resume=args.resume,
-                           expert=args.expert, until=args.until, budget_s=budget_s, env_steps=args.env_steps,
-                           ray_workers=args.workers if args.ray is not None else 0, ray_address=args.ray or None)
+                           expert=args.expert, demonstrations=demos, until=args.until, budget_s=budget_s,
+                           env_steps=args.env_steps, ray_workers=args.workers if args.ray is not None else 0,
+                           ray_address=args.ray or None)
     try:
         policy, history = train(options, progress, checkpoint)
     except (KeyboardInterrupt, UserError):
@@ -213,6 +222,8 @@ def add_commands(commands) -> None:
 
     train_cmd = commands.add_parser("train", help="train DDPG + HER on a goal environment")
     add_training_options(train_cmd)
+    train_cmd.add_argument("--demos", type=path, metavar="DIR", help="demonstrations from a LeRobot dataset `mimir "
+                           "record` wrote (its successful episodes), instead of the expert's --demo-episodes")
     train_cmd.add_argument("--out", type=path, default=Path("runs/policy"), help="policy path, without suffix")
     train_cmd.add_argument("--keep-epochs", action="store_true",
                            help="keep every epoch's policy as OUT.eN too (for mimir average)")

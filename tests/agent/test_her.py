@@ -281,7 +281,7 @@ def test_mimir_train_learns_from_demonstrations_and_stops_at_the_target(tmp_path
 
     out = tmp_path / "point"
     assert main(["train", "--env", "test/PointReach-v0", "--env-module", "point_env", "--epochs", "5",
-                 "--cycles", "2", "--demos", "3", "--expert", "point_env:StraightToGoal", "--until", "0.0",
+                 "--cycles", "2", "--demo-episodes", "3", "--expert", "point_env:StraightToGoal", "--until", "0.0",
                  "--keep-epochs", "--out", str(out)]) == 0
     assert (tmp_path / "point.e1.pt").exists() and (tmp_path / "point.e1.json").exists()
     assert Policy.load(tmp_path / "point.e1").meta["history"][-1]["epoch"] == 1

@@ -7,6 +7,7 @@ import pyarrow.parquet as pq
 
 from mimir.cli import main
 from mimir.datasets import DATA_FILE, EPISODES_FILE, TASK, record
+from models import task
 from sim.lever_pull import LeverPullEnv
 
 
@@ -110,3 +111,36 @@ def test_a_recording_interrupted_keeps_the_episodes_it_finished(tmp_path, monkey
         record(tmp_path / "dataset", 5, "expert", env_kwargs={"max_episode_steps": 10})
     info = json.loads((tmp_path / "dataset" / "meta" / "info.json").read_text())
     assert info["total_episodes"] == 2 and info["total_frames"] == 20
+
+
+def test_mimir_train_takes_a_recorded_dataset_s_successful_episodes_as_its_demonstrations(tmp_path, capsys):
+    from agent.policy import Policy
+    from mimir.datasets import read_demonstrations
+
+    dataset = tmp_path / "expert"
+    figures = record(dataset, 3, "expert", seed=1)
+    demos, left_out = read_demonstrations(dataset)
+    assert len(demos) + left_out == 3 and len(demos) == figures["successes"] >= 2
+    frames = pq.read_table(dataset / DATA_FILE).to_pydict()
+    first = demos[0]
+    steps = first["action"].shape[1]
+    assert first["obs"].shape == (1, steps + 1, len(task.OBSERVATION_NAMES)) and first["goal"].shape == (1, steps, 1)
+    start = next(e for e in pq.read_table(dataset / EPISODES_FILE).to_pylist() if e["success"])["dataset_from_index"]
+    assert np.allclose(first["obs"][0, 0], frames["observation.state"][start])  # its frames, in order
+    assert np.allclose(first["action"][0, -1], frames["action"][start + steps - 1])
+    out = tmp_path / "policy"
+    assert main(["train", "--demos", str(dataset), "--epochs", "1", "--cycles", "1", "--batches", "2",
+                 "--batch-size", "16", "--num-envs", "1", "--episodes-per-cycle", "1", "--test-episodes", "1",
+                 "--out", str(out)]) == 0
+    assert f"{len(demos)} demonstrations from {dataset}" in capsys.readouterr().err
+    policy = Policy.load(out)
+    assert policy.meta["recipe"]["demos"] == str(dataset) and policy.meta["history"][-1]["demo_kept"] >= 0
+
+
+def test_train_refuses_a_dataset_it_cannot_learn_from(tmp_path, capsys):
+    short = tmp_path / "short"
+    record(short, 1, "expert", env_kwargs={"max_episode_steps": 5})  # too short to reach a goal
+    assert main(["train", "--demos", str(short), "--epochs", "1", "--out", str(tmp_path / "p")]) == 2
+    assert "no successful episode" in capsys.readouterr().err
+    assert main(["train", "--demos", str(tmp_path / "nowhere"), "--epochs", "1", "--out", str(tmp_path / "p")]) == 2
+    assert "no " in capsys.readouterr().err
