@@ -87,3 +87,93 @@ def test_video_tracking_that_drops_a_hand_looks_again_at_the_same_frame_as_a_sti
     assert found == [True, True, False, True, False]  # frame 3 follows a frame without a hand: no second look
     assert made == [False, True] and next(still_finds, None) is None  # one still detector, asked twice
     tracker.close()
+
+
+class FakeRealSense:
+    """pyrealsense2 as far as hmi.camera.RealSense uses it: a pipeline whose one device has `serial`,
+    a colour stream with factory intrinsics, frames of a constant image (no camera on a test machine)."""
+
+    serial = "123456789012"
+
+    class stream:
+        color, depth = "color", "depth"
+
+    class format:
+        rgb8, z16 = "rgb8", "z16"
+
+    class config:
+        def __init__(self):
+            self.device, self.streams = None, []
+
+        def enable_device(self, serial):
+            self.device = serial
+
+        def enable_stream(self, *stream):
+            self.streams.append(stream)
+
+    class pipeline:
+        def start(self, config):
+            if config.device not in (None, FakeRealSense.serial):
+                raise RuntimeError(f"No device connected with serial {config.device}")
+            return FakeRealSense.Profile()
+
+        def wait_for_frames(self, timeout_ms):
+            return "frames"
+
+        def stop(self):
+            pass
+
+    class align:
+        def __init__(self, stream):
+            pass
+
+        def process(self, frames):
+            image, depth = np.full((480, 640, 3), 7, np.uint8), np.full((480, 640), 1000, np.uint16)
+            frame = lambda data: type("Frame", (), {"get_data": lambda self: data})()  # noqa: E731
+            return type("Frames", (), {"get_color_frame": lambda self: frame(image),
+                                       "get_depth_frame": lambda self: frame(depth)})()
+
+    class Profile:
+        def get_device(self):
+            sensor = type("Sensor", (), {"get_depth_scale": lambda self: 0.001})()
+            return type("Device", (), {"first_depth_sensor": lambda self: sensor})()
+
+        def get_stream(self, stream):
+            found = type("Intrinsics", (), {"fx": 615.2, "fy": 615.9, "ppx": 321.4, "ppy": 243.1, "width": 640,
+                                            "height": 480, "coeffs": [0.01, -0.02, 0.0, 0.0, 0.003]})()
+            video = type("Video", (), {"get_intrinsics": lambda self: found})()
+            return type("Stream", (), {"as_video_stream_profile": lambda self: video})()
+
+
+def test_a_realsense_is_opened_by_its_serial_and_gives_its_factory_intrinsics(monkeypatch):
+    import sys
+
+    from hmi.camera import RealSense, is_live
+
+    monkeypatch.setitem(sys.modules, "pyrealsense2", FakeRealSense)
+    camera = open_camera(f"realsense:{FakeRealSense.serial}", mirror=False)
+    assert isinstance(camera, RealSense) and is_live(f"realsense:{FakeRealSense.serial}")
+    assert camera.color_intrinsics() == (615.2, 615.9, 321.4, 243.1, 640, 480, (0.01, -0.02, 0.0, 0.0, 0.003))
+    frame = camera.read()
+    assert frame.size == (640, 480) and frame.depth[0, 0] == pytest.approx(1.0)
+    with pytest.raises(CameraError, match="RealSense camera 000000000000"):
+        open_camera("realsense:000000000000")
+
+
+def test_the_real_rig_s_lever_camera_takes_a_realsense_s_own_intrinsics(monkeypatch, tmp_path):
+    import json
+    import sys
+
+    from mimir.rig_vision import LeverCamera, load_setup
+    from vision.lever_camera import model_camera_pose
+
+    monkeypatch.setitem(sys.modules, "pyrealsense2", FakeRealSense)
+    pose = tmp_path / "pose.json"
+    pose.write_text(json.dumps({"camera_pose": model_camera_pose().tolist()}))
+    camera = LeverCamera(load_setup(f"realsense:{FakeRealSense.serial}", None, pose), warn=lambda line: None)
+    try:
+        intrinsics = camera.estimator.intrinsics
+        assert (intrinsics.fx, intrinsics.cy, intrinsics.distortion[4]) == (615.2, 243.1, 0.003)
+        assert camera.read_lever() is None  # a grey frame shows no marker: no reading, nothing made up
+    finally:
+        camera.close()
