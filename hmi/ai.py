@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hmi.operator import FASTEST, OperatorRates, operator_command
-from models import Agent, ArmState, Command, CommandSource, LeverReading, omx, task
+from models import Agent, ArmState, Command, CommandSource, LeverReading, lever, omx, task
 from safety.filter import SafetyReport
 
 ALIGNED = 0.005  # m of |y_EF - y_lever| that counts as aligned
@@ -44,6 +44,7 @@ OPEN_TIME = 0.4  # s to open the gripper (Table 4.2's gripper path time)
 BLOCKED_TIME = 2.0  # s of the filter holding the agent back with no progress before AI control hands back
 PROGRESS = 0.01  # rad the lever must come nearer its goal within BLOCKED_TIME to count as progress
 STUCK = 0.05  # rad: set points that moved less than this within BLOCKED_TIME (on every joint) hold the arm still
+APPROACH = 0.01  # m the finger pads must come nearer the handle within BLOCKED_TIME for a moving arm to be on its way
 HELD_SHARE = 0.5  # of the ticks in BLOCKED_TIME the filter must have held the agent back on
 
 
@@ -117,8 +118,9 @@ class AiControl:
         self._resume = Phase.TO_START  # the phase a stale lever reading interrupted
         self.message: str | None = None  # why AI control would not take the arm, or handed it back
         self._goal_error = math.inf  # rad between the lever and its goal at the last policy step
-        # (time, held back, goal error, set point) over the last BLOCKED_TIME
-        self._recent: collections.deque[tuple[float, bool, float, np.ndarray]] = collections.deque()
+        self._pads_to_handle = math.inf  # m from the finger pads to the handle's grasp point then
+        # (time, held back, goal error, set point, pads to handle) over the last BLOCKED_TIME
+        self._recent: collections.deque[tuple[float, bool, float, np.ndarray, float]] = collections.deque()
         self.blocked_after: float | None = None  # s from the first hold of the last BLOCKED_TIME to the hand-back
 
     @property
@@ -165,24 +167,25 @@ class AiControl:
 
     def _watch_for_blocking(self, command: Command, report: SafetyReport, now: float) -> None:
         """Hand back once, over the last BLOCKED_TIME, the filter held the agent back on most ticks,
-        the arm stood still and the lever came no nearer its goal."""
+        the lever came no nearer its goal, and the arm either stood still or, moving, brought the
+        finger pads no nearer the handle (an agent casting about in front of an obstacle)."""
         recent = self._recent
         if self._goal_error <= task.SUCCESS_THRESHOLD:  # at the goal, settling: nothing to be kept from
             recent.clear()
             return
-        recent.append((now, report.intervened, self._goal_error, command.setpoint))
+        recent.append((now, report.intervened, self._goal_error, command.setpoint, self._pads_to_handle))
         while recent and recent[0][0] < now - BLOCKED_TIME - 1e-9:
             recent.popleft()
         span = now - recent[0][0]
-        held = [h for _, h, _, _ in recent]
+        held = [h for _, h, _, _, _ in recent]
         if span < BLOCKED_TIME - self.period - 1e-9 or sum(held) < HELD_SHARE * len(held):
             return
-        if recent[0][2] - min(e for _, _, e, _ in recent) >= PROGRESS:
+        if recent[0][2] - min(e for _, _, e, _, _ in recent) >= PROGRESS:
             return
-        setpoints = np.array([q for _, _, _, q in recent])
-        if np.ptp(setpoints, axis=0).max() >= STUCK:
+        setpoints = np.array([q for _, _, _, q, _ in recent])
+        if np.ptp(setpoints, axis=0).max() >= STUCK and recent[0][4] - recent[-1][4] >= APPROACH:
             return
-        first_hold = next(t for t, h, _, _ in recent if h)
+        first_hold = next(t for t, h, _, _, _ in recent if h)
         self.blocked_after = now - first_hold
         part, what = report.closest_pair or ("the arm", "something")
         self.message = (f"AI control handed back: the safety filter held the agent back for {BLOCKED_TIME:.0f} s with "
@@ -279,6 +282,8 @@ class AiControl:
             self._enter(Phase.TIMED_OUT, now)
             return self._hold(state)
         self._goal_error = abs(reading.angle - goal)
+        self._pads_to_handle = float(np.linalg.norm(lever.pad_centre(state.q) - lever.handle_point(reading.position,
+                                                                                                    reading.angle)))
         action = np.clip(np.asarray(self.agent.act(self._observe(state, reading, goal)), dtype=float), -1.0, 1.0)
         self._gripper = float(np.clip(self._gripper + action[0] * self._gripper_step, *omx.GRIPPER_RANGE))
         self._last_action = action

@@ -274,3 +274,35 @@ def test_an_agent_the_filter_holds_back_from_its_goal_hands_back_naming_the_obst
     assert sum(t.collisions for t in ticks) == 0
     after = [t for t in ticks if t.ai_phase is Phase.BLOCKED]
     assert all(np.abs(t.safe.dq).max() < 1e-6 for t in after[1:])  # held
+
+
+def phase_after_being_held_back(tool_x) -> Phase:
+    """AI control held back by the filter on every tick for 3 s, the lever never nearer its goal, the
+    arm's tool at x = tool_x(t) (m, 0.1 m up, square to the lever): the phase it ends in."""
+    from models import Command, CommandSource
+    from safety.filter import SafetyReport
+
+    control, goal = AiControl(Recorder()), -0.5
+    reading = lambda now: LeverReading(0.0, np.array([0.245, 0.0, 0.04]), LeverSource.MEASURED, timestamp=now)  # noqa: E731
+    held = SafetyReport(intervened=True, delta_norm=0.1, min_clearance=0.012, closest_pair=("link5_palm", "obstacle_box"),
+                        solve_time=0.0, backup_used=False, infeasible=False)
+    home = ArmState(q=omx.HOME.copy(), dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=0.0)
+    for _ in range(3):  # from home, the policy acts at once
+        control.command(home, reading(0.0), goal, 0.0)
+    assert control.phase is Phase.RUN
+    now = 0.0
+    while now < 3.0:
+        q = omx.inverse_kinematics(np.array([tool_x(now), 0.0, 0.1]), 0.0)
+        state = ArmState(q=q, dq=np.zeros(4), gripper=omx.GRIPPER_RANGE[1], timestamp=now)
+        command = control.command(state, reading(now), goal, now)
+        control.applied(Command(np.zeros(4), command.gripper, CommandSource.AGENT, control.period, q), held, now)
+        now += control.period
+    return control.phase
+
+
+def test_an_agent_casting_about_in_front_of_an_obstacle_is_handed_back_and_one_on_its_way_is_not():
+    """Held back with no progress for BLOCKED_TIME: handed back whether the arm stands still or moves to
+    and fro; an arm whose finger pads come nearer the handle is on its way there, and keeps control."""
+    assert phase_after_being_held_back(lambda t: 0.20) is Phase.BLOCKED  # standing still
+    assert phase_after_being_held_back(lambda t: 0.20 + 0.02 * np.sin(2 * np.pi * t)) is Phase.BLOCKED
+    assert phase_after_being_held_back(lambda t: 0.18 + 0.012 * t) is Phase.RUN  # 1.2 cm a second toward the handle

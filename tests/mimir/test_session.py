@@ -137,7 +137,7 @@ def test_the_simulated_rig_may_read_the_lever_by_the_lever_camera():
     assert abs(reading.angle - rig.arm.lever_angle()) < math.radians(0.3)
     assert abs(reading.position[0] - 0.26) < 0.002
     rig.close()
-    with pytest.raises(InvalidValue, match="potentiometer only"):
+    with pytest.raises(InvalidValue, match="--lever-camera DEVICE go together"):  # the real rig's needs its camera
         session_module.SessionOptions(rig="omx", port="/dev/ttyUSB0", lever_source="vision")
     with pytest.raises(InvalidValue, match="lever source 'camera'"):
         session_module.SessionOptions(lever_source="camera")
