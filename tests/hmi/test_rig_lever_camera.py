@@ -93,3 +93,21 @@ def test_the_real_rig_s_lever_camera_needs_its_pose_and_intrinsics_before_the_ar
         SessionOptions(rig="omx", port="/dev/ttyUSB0", lever_source="vision")
     with pytest.raises(InvalidValue, match="real rig"):
         SessionOptions(lever_camera="0")
+
+
+def test_the_panel_runs_the_real_rig_on_its_lever_camera(recording, tmp_path):
+    from hmi.runlog import read_log
+    from mimir.cli import main
+
+    recorded, intrinsics, pose = recording
+    bus = BusEmulator([Servo(i) for i in ALL_IDS])
+    try:
+        assert main(["panel", "--rig", "omx", "--port", bus.port, "--lever-x", str(LEVER_X), "--lever-source", "vision",
+                     "--lever-camera", str(recorded["video"]), "--lever-camera-calibration", str(intrinsics),
+                     "--lever-camera-pose", str(pose), "--agent", "expert", "--screenshot", str(tmp_path / "p.png"),
+                     "--ticks", "6", "--run-dir", str(tmp_path / "run")]) == 0
+    finally:
+        bus.close()
+    levers = read_log(tmp_path / "run" / "run.mcap")["/lever"]
+    seen = [lever["angle_measured"] for lever in levers if lever["angle_measured"] is not None]
+    assert seen and all(np.degrees(np.abs(ANGLES - angle).min()) < 0.5 for angle in seen)
