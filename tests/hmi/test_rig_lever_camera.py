@@ -111,3 +111,17 @@ def test_the_panel_runs_the_real_rig_on_its_lever_camera(recording, tmp_path):
     levers = read_log(tmp_path / "run" / "run.mcap")["/lever"]
     seen = [lever["angle_measured"] for lever in levers if lever["angle_measured"] is not None]
     assert seen and all(np.degrees(np.abs(ANGLES - angle).min()) < 0.5 for angle in seen)
+
+
+def test_a_camera_at_another_size_than_its_calibration_is_said_once_and_reads_nothing(recording):
+    from mimir.rig_vision import LeverCamera, LeverCameraSetup
+
+    recorded, _, _ = recording
+    said = []
+    small = Intrinsics.simulated(320, 240, camera=scene.LEVER_CAMERA)
+    camera = LeverCamera(LeverCameraSetup(str(recorded["folder"]), small, model_camera_pose()), warn=said.append)
+    try:
+        assert camera.read_lever() is None and camera.read_lever() is None
+    finally:
+        camera.close()
+    assert len(said) == 1 and "640x480 frames, its calibration is for 320x240" in said[0]
