@@ -39,7 +39,9 @@ class Frame:
 
 
 class _OpenCvSource:
-    def __init__(self, device, describe: str, mirror: bool, clock: Callable[[], float]):
+    def __init__(self, device, describe: str, mirror: bool, clock: Callable[[], float],
+                 size: tuple[int, int] | None = None):
+        """`size`: the frames (width, height) a camera is asked for (a recording is as it was made)."""
         import cv2
 
         self._cv2, self.describe, self.mirror, self.clock = cv2, describe, mirror, clock
@@ -47,6 +49,9 @@ class _OpenCvSource:
         if not self._capture.isOpened():
             raise CameraError(f"cannot open {describe}; check that it exists and is not in use "
                               f"(give another with --camera)")
+        if size is not None:
+            self._capture.set(cv2.CAP_PROP_FRAME_WIDTH, size[0])
+            self._capture.set(cv2.CAP_PROP_FRAME_HEIGHT, size[1])
 
     def read(self) -> Frame:
         ok, bgr = self._capture.read()
@@ -138,15 +143,17 @@ def is_live(spec: str) -> bool:
     return spec == "realsense" or spec.startswith("realsense:") or spec.isdigit() or spec.startswith("/dev/video")
 
 
-def open_camera(spec: str, mirror: bool = True, clock: Callable[[], float] = time.monotonic):
+def open_camera(spec: str, mirror: bool = True, clock: Callable[[], float] = time.monotonic,
+                size: tuple[int, int] | None = None):
     """A source from its name: a webcam index ("0") or device (/dev/video2), "realsense" (the first
-    one) or "realsense:SERIAL", a video file or an image folder."""
+    one) or "realsense:SERIAL", a video file or an image folder; a camera asked for frames of `size`
+    (None: a webcam's own, a RealSense's OPERATOR_IMAGE)."""
     if spec == "realsense" or spec.startswith("realsense:"):
-        return RealSense(mirror=mirror, clock=clock, serial=spec.partition(":")[2] or None)
+        return RealSense(*(size or OPERATOR_IMAGE), mirror=mirror, clock=clock, serial=spec.partition(":")[2] or None)
     if spec.isdigit():
-        return _OpenCvSource(int(spec), f"webcam {spec}", mirror, clock)
+        return _OpenCvSource(int(spec), f"webcam {spec}", mirror, clock, size)
     if spec.startswith("/dev/video"):
-        return _OpenCvSource(spec, f"camera {spec}", mirror, clock)
+        return _OpenCvSource(spec, f"camera {spec}", mirror, clock, size)
     path = Path(spec)
     if path.is_dir():
         return ImageFolder(path, mirror, clock)

@@ -89,7 +89,8 @@ class LeverCamera:
 
     def __init__(self, setup: LeverCameraSetup, clock: Callable[[], float] = time.monotonic,
                  warn: Callable[[str], None] = print, period: float = task.CONTROL_PERIOD):
-        self._source = open_camera(setup.device, mirror=False, clock=clock)
+        size = None if setup.intrinsics is None else (setup.intrinsics.width, setup.intrinsics.height)
+        self._source = open_camera(setup.device, mirror=False, clock=clock, size=size)
         try:
             intrinsics = setup.intrinsics or Intrinsics(*self._source.color_intrinsics())
             self.estimator = LeverCameraEstimator(intrinsics=intrinsics, camera_pose=setup.camera_pose)

@@ -102,8 +102,11 @@ class FakeRealSense:
         rgb8, z16 = "rgb8", "z16"
 
     class config:
+        made = []
+
         def __init__(self):
             self.device, self.streams = None, []
+            self.made.append(self)
 
         def enable_device(self, serial):
             self.device = serial
@@ -177,3 +180,17 @@ def test_the_real_rig_s_lever_camera_takes_a_realsense_s_own_intrinsics(monkeypa
         assert camera.read_lever() is None  # a grey frame shows no marker: no reading, nothing made up
     finally:
         camera.close()
+
+
+def test_a_camera_with_a_calibration_is_asked_for_frames_of_its_size(monkeypatch, tmp_path):
+    import sys
+
+    from mimir.rig_vision import LeverCamera, LeverCameraSetup
+    from vision.estimator import Intrinsics
+    from vision.lever_camera import model_camera_pose
+
+    monkeypatch.setitem(sys.modules, "pyrealsense2", FakeRealSense)
+    wide = Intrinsics(900.0, 900.0, 639.5, 359.5, 1280, 720)
+    camera = LeverCamera(LeverCameraSetup("realsense", wide, model_camera_pose()), warn=lambda line: None)
+    camera.close()
+    assert FakeRealSense.config.made[-1].streams[0][1:3] == (1280, 720)
