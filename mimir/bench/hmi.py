@@ -304,27 +304,31 @@ def _clear_at(scene_file: Path, q: np.ndarray) -> bool:
                if faced.startswith("obstacle_"))
 
 
-def command_intervals(seconds: float = 5.0, tracker_ms: float = 80.0, run_dir: Path | None = None) -> dict:
+def command_intervals(seconds: float = 5.0, slow_ms: float = 0.0, run_dir: Path | None = None) -> dict:
     """The wall-clock interval between the arm's commands in a session on the simulated rig kept to
-    the wall clock, with both cameras on: the operator camera a stand-in whose frame and tracking take
-    `tracker_ms` (MediaPipe, slowed at will), and the lever camera the real rig's (mimir.rig_vision),
-    a recording of the simulator's frames searched for marker 5. Each read in the tick, as before, and
-    each in a thread of its own, as the real rig's are now. p50, p99 and max of each, in ms, against
-    the control period."""
+    the wall clock, with both cameras on: the operator camera's frames through MediaPipe (a frame
+    without a hand, so its palm detector runs on every one), slowed by `slow_ms` a frame at will, and
+    the lever camera the real rig's (mimir.rig_vision), a recording of the simulator's frames searched
+    for marker 5. Each read in the tick, as before, and each in a thread of its own, as the real rig's
+    are now. p50, p99 and max of each, in ms, against the control period."""
+    from hmi.camera import Frame
     from hmi.latest import LatestFrame
-    from hmi.loop import HandFrame
+    from hmi.tracking import hand_frame
     from mimir.rigs import Pacer
 
-    figures = {"seconds": seconds, "tracker_ms": tracker_ms}
+    figures = {"seconds": seconds, "slow_ms": slow_ms}
     folder = run_dir or default_run_dir("bench-intervals")
     recording = _lever_camera_recording(folder / "lever-camera", int(seconds / task.CONTROL_PERIOD) + 40)
+    empty = np.full((CAMERA_SIZE[1], CAMERA_SIZE[0], 3), 90, np.uint8)
     for way in ("in the tick", "in a thread"):
-        with Session(SessionOptions(agent="expert", run_dir=folder / way.replace(" ", "-")), "bench-intervals") as session:
+        with Session(SessionOptions(agent="expert", run_dir=folder / way.replace(" ", "-")), "bench-intervals") as session, \
+                HandTracker() as tracker:
             period = session.loop.settings.period
 
             def camera():
-                time.sleep(tracker_ms / 1000.0)  # the camera's frame and the hand tracker
-                return HandFrame(None, session.rig.clock(), *CAMERA_SIZE)
+                frame = hand_frame(Frame(empty, session.rig.clock()), tracker)
+                time.sleep(slow_ms / 1000.0)  # MediaPipe slowed
+                return frame
             threaded = way == "in a thread"
             source = LatestFrame(camera) if threaded else camera
             lever_camera = _lever_camera(recording, threaded)
@@ -389,8 +393,8 @@ class _LeverCameraInTheTick:
 
 
 def format_intervals(figures: dict) -> str:
-    lines = [f"interval between arm commands, both cameras on, the operator camera and its tracker taking "
-             f"{figures['tracker_ms']:g} ms a frame (period {figures['period_ms']:g} ms):"]
+    lines = [f"interval between arm commands, both cameras on, MediaPipe slowed by {figures['slow_ms']:g} ms a frame "
+             f"(period {figures['period_ms']:g} ms):"]
     for way in ("in the tick", "in a thread"):
         m = figures[way]
         lines.append(f"  cameras {way:<12} p50 {m['p50']:6.1f} ms  p99 {m['p99']:6.1f} ms  max {m['max']:6.1f} ms  "

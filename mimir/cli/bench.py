@@ -33,7 +33,7 @@ def _hmi(args: argparse.Namespace) -> int:
     if args.intervals is not None:
         from mimir.bench.hmi import command_intervals, format_intervals
 
-        figures = command_intervals(args.intervals, args.tracker_ms, args.run_dir)
+        figures = command_intervals(args.intervals, args.slow_ms, args.run_dir)
         print(format_intervals(figures))
         write_json(args.json, figures)
         return 0
@@ -132,6 +132,14 @@ def _ray(args: argparse.Namespace) -> int:
     print(format_table(figures))
     write_json(args.json, figures)
     return 0
+
+
+def _slow_ms(text: str) -> float:
+    """A delay injected into each camera frame: 0 to 1,000 ms."""
+    value = finite_float(text)
+    if not 0.0 <= value <= 1000.0:
+        raise argparse.ArgumentTypeError(f"must be 0 to 1000 ms, got {text}")
+    return value
 
 
 def _latency_ms(text: str) -> float:
@@ -285,8 +293,8 @@ def add_commands(commands) -> None:
     hmi.add_argument("--intervals", type=positive_float, metavar="SECONDS",
                      help="instead: the interval between arm commands on the wall clock for SECONDS, the camera "
                           "read in the tick and in a thread of its own")
-    hmi.add_argument("--tracker-ms", type=positive_float, default=80.0,
-                     help="with --intervals: how long the camera's frame and its tracking take")
+    hmi.add_argument("--slow-ms", type=_slow_ms, default=0.0,
+                     help="with --intervals: MediaPipe slowed by this many ms a frame")
     hmi.add_argument("--photos", type=path, metavar="FOLDER",
                      help="instead: hands found in a folder of photos, as stills and as one video stream")
     hmi.set_defaults(run=_hmi)

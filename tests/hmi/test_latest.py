@@ -66,7 +66,7 @@ def test_bench_hmi_intervals_times_the_arm_s_commands_with_the_camera_in_the_tic
     from mimir.cli import main
 
     path = tmp_path / "intervals.json"
-    assert main(["bench", "hmi", "--intervals", "1", "--tracker-ms", "80", "--run-dir", str(tmp_path / "runs"),
+    assert main(["bench", "hmi", "--intervals", "1", "--slow-ms", "80", "--run-dir", str(tmp_path / "runs"),
                  "--json", str(path)]) == 0
     figures = json.loads(path.read_text())
     ticked, threaded = figures["in the tick"], figures["in a thread"]
