@@ -21,7 +21,7 @@ import numpy as np
 
 from models import omx
 from models.errors import InvalidValue
-from vision.estimator import Intrinsics, LeverEstimator, marker_layout, transform
+from vision.estimator import Intrinsics, LeverEstimator, grayscale, marker_layout, transform
 
 
 @dataclass(frozen=True)
@@ -152,7 +152,7 @@ def calibrate_chessboard(images: list[np.ndarray], pattern: tuple[int, int], squ
     board[:, :2] = np.mgrid[0:pattern[0], 0:pattern[1]].T.reshape(-1, 2) * square
     objects, pixels, size = [], [], None
     for image in images:
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        gray = grayscale(image)
         if size is not None and gray.shape[::-1] != size:
             raise InvalidValue(f"the chessboard views differ in size ({gray.shape[1]}x{gray.shape[0]} against "
                                f"{size[0]}x{size[1]}): take them all with the camera at one resolution")

@@ -57,6 +57,11 @@ class Intrinsics:
         return cls.pinhole(math.radians(fovy), width, height)
 
 
+def grayscale(image: np.ndarray) -> np.ndarray:
+    """An RGB image as the grey one marker and chessboard detection work on (a grey one as it is)."""
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
 def transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     """A 4x4 homogeneous transform."""
     frame = np.eye(4)
@@ -143,8 +148,7 @@ class LeverEstimator:
 
     def find_markers(self, image: np.ndarray) -> list[tuple[int, np.ndarray]]:
         """The lever's markers in an image: (id, its four corners in px, ArUco's order)."""
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        corners, ids, _ = self._detector.detectMarkers(gray)
+        corners, ids, _ = self._detector.detectMarkers(grayscale(image))
         if ids is None:
             return []
         return [(int(i), c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners) if int(i) in self._layout]

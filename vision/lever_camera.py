@@ -23,7 +23,7 @@ import numpy as np
 
 from models import LeverReading, LeverSource, markers, scene
 from models.errors import InvalidValue
-from vision.estimator import Intrinsics, transform
+from vision.estimator import Intrinsics, grayscale, transform
 
 MAX_FIT_MM = 2.0  # rms distance (mm, in the marker's plane) of the corners from the fitted marker: more is refused
 MIN_CALIBRATION_VIEWS = 3
@@ -108,7 +108,7 @@ class LeverCameraEstimator:
     last: LeverReading | None = None
     last_fit_mm: float = math.nan
     rejected: int = 0
-    whole_frame_searches: int = 0  # frames the marker had to be looked for beyond where it was
+    cold_searches: int = 0  # frames the marker was not found near where it was last: searched from cold
     _followed: np.ndarray | None = field(default=None, repr=False)  # marker 5's last corners (px, full frame)
 
     def __post_init__(self) -> None:
@@ -128,10 +128,10 @@ class LeverCameraEstimator:
         """Marker 5's corners as `find_marker` gives them, found near where they were last (a small
         window, a fraction of a full frame's work), else in the frame at COARSE_SCALE and then near
         what that shows, else in the whole frame."""
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        gray = grayscale(image)
         found = None if self._followed is None else self._find_near(gray, offset, self._followed)
         if found is None:
-            self.whole_frame_searches += 1
+            self.cold_searches += 1
             found = self._find_coarse_first(gray, offset)
         self._followed = found
         return found
@@ -155,8 +155,7 @@ class LeverCameraEstimator:
 
     def find_markers(self, image: np.ndarray, offset: tuple[int, int] = (0, 0)) -> dict[int, np.ndarray]:
         """Every marker's corners (px in the full frame) in `image`, by id."""
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        corners, ids, _ = self._detector.detectMarkers(gray)
+        corners, ids, _ = self._detector.detectMarkers(grayscale(image))
         shift = np.asarray(offset, dtype=float) - APRILTAG_PIXEL_OFFSET
         return {} if ids is None else {int(found): quad.reshape(4, 2).astype(np.float64) + shift
                                        for found, quad in zip(ids.ravel(), corners)}

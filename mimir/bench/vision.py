@@ -140,7 +140,7 @@ def tracking_benchmark(frames: int = 300, seed: int = 0) -> dict:
                 estimator.last = None
                 if search == "cold":
                     estimator.forget_marker()
-                searches = estimator.whole_frame_searches
+                searches = estimator.cold_searches
                 began = time.perf_counter()
                 if search == "whole_frame":
                     pixels = estimator.find_marker(image)
@@ -148,7 +148,7 @@ def tracking_benchmark(frames: int = 300, seed: int = 0) -> dict:
                 else:
                     reading = estimator.estimate(image, 0.0)
                 records[search].append(_tracked_record(reading, time.perf_counter() - began, arm))
-                if search == "followed" and estimator.whole_frame_searches > searches:
+                if search == "followed" and estimator.cold_searches > searches:
                     records[search].pop()  # a sequence's first frame, or one the window lost: a cold search
                     followed_cold += 1
     arm.close()

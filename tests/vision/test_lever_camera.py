@@ -97,9 +97,9 @@ def test_the_marker_followed_from_frame_to_frame_is_found_as_in_the_whole_frame_
         image = arm.render(scene.LEVER_CAMERA, 640, 480)
         followed = estimator.follow_marker(image)
         np.testing.assert_allclose(followed, searched(image)[markers.HINGE_MARKER_ID], atol=0.05)
-    assert estimator.whole_frame_searches == 1
+    assert estimator.cold_searches == 1
     assert all(shape[0] * shape[1] < 0.1 * 640 * 480 for shape in windows[2:])  # after the first: a window
-    assert estimator.follow_marker(np.zeros_like(image)) is None and estimator.whole_frame_searches == 2
+    assert estimator.follow_marker(np.zeros_like(image)) is None and estimator.cold_searches == 2
     assert estimator.follow_marker(image) is not None
     arm.close()
 
