@@ -64,6 +64,11 @@ class _OpenCvSource:
         self._capture.release()
 
 
+def image_files(folder: Path) -> list[Path]:
+    """The images (IMAGE_SUFFIXES) of a folder, in name order."""
+    return sorted(p for p in Path(folder).glob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
 class ImageFolder:
     """The images of a folder in name order, one per read; the end of the folder is an error."""
 
@@ -72,7 +77,7 @@ class ImageFolder:
 
         self._cv2, self.mirror, self.clock = cv2, mirror, clock
         folder = Path(folder)
-        self._paths = sorted(p for p in folder.glob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+        self._paths = image_files(folder)
         if not self._paths:
             raise CameraError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}; give a folder of images")
         self._next = 0
@@ -138,9 +143,14 @@ class RealSense:
         self._pipeline.stop()
 
 
+def is_realsense(spec: str) -> bool:
+    """A RealSense camera's name: "realsense" (the first one) or "realsense:SERIAL"."""
+    return spec == "realsense" or spec.startswith("realsense:")
+
+
 def is_live(spec: str) -> bool:
     """A camera that films now (a webcam, a RealSense), not a recording (a video file, an image folder)."""
-    return spec == "realsense" or spec.startswith("realsense:") or spec.isdigit() or spec.startswith("/dev/video")
+    return is_realsense(spec) or spec.isdigit() or spec.startswith("/dev/video")
 
 
 def open_camera(spec: str, mirror: bool = True, clock: Callable[[], float] = time.monotonic,
@@ -148,7 +158,7 @@ def open_camera(spec: str, mirror: bool = True, clock: Callable[[], float] = tim
     """A source from its name: a webcam index ("0") or device (/dev/video2), "realsense" (the first
     one) or "realsense:SERIAL", a video file or an image folder; a camera asked for frames of `size`
     (None: a webcam's own, a RealSense's OPERATOR_IMAGE)."""
-    if spec == "realsense" or spec.startswith("realsense:"):
+    if is_realsense(spec):
         return RealSense(*(size or OPERATOR_IMAGE), mirror=mirror, clock=clock, serial=spec.partition(":")[2] or None)
     if spec.isdigit():
         return _OpenCvSource(int(spec), f"webcam {spec}", mirror, clock, size)

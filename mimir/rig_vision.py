@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from hmi.camera import Frame, is_live, open_camera
+from hmi.camera import Frame, is_live, is_realsense, open_camera
 from hmi.latest import LatestFrame
 from models import LeverReading, task
 from models.errors import DeviceFault, InvalidValue
@@ -48,7 +48,7 @@ def load_setup(device: str, calibration_file: Path | None, pose_file: Path | Non
     intrinsics = None
     if calibration_file is not None:
         intrinsics = read_intrinsics(calibration_file)
-    elif not device.startswith("realsense"):
+    elif not is_realsense(device):
         raise InvalidValue(f"the lever camera {device!r} needs its intrinsics: run `mimir vision calibrate "
                            f"--chessboard DIR` and give its file with --lever-camera-calibration (a RealSense "
                            f"gives its own)")
@@ -98,7 +98,7 @@ class LeverCamera:
             self._source.close()
             raise
         self._live, self._period, self._warn = is_live(setup.device), period, warn
-        self._failure: str | None = None
+        self._said_failure = False
         self._latest = LatestFrame(self._read)
 
     def _read(self) -> tuple[LeverReading | None]:
@@ -120,8 +120,8 @@ class LeverCamera:
         try:
             (reading,) = self._latest()
         except DeviceFault as error:
-            if self._failure is None:
-                self._failure = str(error)
+            if not self._said_failure:
+                self._said_failure = True
                 self._warn(f"the lever camera stopped: {error}; the agent pauses until the lever is seen")
             return self.estimator.last
         return reading

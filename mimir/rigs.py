@@ -3,6 +3,7 @@ the real OpenManipulator-X (Dynamixel bus, potentiometer over UDP, wall-clock ti
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import time
@@ -157,19 +158,11 @@ def omx_rig(port: str, baudrate: int = BAUDRATE, lever_port: int | None = None,
     except BaseException:
         arm.close()
         raise
-    return Rig(arm, read_lever, time.monotonic, Pacer(), float(hinge[0]), lambda: None,
-               _closing(close_lever, arm.close), workspace=workspace)
-
-
-def _closing(*closers: Callable[[], None]) -> Callable[[], None]:
-    """One close of several, each run whatever the ones before raised."""
-    def close(remaining=closers) -> None:
-        if remaining:
-            try:
-                remaining[0]()
-            finally:
-                close(remaining[1:])
-    return close
+    closing = contextlib.ExitStack()  # each closed whatever the one before raised: the lever's, then the arm
+    closing.callback(arm.close)
+    closing.callback(close_lever)
+    return Rig(arm, read_lever, time.monotonic, Pacer(), float(hinge[0]), lambda: None, closing.close,
+               workspace=workspace)
 
 
 def _potentiometer(lever_bind: str, lever_port: int | None, link: dict, hinge: np.ndarray,

@@ -38,11 +38,10 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _calibrate_chessboard(args: argparse.Namespace) -> int:
     import cv2
 
-    from hmi.camera import IMAGE_SUFFIXES
+    from hmi.camera import IMAGE_SUFFIXES, image_files
     from vision import calibration
 
-    files = sorted(p for p in args.chessboard.glob("*") if p.suffix.lower() in IMAGE_SUFFIXES) \
-        if args.chessboard.is_dir() else []
+    files = image_files(args.chessboard) if args.chessboard.is_dir() else []
     if not files:
         raise InvalidValue(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {args.chessboard}; give a folder of "
                            f"chessboard views")
