@@ -249,7 +249,8 @@ def read_demonstrations(folder: Path) -> tuple[list[dict], int]:
     columns = ["observation.state", "observation.goal", "observation.lever_angle", "action", "episode_index"]
     try:
         frames = pq.read_table(data, columns=columns).to_pydict()
-        episodes = pq.read_table(folder / EPISODES_FILE, columns=["episode_index", "length", "success"]).to_pylist()
+        episodes = pq.read_table(folder / EPISODES_FILE, columns=["episode_index", "length", "success",
+                                                                  "dataset_from_index", "dataset_to_index"]).to_pylist()
     except Exception as error:  # pyarrow's errors have no common base: a damaged or foreign file
         raise InvalidValue(f"{folder}'s parquet files do not read as `mimir record` writes them ({error})") from None
     if len(frames["episode_index"]) != info["total_frames"]:
@@ -290,11 +291,11 @@ def _episodes_as_demonstrations(frames: dict, episodes: list[dict]) -> tuple[lis
     for episode in episodes:
         if not episode["success"] or episode["length"] != length:
             continue
-        rows = np.flatnonzero(by_episode == episode["episode_index"])
-        if len(rows) != length:
-            raise InvalidValue(f"episode {episode['episode_index']} has {len(rows)} frames, the episodes table says "
-                               f"{length}: the dataset is damaged")
-        take = lambda name, upto=None: arrays[name][rows[:upto]][None]  # noqa: E731
+        rows = slice(episode["dataset_from_index"], episode["dataset_to_index"])
+        if not np.array_equal(by_episode[rows], np.full(length, episode["episode_index"])):
+            raise InvalidValue(f"episode {episode['episode_index']}'s {length} frames are not at rows "
+                               f"{rows.start}-{rows.stop} as the episodes table says: the dataset is damaged")
+        take = lambda name, upto=None: arrays[name][rows][:upto][None]  # noqa: E731
         found.append({"obs": take("observation.state"), "achieved": take("observation.lever_angle"),
                       "goal": take("observation.goal", -1), "action": take("action", -1), "info": {},
                       "success": np.array([1.0])})
