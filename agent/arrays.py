@@ -119,17 +119,23 @@ def forward(net, x):
 
 
 @compiled
-def act(weights, biases, obs, goal, obs_mean, obs_std, goal_mean, goal_std, clip_obs, clip_range):
-    """A policy's actions (float32) for rows of observations and goals: each clipped, normalised and
-    clipped again (agent.her.Normalizer), then the actor's layers and its tanh."""
+def outputs(weights, biases, obs, goal, obs_mean, obs_std, goal_mean, goal_std, clip_obs, clip_range):
+    """An actor's outputs for rows of observations and goals: each clipped, normalised and clipped
+    again (agent.her.Normalizer), then the actor's layers."""
     x = np.empty((obs.shape[0], obs.shape[1] + goal.shape[1]))
     for values, mean, std, first in ((obs, obs_mean, obs_std, 0), (goal, goal_mean, goal_std, obs.shape[1])):
         for r in range(values.shape[0]):
             for c in range(values.shape[1]):
                 value = min(max(values[r, c], -clip_obs), clip_obs)
                 x[r, first + c] = min(max((value - mean[c]) / std[c], -clip_range), clip_range)
-    seen = forward((weights, biases), x)
-    return _tanh(seen[-1]).astype(np.float32)
+    return forward((weights, biases), x)[-1]
+
+
+@compiled
+def act(weights, biases, obs, goal, obs_mean, obs_std, goal_mean, goal_std, clip_obs, clip_range):
+    """A policy's actions (float32): the tanh of its actor's outputs."""
+    raw = outputs(weights, biases, obs, goal, obs_mean, obs_std, goal_mean, goal_std, clip_obs, clip_range)
+    return _tanh(raw).astype(np.float32)
 
 
 @compiled

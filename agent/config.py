@@ -10,11 +10,17 @@ MAX_HIDDEN, MAX_LAYERS = 4096, 16  # a network wider or deeper than this is a ty
 MAX_COUNTS = {"batch_size": 1 << 16, "buffer_episodes": 1_000_000, "batches": 100_000, "cycles": 100_000,
               "epochs": 1_000_000, "episodes_per_cycle": 10_000, "test_episodes": 100_000, "n_step": 1_000,
               "num_envs": 256, "demo_batch_size": 1 << 16, "demo_episodes": 1_000_000, "hidden": MAX_HIDDEN,
-              "layers": MAX_LAYERS}
+              "layers": MAX_LAYERS, "critics": 64, "quantiles": 1024, "critic_hidden": MAX_HIDDEN,
+              "policy_delay": 1_000}
+
+
+ALGORITHMS = ("ddpg", "tqc", "crossq")  # agent.her.DDPG; agent.sac.SAC with its two critics
 
 
 @dataclass(frozen=True)
 class HerConfig:
+    # the learner: the thesis's DDPG, or the SAC family's TQC or CrossQ (agent.sac), each with HER
+    algorithm: str = "ddpg"
     epochs: int = 50
     cycles: int = 50
     episodes_per_cycle: int = 2  # "rollouts per mpi": one episode on each rollout worker when num_envs = 2
@@ -57,11 +63,23 @@ class HerConfig:
     demo_episodes: int = 0
     demo_batch_size: int = 128
     bc_weight: float = 8.0
+    # the SAC family's (agent.sac): its critics (TQC's networks, CrossQ's pair), TQC's quantiles a
+    # critic and the highest it drops from each in the target, the critics' width (0: hidden), and
+    # critic updates per actor update. Its exploring episodes sample from its actor: noise_eps is
+    # not added to them (random_eps is)
+    critics: int = 2
+    quantiles: int = 25
+    drop_quantiles: int = 2
+    critic_hidden: int = 0
+    policy_delay: int = 1
 
     def __post_init__(self) -> None:
         check_fields(self, "HER setting")
+        if self.algorithm not in ALGORITHMS:
+            raise InvalidValue(f"HER setting algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
         for name in ("epochs", "cycles", "episodes_per_cycle", "batches", "batch_size", "buffer_episodes",
-                     "hidden", "layers", "test_episodes", "n_step", "num_envs", "demo_batch_size", "target_updates"):
+                     "hidden", "layers", "test_episodes", "n_step", "num_envs", "demo_batch_size", "target_updates",
+                     "critics", "quantiles", "policy_delay"):
             if getattr(self, name) < 1:
                 raise InvalidValue(f"HER setting {name} must be at least 1, got {getattr(self, name)}")
         for name, most in MAX_COUNTS.items():
@@ -78,6 +96,11 @@ class HerConfig:
         if self.target_updates > self.batches:
             raise InvalidValue(f"HER setting target_updates ({self.target_updates}) must not exceed batches "
                                f"({self.batches}): the targets move after an update")
+        if self.critic_hidden < 0:
+            raise InvalidValue(f"HER setting critic_hidden must be a whole number >= 0 (0: hidden), got {self.critic_hidden}")
+        if not 0 <= self.drop_quantiles < self.quantiles:
+            raise InvalidValue(f"HER setting drop_quantiles must be from 0 to quantiles - 1 ({self.quantiles - 1}), "
+                               f"got {self.drop_quantiles}")
         if self.seed < 0:
             raise InvalidValue(f"HER setting seed must be a whole number >= 0, got {self.seed}")
         if self.average_epochs < 0:

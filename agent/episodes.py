@@ -71,14 +71,20 @@ def make_env(env_id: str, env_kwargs: dict):
 
 def explore(agent: DDPG | Policy, rng: np.random.Generator, noise: float = 0.0, random_eps: float = 0.0):
     """The agent's (or a policy's) actions for a batch of observations, with Gaussian noise and
-    random actions."""
+    random actions; a policy that samples (a SAC-family learner's) explores by its samples instead
+    of the noise."""
+    samples = isinstance(agent, Policy) and agent.sampling is not None
+    added = 0.0 if samples else noise
+
     def act(obs: dict) -> np.ndarray:
-        if isinstance(agent, Policy):
+        if samples:
+            action = agent.sample(obs, rng)
+        elif isinstance(agent, Policy):
             action = np.asarray(agent.act(obs), dtype=np.float64)
         else:
             action = agent.act(obs["observation"], obs["desired_goal"])
-        if noise or random_eps:
-            action = np.clip(action + noise * rng.standard_normal(action.shape), -1.0, 1.0)
+        if added or random_eps:
+            action = np.clip(action + added * rng.standard_normal(action.shape), -1.0, 1.0)
             random = rng.random(len(action)) < random_eps
             action[random] = rng.uniform(-1.0, 1.0, (random.sum(), action.shape[1]))
         return action

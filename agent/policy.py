@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agent.arrays import act
+from agent.arrays import act, outputs
 from agent.config import MAX_HIDDEN, MAX_LAYERS
-from agent.her import Actor
+from agent.her import LOG_STD_RANGE, Actor
 from models.errors import InvalidValue
 from models.files import write_together
 
@@ -49,9 +49,15 @@ def policy_files(path: str | Path) -> tuple[Path, Path]:
 
 
 class Policy:
-    def __init__(self, actor: Actor, normalizers: dict[str, np.ndarray], meta: dict):
+    """A saved actor and its normalizers. `sampling` (a SAC-family learner's whole actor: weights and
+    biases by layer, its outputs each action's mean and log std) makes a policy that explores by
+    sampling (`sample`); it is the learner's, never saved."""
+
+    def __init__(self, actor: Actor, normalizers: dict[str, np.ndarray], meta: dict,
+                 sampling: tuple[tuple, tuple] | None = None):
         self.actor = actor.eval()
         self.meta = meta
+        self.sampling = sampling
         self._obs_mean, self._obs_std = normalizers["obs_mean"], normalizers["obs_std"]
         self._goal_mean, self._goal_std = normalizers["goal_mean"], normalizers["goal_std"]
         self._clip_obs, self._clip_range = meta["clip_obs"], meta["clip_range"]
@@ -73,6 +79,17 @@ class Policy:
         action = act(self._weights, self._biases, obs.reshape(-1, obs.shape[-1]), goal.reshape(-1, goal.shape[-1]),
                      self._obs_mean, self._obs_std, self._goal_mean, self._goal_std, self._clip_obs, self._clip_range)
         return action.reshape(*rows, -1)
+
+    def sample(self, observation: dict, rng: np.random.Generator) -> np.ndarray:
+        """An action drawn for each observation from the squashed Gaussian of the `sampling` actor."""
+        obs = np.asarray(observation["observation"], dtype=np.float64)
+        goal = np.asarray(observation["desired_goal"], dtype=np.float64)
+        raw = outputs(*self.sampling, obs.reshape(-1, obs.shape[-1]), goal.reshape(-1, goal.shape[-1]),
+                      self._obs_mean, self._obs_std, self._goal_mean, self._goal_std, self._clip_obs, self._clip_range)
+        actions = raw.shape[1] // 2
+        std = np.exp(np.clip(raw[:, actions:], *LOG_STD_RANGE))
+        drawn = np.tanh(raw[:, :actions] + std * rng.standard_normal((len(raw), actions)))
+        return drawn.reshape(*obs.shape[:-1], actions)
 
     def reset(self, observation: dict) -> None:
         """A policy keeps nothing between steps (models.Agent)."""

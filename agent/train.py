@@ -21,6 +21,7 @@ from agent.episodes import ProcessRollouts, explore, import_env_module, make_env
 from agent.evaluation import evaluate_agent
 from agent.her import DDPG, EpisodeBuffer, HerConfig
 from agent.policy import Policy, average, observation_layout, tensor_bytes
+from agent.sac import SAC
 from models.errors import InvalidValue
 from models.files import write_together
 
@@ -53,10 +54,10 @@ class TrainOptions:
 
 def train(options: TrainOptions, progress: Callable[[dict], None] | None = None,
           on_epoch: Callable[[Policy, list[dict]], None] | None = None) -> tuple[Policy, list[dict]]:
-    """Train DDPG + HER; `progress(record)` after every cycle and epoch, `on_epoch(policy, history)`
-    after every test epoch (the CLI saves a checkpoint there, so a stopped run keeps its latest
-    policy). Demonstrations are recorded again, identically, on resume. Each epoch's record counts
-    the training env steps so far."""
+    """Train the learner config.algorithm names (DDPG, TQC or CrossQ) with HER; `progress(record)`
+    after every cycle and epoch, `on_epoch(policy, history)` after every test epoch (the CLI saves a
+    checkpoint there, so a stopped run keeps its latest policy). Demonstrations are recorded again,
+    identically, on resume. Each epoch's record counts the training env steps so far."""
     # these networks are small: one thread is faster than two fighting the env workers for the cores
     torch.set_num_threads(1)
     config = options.config
@@ -64,7 +65,7 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None,
     probe = make_env(options.env_id, options.env_kwargs)
     layout = observation_layout(probe)
     dims = {"observation": layout["observation"], "goal": layout["desired_goal"], "action": layout["action"]}
-    run = _Run(options, DDPG(dims, config), dims, layout, probe.unwrapped.compute_reward)
+    run = _Run(options, learner(dims, config), dims, layout, probe.unwrapped.compute_reward)
     recording_began = time.perf_counter()
     demo_buffer = _demonstration_buffer(run)
     recording = time.perf_counter() - recording_began  # counted in the training time
@@ -96,6 +97,11 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None,
     return run.kept.policy(run.snapshot), run.history
 
 
+def learner(dims: dict[str, int], config: HerConfig) -> DDPG | SAC:
+    """The learner `config.algorithm` names."""
+    return DDPG(dims, config) if config.algorithm == "ddpg" else SAC(dims, config)
+
+
 def _budget_spent(options: TrainOptions, epoch: dict) -> bool:
     """Whether training stops after this epoch: its test success reached `until`, or it ended past
     the time or env-step budget."""
@@ -106,7 +112,7 @@ def _budget_spent(options: TrainOptions, epoch: dict) -> bool:
 class _Run:
     """A training run's state as it goes: the agent, its replay buffer, random state, kept actors, history."""
 
-    def __init__(self, options: TrainOptions, agent: DDPG, dims: dict, layout: dict, compute_reward):
+    def __init__(self, options: TrainOptions, agent: DDPG | SAC, dims: dict, layout: dict, compute_reward):
         self.options, self.agent, self.dims, self.layout = options, agent, dims, layout
         self.compute_reward = compute_reward
         self.rng = np.random.default_rng(options.config.seed)
@@ -119,6 +125,13 @@ class _Run:
         options = self.options
         return _policy(self.agent, options.env_id, options.env_module, options.env_kwargs, self.layout, self.history,
                        options.expert, actor)
+
+    def exploring(self) -> Policy:
+        """The policy the cycle's episodes explore with: a SAC-family learner's samples from its whole actor."""
+        policy = self.snapshot()
+        if isinstance(self.agent, SAC):
+            policy.sampling = self.agent.sampling_weights()
+        return policy
 
     def resume(self) -> None:
         folder = self.options.state_dir
@@ -204,11 +217,11 @@ def _epoch(run: _Run, envs, demo_buffer: EpisodeBuffer | None, epoch: int, progr
     ahead = False  # the workers are running this cycle's episodes already
     for cycle in range(config.cycles):
         running, ahead = ahead, config.overlap_rollouts and cycle + 1 < config.cycles
-        next_cycle = (run.snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng) if ahead else None
+        next_cycle = (run.exploring(), config.episodes_per_cycle, noise, config.random_eps, rng) if ahead else None
         if running:
             episodes = envs.exchange(*next_cycle) if ahead else envs.receive()
         else:
-            episodes = list(_cycle_episodes(envs, agent, run.snapshot, config, noise, rng))
+            episodes = list(_cycle_episodes(envs, run.exploring(), config, noise, rng))
             if ahead:
                 envs.send(*next_cycle)
         for episode in episodes:
@@ -225,7 +238,7 @@ def _epoch(run: _Run, envs, demo_buffer: EpisodeBuffer | None, epoch: int, progr
     return stats, rewards
 
 
-def _cycle_batches(agent: DDPG, buffer: EpisodeBuffer, demo_buffer: EpisodeBuffer | None, config: HerConfig,
+def _cycle_batches(agent: DDPG | SAC, buffer: EpisodeBuffer, demo_buffer: EpisodeBuffer | None, config: HerConfig,
                    compute_reward, rng: np.random.Generator) -> tuple[list[dict], float]:
     """The cycle's batches, drawn at once (neither the buffers nor the normalisers change through
     its updates), each with its demonstrations last; and the drawn transitions' mean reward."""
@@ -271,7 +284,7 @@ class EpochActors:
         return average([snapshot(actor) for actor in self.actors])
 
 
-def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, layout: dict,
+def _policy(agent: DDPG | SAC, env_id: str, env_module: str | None, env_kwargs: dict, layout: dict,
             history: list[dict], expert: str | None, actor: torch.nn.Module | None = None) -> Policy:
     config = agent.config
     meta = {"env_id": env_id, "env_module": env_module, "env_kwargs": env_kwargs, "layout": layout,
@@ -284,7 +297,7 @@ def _policy(agent: DDPG, env_id: str, env_module: str | None, env_kwargs: dict, 
     return Policy(copy.deepcopy(agent.actor) if actor is None else actor, normalizers, meta)
 
 
-def _save_state(folder: Path, agent: DDPG, buffer: EpisodeBuffer, rng: np.random.Generator,
+def _save_state(folder: Path, agent: DDPG | SAC, buffer: EpisodeBuffer, rng: np.random.Generator,
                 history: list[dict], kept: EpochActors) -> None:
     state = {**agent.training_state(), "epoch_actors": [actor.state_dict() for actor in kept.actors]}
     progress = json.dumps({"epoch": history[-1]["epoch"], "history": history, "rng": rng.bit_generator.state})
@@ -293,7 +306,7 @@ def _save_state(folder: Path, agent: DDPG, buffer: EpisodeBuffer, rng: np.random
                    f"the training state in {folder}", "run again with --resume to go on from the last state saved")
 
 
-def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: HerConfig, dims: dict,
+def _load_state(folder: Path, agent: DDPG | SAC, rng: np.random.Generator, config: HerConfig, dims: dict,
                 kept: EpochActors):
     progress = json.loads((folder / "progress.json").read_text())
     state = torch.load(folder / "agent.pt", weights_only=True)
@@ -307,15 +320,14 @@ def _load_state(folder: Path, agent: DDPG, rng: np.random.Generator, config: Her
     return buffer, progress["history"], int(progress["epoch"])
 
 
-def _cycle_episodes(envs, agent: DDPG, snapshot: Callable[[], Policy], config: HerConfig, noise: float,
-                    rng: np.random.Generator):
-    """A cycle's exploring episodes: from the env in this process one at a time, or all at once from
-    the rollout workers, local or on Ray (with the policy as it stands)."""
+def _cycle_episodes(envs, policy: Policy, config: HerConfig, noise: float, rng: np.random.Generator):
+    """A cycle's exploring episodes with the policy as it stands: from the env in this process one at
+    a time, or all at once from the rollout workers, local or on Ray."""
     if not isinstance(envs, gym.Env):
-        yield from envs.episodes(snapshot(), config.episodes_per_cycle, noise, config.random_eps, rng)
+        yield from envs.episodes(policy, config.episodes_per_cycle, noise, config.random_eps, rng)
         return
     for _ in range(config.episodes_per_cycle):
-        yield rollout(envs, explore(agent, rng, noise, config.random_eps), seed=int(rng.integers(2 ** 31)))
+        yield rollout(envs, explore(policy, rng, noise, config.random_eps), seed=int(rng.integers(2 ** 31)))
 
 
 def plot_history(history: list[dict], path) -> None:

@@ -1,0 +1,167 @@
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))  # point_env, the tests' own goal environment
+
+from agent.config import HerConfig  # noqa: E402
+from agent.policy import Policy  # noqa: E402
+from agent.sac import SAC, BatchRenorm, squashed_sample  # noqa: E402
+from agent.train import TrainOptions, train  # noqa: E402
+from models.errors import InvalidValue  # noqa: E402
+
+DIMS = {"observation": 2, "goal": 2, "action": 2}
+POINT = {"observation": np.array([[0.2, -0.1]]), "desired_goal": np.array([[0.5, 0.5]]),
+         "achieved_goal": np.array([[0.2, -0.1]])}
+
+
+def _batch(rows: int, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {"x": rng.standard_normal((rows, 4)).astype(np.float32), "x_next": rng.standard_normal((rows, 4)).astype(np.float32),
+            "action": rng.uniform(-1, 1, (rows, 2)).astype(np.float32),
+            "return": -rng.random((rows, 1)).astype(np.float32), "discount": np.full((rows, 1), 0.98, np.float32)}
+
+
+@pytest.mark.parametrize("algorithm", ["tqc", "crossq"])
+def test_each_sac_learner_learns_a_generic_goal_environment_and_saves_a_plain_policy(tmp_path, algorithm):
+    config = HerConfig(algorithm=algorithm, epochs=5, cycles=10, batches=30, batch_size=64, num_envs=1,
+                       episodes_per_cycle=2, test_episodes=20, buffer_episodes=500, random_eps=0.0, target_updates=10, seed=1)
+    policy, history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
+    _, barely = train(TrainOptions("test/PointReach-v0", replace(config, epochs=1, cycles=1, batches=1, target_updates=1),
+                                   env_module="point_env"))
+    late = np.mean([h["test_success"] for h in history[-2:]])
+    assert late >= 0.7 and late >= barely[0]["test_success"] + 0.3
+    policy.save(tmp_path / "point")
+    loaded = Policy.load(tmp_path / "point")  # the same files as DDPG's: the actor's mean alone
+    assert loaded.sampling is None and loaded.meta["config"]["algorithm"] == algorithm
+    np.testing.assert_allclose(loaded.act(POINT), policy.act(POINT), atol=1e-6)
+
+
+def test_the_policy_is_the_tanh_of_the_actors_mean_and_explores_by_its_spread():
+    agent = SAC(DIMS, HerConfig(algorithm="tqc", hidden=8, layers=1))
+    last = agent.policy_net[-1]
+    with torch.no_grad():  # log std of the second action's row: -5 (the floor), the first's +1
+        last.weight[2:].zero_()
+        last.bias[2:] = torch.tensor([1.0, -5.0])
+    policy = Policy(agent.actor, {"obs_mean": np.zeros(2), "obs_std": np.ones(2), "goal_mean": np.zeros(2),
+                                  "goal_std": np.ones(2)}, {"clip_obs": 200.0, "clip_range": 5.0},
+                    sampling=agent.sampling_weights())
+    mean = policy.act(POINT)[0]
+    np.testing.assert_allclose(mean, agent.act(POINT["observation"], POINT["desired_goal"])[0], atol=1e-6)
+    rng = np.random.default_rng(0)
+    drawn = np.array([policy.sample(POINT, rng)[0] for _ in range(2000)])
+    raw = np.arctanh(np.clip(drawn, -1 + 1e-7, 1 - 1e-7))
+    assert raw[:, 0].std() == pytest.approx(np.e, rel=0.1)  # exp(1)
+    assert raw[:, 1].std() == pytest.approx(np.exp(-5.0), rel=0.1)
+    assert np.arctanh(mean[1]) == pytest.approx(raw[:, 1].mean(), abs=0.01)
+
+
+def test_the_squashed_log_probability_is_the_density_of_the_drawn_action():
+    outputs = torch.tensor([[0.3, -0.5]])  # mean 0.3, log std -0.5
+    generator = torch.Generator().manual_seed(0)
+    action, log_prob = squashed_sample(outputs.expand(5, 2), 1, generator)
+    raw = torch.atanh(action[:, 0])
+    normal = torch.distributions.Normal(0.3, np.exp(-0.5))
+    expected = normal.log_prob(raw) - torch.log(1 - action[:, 0] ** 2)  # change of variables through tanh
+    torch.testing.assert_close(log_prob, expected, atol=1e-4, rtol=1e-4)
+
+
+def test_tqc_targets_drop_the_highest_atoms_of_each_critic():
+    agent = SAC(DIMS, HerConfig(algorithm="tqc", hidden=8, layers=1, critics=3, quantiles=20, drop_quantiles=5))
+    atoms = torch.linspace(-1.0, 0.0, 20)
+    with torch.no_grad():  # each target critic gives the same 20 atoms, whatever its input
+        last = agent.critics_target.net[-1]
+        last.weight.zero_()
+        last.bias[:] = atoms
+    agent.log_alpha.data.fill_(-30.0)  # no entropy bonus: the target is the atoms alone
+    x_next = torch.from_numpy(_batch(4)["x_next"])
+    target = agent.tqc_target(x_next, torch.full((4, 1), -0.5), torch.full((4, 1), 0.5), agent.log_alpha.exp())
+    assert target.shape == (4, 3 * 15)  # 3 critics' atoms pooled, 3 x 5 of the highest dropped
+    kept = -0.5 + 0.5 * atoms[:15].repeat_interleave(3)
+    torch.testing.assert_close(target, kept.expand(4, -1), atol=1e-6, rtol=0)
+
+
+def test_tqc_quantile_regression_recovers_a_distributions_quantiles():
+    """A critic trained on returns drawn uniformly from [-20, 0] learns their quantiles (each atom i at
+    (i + 0.5) / n of the way), the property TQC's truncation relies on (a spread well beyond the Huber
+    loss's quadratic part, which alone would learn expectiles)."""
+    config = HerConfig(algorithm="tqc", hidden=16, layers=1, quantiles=5, drop_quantiles=0, lr_critic=1e-2)
+    agent = SAC(DIMS, config)
+    with torch.no_grad():  # the target critics give exactly 0: the target is the drawn return
+        for parameter in agent.critics_target.parameters():
+            parameter.zero_()
+    agent.log_alpha.data.fill_(-30.0)
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        batch = {key: torch.from_numpy(value) for key, value in _batch(64, int(rng.integers(1 << 30))).items()}
+        returns = torch.from_numpy(-20.0 * rng.random((64, 1)).astype(np.float32))
+        loss, _ = agent._tqc_loss(batch["x"], batch["x_next"], batch["action"], returns, batch["discount"],
+                                  agent.log_alpha.detach().exp())
+        agent._descend("critic", loss)
+    x = torch.from_numpy(_batch(200)["x"])
+    atoms = agent.critics(torch.cat([x, torch.zeros(200, 2)], dim=1)).mean(dim=(0, 1))
+    torch.testing.assert_close(atoms, torch.tensor([-18.0, -14.0, -10.0, -6.0, -2.0]), atol=1.0, rtol=0)
+
+
+def test_batch_renorm_normalises_each_member_by_the_batch_then_by_its_running_statistics():
+    norm = BatchRenorm(2, 3)
+    x = torch.randn(2, 500, 3) * torch.tensor([2.0, 0.5, 1.0]) + 4.0
+    out = norm(x)
+    torch.testing.assert_close(out.mean(dim=1), torch.zeros(2, 3), atol=1e-4, rtol=0)
+    torch.testing.assert_close(out.std(dim=1, unbiased=False), torch.ones(2, 3), atol=5e-3, rtol=0)  # eps
+    for _ in range(1000):
+        norm(x)
+    norm.eval()
+    torch.testing.assert_close(norm(x).mean(dim=1), torch.zeros(2, 3), atol=0.02, rtol=0)
+    assert int(norm.steps) == 1001
+
+
+def test_crossq_has_no_target_networks_and_its_update_changes_only_what_it_trains():
+    agent = SAC(DIMS, HerConfig(algorithm="crossq", hidden=8, layers=2, policy_delay=2))
+    assert agent.critics_target is None
+    before = [p.detach().clone() for p in agent.policy_net.parameters()]
+    agent.step(_batch(32))  # a critic update alone (the actor's comes every second)
+    assert all(torch.equal(a, b) for a, b in zip(before, agent.policy_net.parameters()))
+    stats = agent.step(_batch(32, seed=1))
+    assert np.isfinite(stats.actor_loss)
+    assert not all(torch.equal(a, b) for a, b in zip(before, agent.policy_net.parameters()))
+
+
+def test_a_resumed_sac_run_continues_exactly_and_refuses_another_learners_state(tmp_path):
+    config = HerConfig(algorithm="crossq", epochs=3, cycles=2, batches=5, num_envs=1, episodes_per_cycle=1,
+                       test_episodes=3, buffer_episodes=50, seed=3, random_eps=0.0)
+    straight, straight_history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
+    train(TrainOptions("test/PointReach-v0", replace(config, epochs=1), env_module="point_env",
+                       state_dir=tmp_path / "state"))
+    resumed, resumed_history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env",
+                                                  state_dir=tmp_path / "state", resume=True))
+    assert [h["mean_q"] for h in resumed_history] == pytest.approx([h["mean_q"] for h in straight_history], abs=1e-6)
+    for a, b in zip(straight.actor.parameters(), resumed.actor.parameters()):
+        assert torch.allclose(a, b, atol=1e-6)
+    with pytest.raises(InvalidValue, match="SAC-family learner's, not DDPG's"):
+        train(TrainOptions("test/PointReach-v0", replace(config, algorithm="ddpg"), env_module="point_env",
+                           state_dir=tmp_path / "state", resume=True))
+    with pytest.raises(InvalidValue, match="another network"):
+        train(TrainOptions("test/PointReach-v0", replace(config, hidden=32), env_module="point_env",
+                           state_dir=tmp_path / "state", resume=True))
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"algorithm": "ppo"}, "algorithm must be one of ddpg, tqc, crossq"),
+    ({"quantiles": 5, "drop_quantiles": 5}, "drop_quantiles must be from 0 to quantiles - 1"),
+    ({"critics": 0}, "critics must be at least 1"),
+    ({"critic_hidden": -1}, "critic_hidden must be a whole number >= 0"),
+])
+def test_bad_sac_settings_are_refused_naming_them(fields, message):
+    with pytest.raises(InvalidValue, match=message):
+        HerConfig(**fields)
+
+
+def test_a_sac_learner_refuses_ddpgs_imitation_of_demonstrations():
+    with pytest.raises(InvalidValue, match="set bc_weight = 0"):
+        SAC(DIMS, HerConfig(algorithm="crossq", demo_episodes=5, bc_weight=1.0))
+    SAC(DIMS, HerConfig(algorithm="crossq", demo_episodes=5, bc_weight=0.0))
