@@ -1,6 +1,7 @@
-"""DDPG, TQC or CrossQ with HER on any gymnasium goal environment: the normaliser, the networks (torch
-modules holding the weights) and replay with hindsight relabelling (her), DDPG's update compiled with
-numba (arrays), the SAC family's learner (sac), rollout workers (episodes, ray_rollouts), training (train), demonstrations, evaluation and `Policy`."""
+"""DDPG, TQC or CrossQ with HER on any gymnasium goal environment: the normaliser, the networks
+(torch modules holding the weights) and replay with hindsight relabelling (her), the SAC family (sac),
+DDPG's and TQC's updates compiled with numba (arrays), rollout workers (episodes, ray_rollouts),
+training (train), demonstrations, evaluation and `Policy`."""
 
 from agent.her import DDPG, EpisodeBuffer, HerConfig, Normalizer
 from agent.policy import Policy, wilson_interval

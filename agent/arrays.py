@@ -1,6 +1,6 @@
-"""The learner's arithmetic, compiled with numba: a torch MLP's layers as arrays that share its
-parameters' memory, and DDPG's whole update on them: both networks' forward and backward passes in
-one compiled call, then one Adam step a network.
+"""The learners' arithmetic, compiled with numba: a torch MLP's layers as arrays that share its
+parameters' memory, and DDPG's and TQC's whole updates on them: every network's forward and backward
+passes in one compiled call, then one Adam step a network.
 
 For networks this small (3 x 64 units, batches of 128) an update is mostly per-operation overhead:
 the same DDPG update cost 2.6-2.9 ms in torch, 1.6 ms as numpy calls, and compiled it leaves little
@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from agent.config import LOG_STD_RANGE
 from models.compiled_cache import drop_unreadable
 
 compiled = numba.njit(cache=True)
@@ -60,7 +61,7 @@ class Layers:
 
 class Adam:
     """torch.optim.Adam's state (its default betas and eps, no weight decay) for the flat buffer of
-    one Layers; `ddpg_step` takes its step."""
+    one Layers (or anything with float32 `values` and `grads` alike)."""
 
     def __init__(self, layers: Layers, lr: float):
         self.layers, self.lr = layers, lr
@@ -74,6 +75,10 @@ class Adam:
         self.steps += 1
         return (self.layers.values, self.layers.grads, self.mean, self.mean_sq,
                 self.lr / (1.0 - BETAS[0] ** self.steps), math.sqrt(1.0 - BETAS[1] ** self.steps))
+
+    def step(self) -> None:
+        """One step on the gradients in the buffer's `grads`."""
+        _adam(*self.next_step())
 
     def state(self) -> dict[str, torch.Tensor]:
         return {"mean": torch.from_numpy(self.mean.copy()), "mean_sq": torch.from_numpy(self.mean_sq.copy()),
@@ -97,7 +102,7 @@ def ddpg_step(actor: Layers, critic: Layers, actor_target: Layers, critic_target
     losses = _gradients(actor.net, critic.net, actor_target.net, critic_target.net, *columns, demos,
                         clip_return, action_l2, bc_weight)
     for adam in adams:
-        _adam(*adam.next_step())
+        adam.step()
     return losses
 
 
@@ -213,6 +218,134 @@ def _gradients(actor, critic, actor_target, critic_target, x, x_next, action, re
             toward[r, a] *= 1.0 - chosen[r, a] * chosen[r, a]
     _backward(actor, actor_seen, toward, True, False)
     return critic_loss / rows, actor_loss, float(q.mean()), kept / demos if demos else 0.0
+
+
+def tqc_step(actor: Layers, critics: list[Layers], critic_targets: list[Layers], adams: tuple[Adam, list[Adam]],
+             batch: dict[str, np.ndarray], noise: np.ndarray, alpha: float, kept: int, kappa: float,
+             update_actor: bool) -> tuple[float, float, float, float]:
+    """TQC's update on `batch` (as ddpg_step's): the critics' quantile regression toward the target
+    critics' lowest `kept` pooled atoms at the next state, and (with `update_actor`) the squashed
+    Gaussian actor's gradient through the critics held fixed, both from the networks as they stand;
+    then the Adam steps (`adams`: the actor's, the critics'). `noise`: (2, rows, actions) standard
+    normal draws, the next actions' and the actor's. (critic loss, actor loss, mean Q, mean
+    log-probability of the actor's actions; both NaN without the actor's update)."""
+    columns = [np.ascontiguousarray(batch[key], dtype=np.float32) for key in ("x", "x_next", "action", "return",
+                                                                               "discount")]
+    losses = _tqc_gradients(actor.net, tuple(c.net for c in critics), tuple(t.net for t in critic_targets), *columns,
+                            noise.astype(np.float32), np.float32(alpha), kept, np.float32(kappa), update_actor)
+    actor_adam, critic_adams = adams
+    for adam in critic_adams:
+        adam.step()
+    if update_actor:
+        actor_adam.step()
+    return losses
+
+
+@compiled
+def squash(outputs, noise, log_std_low, log_std_high):
+    """Actions drawn through tanh from an actor's outputs (each action's mean, then its log std) with
+    the standard normal `noise`: (actions, their log-probabilities, the std, whether each log std
+    was clamped)."""
+    rows, actions = noise.shape
+    drawn = np.empty((rows, actions), dtype=np.float32)
+    log_prob = np.zeros(rows, dtype=np.float32)
+    std = np.empty((rows, actions), dtype=np.float32)
+    clamped = np.zeros((rows, actions), dtype=np.bool_)
+    half_log_2pi = 0.5 * math.log(2.0 * math.pi)
+    for r in range(rows):
+        for a in range(actions):
+            log_std = outputs[r, actions + a]
+            if log_std < log_std_low or log_std > log_std_high:
+                clamped[r, a] = True
+                log_std = min(max(log_std, log_std_low), log_std_high)
+            std[r, a] = math.exp(log_std)
+            raw = outputs[r, a] + std[r, a] * noise[r, a]
+            drawn[r, a] = math.tanh(raw)
+            # log N(raw) - log(1 - tanh(raw)^2), the latter as 2 (log 2 - raw - softplus(-2 raw))
+            softplus = max(-2.0 * raw, 0.0) + math.log1p(math.exp(-abs(2.0 * raw)))
+            log_prob[r] += (-0.5 * noise[r, a] ** 2 - log_std - half_log_2pi
+                            - 2.0 * (math.log(2.0) - raw - softplus))
+    return drawn, log_prob, std, clamped
+
+
+@compiled
+def tqc_target(actor, critic_targets, x_next, returns, discount, noise, alpha, kept):
+    """TQC's target atoms (rows, kept): the target critics' atoms at the next state and an action the
+    actor draws there (with `noise`), pooled, all but the lowest `kept` dropped, each a soft return."""
+    low, high = LOG_STD_RANGE
+    next_action, next_log_prob, _, _ = squash(forward(actor, x_next)[-1], noise, low, high)
+    next_inputs = np.concatenate((x_next, next_action), axis=1)
+    rows, members = len(x_next), len(critic_targets)
+    quantiles = critic_targets[0][1][-1].shape[0]
+    pooled = np.empty((rows, members * quantiles), dtype=np.float32)
+    for m in range(members):
+        pooled[:, m * quantiles:(m + 1) * quantiles] = forward(critic_targets[m], next_inputs)[-1]
+    target = np.empty((rows, kept), dtype=np.float32)
+    for r in range(rows):
+        lowest = np.sort(pooled[r])[:kept]
+        for j in range(kept):
+            target[r, j] = returns[r, 0] + discount[r, 0] * (lowest[j] - alpha * next_log_prob[r])
+    return target
+
+
+@compiled
+def _tqc_gradients(actor, critics, critic_targets, x, x_next, action, returns, discount, noise, alpha, kept, kappa,
+                   update_actor):
+    """The critics' gradients, and with `update_actor` the actor's, written (see tqc_step)."""
+    rows, actions = action.shape
+    members = len(critics)
+    low, high = LOG_STD_RANGE
+    quantiles = critics[0][1][-1].shape[0]
+    target = tqc_target(actor, critic_targets, x_next, returns, discount, noise[0], alpha, kept)
+    inputs = np.concatenate((x, action), axis=1)
+    critic_loss, q_total = 0.0, 0.0
+    for m in range(members):
+        seen = forward(critics[m], inputs)
+        q = seen[-1]
+        grad = np.zeros_like(q)
+        for r in range(rows):
+            for i in range(quantiles):
+                tau = (i + 0.5) / quantiles
+                q_total += q[r, i]
+                for j in range(kept):
+                    error = target[r, j] - q[r, i]
+                    weight = tau - 1.0 if error < 0.0 else tau
+                    weight = abs(weight)
+                    if abs(error) <= kappa:
+                        critic_loss += weight * 0.5 * error * error
+                        grad[r, i] -= weight * error
+                    else:
+                        critic_loss += weight * kappa * (abs(error) - 0.5 * kappa)
+                        grad[r, i] -= weight * kappa * (1.0 if error > 0.0 else -1.0)
+        grad *= np.float32(1.0 / (rows * kept))
+        _backward(critics[m], seen, grad, True, False)
+    critic_loss /= rows * kept
+    mean_q = q_total / (rows * members * quantiles)
+    if not update_actor:
+        return critic_loss, np.nan, mean_q, np.nan
+    actor_seen = forward(actor, x)
+    drawn, log_prob, std, clamped = squash(actor_seen[-1], noise[1], low, high)
+    drawn_inputs = np.concatenate((x, drawn), axis=1)
+    toward = np.zeros((rows, actions), dtype=np.float32)  # d(actor loss)/d(action), the critics' part
+    rated = 0.0
+    share = np.float32(-1.0 / (rows * members * quantiles))
+    for m in range(members):
+        seen = forward(critics[m], drawn_inputs)
+        rated += seen[-1].sum()
+        into = _backward(critics[m], seen, np.full_like(seen[-1], share), False, True)
+        toward += into[:, into.shape[1] - actions:]
+    actor_loss = alpha * log_prob.mean() - rated / (rows * members * quantiles)
+    grad = np.zeros((rows, 2 * actions), dtype=np.float32)
+    entropy_share = alpha / rows
+    for r in range(rows):
+        for a in range(actions):
+            # through raw = mean + std * noise; d log-prob / d raw = 2 tanh(raw), / d log std = -1 directly
+            d_raw = toward[r, a] * (1.0 - drawn[r, a] ** 2) + entropy_share * 2.0 * drawn[r, a]
+            grad[r, a] = d_raw
+            if not clamped[r, a]:
+                grad[r, actions + a] = d_raw * std[r, a] * noise[1, r, a] - entropy_share
+    _backward(actor, actor_seen, grad, True, False)
+    return critic_loss, actor_loss, mean_q, float(log_prob.mean())
 
 
 @numba.njit(cache=True, fastmath=True)

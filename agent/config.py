@@ -14,6 +14,7 @@ MAX_COUNTS = {"batch_size": 1 << 16, "buffer_episodes": 1_000_000, "batches": 10
               "policy_delay": 1_000}
 
 
+LOG_STD_RANGE = (-5.0, 2.0)  # a Gaussian actor's log standard deviation is clamped to this (agent.sac)
 ALGORITHMS = ("ddpg", "tqc", "crossq")  # agent.her.DDPG; agent.sac.SAC with its two critics
 
 

@@ -25,7 +25,6 @@ from models.errors import InvalidValue
 
 NETWORKS = ("actor", "critic", "actor_target", "critic_target")
 BUFFER_SHARE = 0.5  # of the machine's memory, at most, for the replay buffer
-LOG_STD_RANGE = (-5.0, 2.0)  # a Gaussian actor's log standard deviation is clamped to this (agent.sac)
 
 
 class UpdateStats(NamedTuple):
@@ -262,9 +261,9 @@ class DDPG:
         return {**nets, "adam": {name: adam.state() for name, adam in self.adam.items()}, "normalizers": sums}
 
     def load_training_state(self, state: dict) -> None:
-        if "policy_net" in state:
-            raise InvalidValue("this training state is a SAC-family learner's, not DDPG's: resume with the algorithm "
-                               "it was trained with, or train anew into another --out")
+        if "algorithm" in state:
+            raise InvalidValue(f"this training state is {state['algorithm']}'s, not ddpg's: resume with the algorithm "
+                               f"it was trained with, or train anew into another --out")
         if "adam" not in state:
             raise InvalidValue("this training state holds torch's optimisers (saved by an older mimir) and cannot "
                                "be resumed: train anew into another --out")

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from agent.arrays import act, outputs
-from agent.config import MAX_HIDDEN, MAX_LAYERS
-from agent.her import LOG_STD_RANGE, Actor
+from agent.config import LOG_STD_RANGE, MAX_HIDDEN, MAX_LAYERS
+from agent.her import Actor
 from models.errors import InvalidValue
 from models.files import write_together
 

@@ -21,7 +21,7 @@ from agent.episodes import ProcessRollouts, explore, import_env_module, make_env
 from agent.evaluation import evaluate_agent
 from agent.her import DDPG, EpisodeBuffer, HerConfig
 from agent.policy import Policy, average, observation_layout, tensor_bytes
-from agent.sac import SAC
+from agent.sac import TQC, CrossQ, sac_learner
 from models.errors import InvalidValue
 from models.files import write_together
 
@@ -97,9 +97,12 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None,
     return run.kept.policy(run.snapshot), run.history
 
 
-def learner(dims: dict[str, int], config: HerConfig) -> DDPG | SAC:
+Learner = DDPG | TQC | CrossQ
+
+
+def learner(dims: dict[str, int], config: HerConfig) -> Learner:
     """The learner `config.algorithm` names."""
-    return DDPG(dims, config) if config.algorithm == "ddpg" else SAC(dims, config)
+    return DDPG(dims, config) if config.algorithm == "ddpg" else sac_learner(dims, config)
 
 
 def _budget_spent(options: TrainOptions, epoch: dict) -> bool:
@@ -112,7 +115,7 @@ def _budget_spent(options: TrainOptions, epoch: dict) -> bool:
 class _Run:
     """A training run's state as it goes: the agent, its replay buffer, random state, kept actors, history."""
 
-    def __init__(self, options: TrainOptions, agent: DDPG | SAC, dims: dict, layout: dict, compute_reward):
+    def __init__(self, options: TrainOptions, agent: Learner, dims: dict, layout: dict, compute_reward):
         self.options, self.agent, self.dims, self.layout = options, agent, dims, layout
         self.compute_reward = compute_reward
         self.rng = np.random.default_rng(options.config.seed)
@@ -129,7 +132,7 @@ class _Run:
     def exploring(self) -> Policy:
         """The policy the cycle's episodes explore with: a SAC-family learner's samples from its whole actor."""
         policy = self.snapshot()
-        if isinstance(self.agent, SAC):
+        if not isinstance(self.agent, DDPG):
             policy.sampling = self.agent.sampling_weights()
         return policy
 
@@ -238,7 +241,7 @@ def _epoch(run: _Run, envs, demo_buffer: EpisodeBuffer | None, epoch: int, progr
     return stats, rewards
 
 
-def _cycle_batches(agent: DDPG | SAC, buffer: EpisodeBuffer, demo_buffer: EpisodeBuffer | None, config: HerConfig,
+def _cycle_batches(agent: Learner, buffer: EpisodeBuffer, demo_buffer: EpisodeBuffer | None, config: HerConfig,
                    compute_reward, rng: np.random.Generator) -> tuple[list[dict], float]:
     """The cycle's batches, drawn at once (neither the buffers nor the normalisers change through
     its updates), each with its demonstrations last; and the drawn transitions' mean reward."""
@@ -284,7 +287,7 @@ class EpochActors:
         return average([snapshot(actor) for actor in self.actors])
 
 
-def _policy(agent: DDPG | SAC, env_id: str, env_module: str | None, env_kwargs: dict, layout: dict,
+def _policy(agent: Learner, env_id: str, env_module: str | None, env_kwargs: dict, layout: dict,
             history: list[dict], expert: str | None, actor: torch.nn.Module | None = None) -> Policy:
     config = agent.config
     meta = {"env_id": env_id, "env_module": env_module, "env_kwargs": env_kwargs, "layout": layout,
@@ -297,7 +300,7 @@ def _policy(agent: DDPG | SAC, env_id: str, env_module: str | None, env_kwargs: 
     return Policy(copy.deepcopy(agent.actor) if actor is None else actor, normalizers, meta)
 
 
-def _save_state(folder: Path, agent: DDPG | SAC, buffer: EpisodeBuffer, rng: np.random.Generator,
+def _save_state(folder: Path, agent: Learner, buffer: EpisodeBuffer, rng: np.random.Generator,
                 history: list[dict], kept: EpochActors) -> None:
     state = {**agent.training_state(), "epoch_actors": [actor.state_dict() for actor in kept.actors]}
     progress = json.dumps({"epoch": history[-1]["epoch"], "history": history, "rng": rng.bit_generator.state})
@@ -306,7 +309,7 @@ def _save_state(folder: Path, agent: DDPG | SAC, buffer: EpisodeBuffer, rng: np.
                    f"the training state in {folder}", "run again with --resume to go on from the last state saved")
 
 
-def _load_state(folder: Path, agent: DDPG | SAC, rng: np.random.Generator, config: HerConfig, dims: dict,
+def _load_state(folder: Path, agent: Learner, rng: np.random.Generator, config: HerConfig, dims: dict,
                 kept: EpochActors):
     progress = json.loads((folder / "progress.json").read_text())
     state = torch.load(folder / "agent.pt", weights_only=True)

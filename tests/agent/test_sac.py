@@ -8,9 +8,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # point_env, the tests' own goal environment
 
+from agent.arrays import tqc_step, tqc_target  # noqa: E402
 from agent.config import HerConfig  # noqa: E402
 from agent.policy import Policy  # noqa: E402
-from agent.sac import SAC, BatchRenorm, squashed_sample  # noqa: E402
+from agent.sac import TQC, BatchRenorm, CrossQ, squashed_sample  # noqa: E402
 from agent.train import TrainOptions, train  # noqa: E402
 from models.errors import InvalidValue  # noqa: E402
 
@@ -42,7 +43,7 @@ def test_each_sac_learner_learns_a_generic_goal_environment_and_saves_a_plain_po
 
 
 def test_the_policy_is_the_tanh_of_the_actors_mean_and_explores_by_its_spread():
-    agent = SAC(DIMS, HerConfig(algorithm="tqc", hidden=8, layers=1))
+    agent = TQC(DIMS, HerConfig(algorithm="tqc", hidden=8, layers=1))
     last = agent.policy_net[-1]
     with torch.no_grad():  # log std of the second action's row: -5 (the floor), the first's +1
         last.weight[2:].zero_()
@@ -62,48 +63,89 @@ def test_the_policy_is_the_tanh_of_the_actors_mean_and_explores_by_its_spread():
 
 def test_the_squashed_log_probability_is_the_density_of_the_drawn_action():
     outputs = torch.tensor([[0.3, -0.5]])  # mean 0.3, log std -0.5
-    generator = torch.Generator().manual_seed(0)
-    action, log_prob = squashed_sample(outputs.expand(5, 2), 1, generator)
+    action, log_prob = squashed_sample(outputs.expand(5, 2), torch.randn(5, 1, generator=torch.Generator().manual_seed(0)))
     raw = torch.atanh(action[:, 0])
     normal = torch.distributions.Normal(0.3, np.exp(-0.5))
     expected = normal.log_prob(raw) - torch.log(1 - action[:, 0] ** 2)  # change of variables through tanh
     torch.testing.assert_close(log_prob, expected, atol=1e-4, rtol=1e-4)
 
 
+def _nets(modules) -> tuple:
+    """The compiled arithmetic's view of MLP modules (agent.arrays.Layers.net)."""
+    from agent.arrays import Layers
+
+    return tuple(Layers(m).net for m in modules)
+
+
 def test_tqc_targets_drop_the_highest_atoms_of_each_critic():
-    agent = SAC(DIMS, HerConfig(algorithm="tqc", hidden=8, layers=1, critics=3, quantiles=20, drop_quantiles=5))
+    agent = TQC(DIMS, HerConfig(algorithm="tqc", hidden=8, layers=1, critics=3, quantiles=20, drop_quantiles=5))
     atoms = torch.linspace(-1.0, 0.0, 20)
     with torch.no_grad():  # each target critic gives the same 20 atoms, whatever its input
-        last = agent.critics_target.net[-1]
-        last.weight.zero_()
-        last.bias[:] = atoms
-    agent.log_alpha.data.fill_(-30.0)  # no entropy bonus: the target is the atoms alone
-    x_next = torch.from_numpy(_batch(4)["x_next"])
-    target = agent.tqc_target(x_next, torch.full((4, 1), -0.5), torch.full((4, 1), 0.5), agent.log_alpha.exp())
+        for net in agent.target_nets:
+            net[-1].weight.zero_()
+            net[-1].bias[:] = atoms
+    batch = _batch(4)
+    target = tqc_target(agent.actor_layers.net, tuple(t.net for t in agent.target_layers), batch["x_next"],
+                        np.full((4, 1), -0.5, np.float32), np.full((4, 1), 0.5, np.float32),
+                        np.zeros((4, 2), np.float32), np.float32(0.0), agent.kept_atoms)
     assert target.shape == (4, 3 * 15)  # 3 critics' atoms pooled, 3 x 5 of the highest dropped
     kept = -0.5 + 0.5 * atoms[:15].repeat_interleave(3)
-    torch.testing.assert_close(target, kept.expand(4, -1), atol=1e-6, rtol=0)
+    np.testing.assert_allclose(target, kept.expand(4, -1).numpy(), atol=1e-6)
+
+
+def test_tqcs_compiled_gradients_are_those_of_its_losses():
+    """The compiled update's gradients against torch's autograd of TQC's losses, the same weights and draws."""
+    config = HerConfig(algorithm="tqc", hidden=16, layers=2, critics=2, quantiles=5, drop_quantiles=1,
+                       lr_actor=0.0, lr_critic=0.0)  # steps of 0: the gradients stay to be read
+    agent = TQC(DIMS, config)
+    batch = _batch(32, seed=4)
+    batch["return"] *= 5.0  # errors on both sides of the Huber loss's kink
+    noise = np.random.default_rng(5).standard_normal((2, 32, 2)).astype(np.float32)
+    alpha = 0.3
+    _, actor_loss, _, _ = tqc_step(agent.actor_layers, agent.critic_layers, agent.target_layers,
+                                   (agent.adam["actor"], agent.adam["critics"]), batch, noise, alpha, agent.kept_atoms,
+                                   1.0, True)
+    x, x_next, action, returns, discount = (torch.from_numpy(batch[k]) for k in ("x", "x_next", "action", "return",
+                                                                                 "discount"))
+    with torch.no_grad():
+        next_action, next_log_prob = squashed_sample(agent.policy_net(x_next), torch.from_numpy(noise[0]))
+        atoms = torch.cat([net(torch.cat([x_next, next_action], 1)) for net in agent.target_nets], 1)
+        target = returns + discount * (atoms.sort(dim=1).values[:, :agent.kept_atoms] - alpha * next_log_prob[:, None])
+    taus = (torch.arange(5) + 0.5) / 5
+    for net, layers in zip(agent.critic_nets, agent.critic_layers):
+        error = target[:, None, :] - net(torch.cat([x, action], 1))[:, :, None]  # (rows, quantiles, kept)
+        huber = torch.where(error.abs() <= 1.0, 0.5 * error ** 2, error.abs() - 0.5)
+        loss = ((taus[None, :, None] - (error.detach() < 0).float()).abs() * huber).sum(dim=1).mean()
+        expected = torch.autograd.grad(loss, list(net.parameters()))
+        np.testing.assert_allclose(layers.grads, torch.cat([g.reshape(-1) for g in expected]).numpy(), atol=1e-5)
+    drawn, log_prob = squashed_sample(agent.policy_net(x), torch.from_numpy(noise[1]))
+    rated = torch.stack([net(torch.cat([x, drawn], 1)) for net in agent.critic_nets]).mean()
+    loss = alpha * log_prob.mean() - rated
+    expected = torch.autograd.grad(loss, list(agent.policy_net.parameters()))
+    np.testing.assert_allclose(agent.actor_layers.grads, torch.cat([g.reshape(-1) for g in expected]).numpy(),
+                               atol=1e-5)
+    assert actor_loss == pytest.approx(float(loss.detach()), abs=1e-5)
 
 
 def test_tqc_quantile_regression_recovers_a_distributions_quantiles():
-    """A critic trained on returns drawn uniformly from [-20, 0] learns their quantiles (each atom i at
+    """Critics trained on returns drawn uniformly from [-20, 0] learn their quantiles (each atom i at
     (i + 0.5) / n of the way), the property TQC's truncation relies on (a spread well beyond the Huber
     loss's quadratic part, which alone would learn expectiles)."""
-    config = HerConfig(algorithm="tqc", hidden=16, layers=1, quantiles=5, drop_quantiles=0, lr_critic=1e-2)
-    agent = SAC(DIMS, config)
-    with torch.no_grad():  # the target critics give exactly 0: the target is the drawn return
-        for parameter in agent.critics_target.parameters():
-            parameter.zero_()
-    agent.log_alpha.data.fill_(-30.0)
+    config = HerConfig(algorithm="tqc", hidden=16, layers=1, quantiles=5, drop_quantiles=0, lr_critic=1e-2,
+                       policy_delay=1000)
+    agent = TQC(DIMS, config)
+    with torch.no_grad():  # the target critics give exactly 0 and stay so: the target is the drawn return
+        for net in agent.target_nets:
+            for parameter in net.parameters():
+                parameter.zero_()
+    agent.log_alpha.values[:] = -30.0  # no entropy bonus
     rng = np.random.default_rng(0)
     for _ in range(2000):
-        batch = {key: torch.from_numpy(value) for key, value in _batch(64, int(rng.integers(1 << 30))).items()}
-        returns = torch.from_numpy(-20.0 * rng.random((64, 1)).astype(np.float32))
-        loss, _ = agent._tqc_loss(batch["x"], batch["x_next"], batch["action"], returns, batch["discount"],
-                                  agent.log_alpha.detach().exp())
-        agent._descend("critic", loss)
+        batch = _batch(64, int(rng.integers(1 << 30)))
+        batch["return"] = -20.0 * rng.random((64, 1)).astype(np.float32)
+        agent.step(batch)
     x = torch.from_numpy(_batch(200)["x"])
-    atoms = agent.critics(torch.cat([x, torch.zeros(200, 2)], dim=1)).mean(dim=(0, 1))
+    atoms = torch.stack([net(torch.cat([x, torch.zeros(200, 2)], dim=1)) for net in agent.critic_nets]).mean(dim=(0, 1))
     torch.testing.assert_close(atoms, torch.tensor([-18.0, -14.0, -10.0, -6.0, -2.0]), atol=1.0, rtol=0)
 
 
@@ -120,9 +162,8 @@ def test_batch_renorm_normalises_each_member_by_the_batch_then_by_its_running_st
     assert int(norm.steps) == 1001
 
 
-def test_crossq_has_no_target_networks_and_its_update_changes_only_what_it_trains():
-    agent = SAC(DIMS, HerConfig(algorithm="crossq", hidden=8, layers=2, policy_delay=2))
-    assert agent.critics_target is None
+def test_crossq_updates_its_actor_every_policy_delay_updates():
+    agent = CrossQ(DIMS, HerConfig(algorithm="crossq", hidden=8, layers=2, policy_delay=2))
     before = [p.detach().clone() for p in agent.policy_net.parameters()]
     agent.step(_batch(32))  # a critic update alone (the actor's comes every second)
     assert all(torch.equal(a, b) for a, b in zip(before, agent.policy_net.parameters()))
@@ -131,8 +172,9 @@ def test_crossq_has_no_target_networks_and_its_update_changes_only_what_it_train
     assert not all(torch.equal(a, b) for a, b in zip(before, agent.policy_net.parameters()))
 
 
-def test_a_resumed_sac_run_continues_exactly_and_refuses_another_learners_state(tmp_path):
-    config = HerConfig(algorithm="crossq", epochs=3, cycles=2, batches=5, num_envs=1, episodes_per_cycle=1,
+@pytest.mark.parametrize("algorithm", ["tqc", "crossq"])
+def test_a_resumed_sac_run_continues_exactly_and_refuses_another_learners_state(tmp_path, algorithm):
+    config = HerConfig(algorithm=algorithm, epochs=3, cycles=2, batches=5, num_envs=1, episodes_per_cycle=1,
                        test_episodes=3, buffer_episodes=50, seed=3, random_eps=0.0)
     straight, straight_history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
     train(TrainOptions("test/PointReach-v0", replace(config, epochs=1), env_module="point_env",
@@ -142,9 +184,10 @@ def test_a_resumed_sac_run_continues_exactly_and_refuses_another_learners_state(
     assert [h["mean_q"] for h in resumed_history] == pytest.approx([h["mean_q"] for h in straight_history], abs=1e-6)
     for a, b in zip(straight.actor.parameters(), resumed.actor.parameters()):
         assert torch.allclose(a, b, atol=1e-6)
-    with pytest.raises(InvalidValue, match="SAC-family learner's, not DDPG's"):
-        train(TrainOptions("test/PointReach-v0", replace(config, algorithm="ddpg"), env_module="point_env",
-                           state_dir=tmp_path / "state", resume=True))
+    for other in {"ddpg", "tqc", "crossq"} - {algorithm}:
+        with pytest.raises(InvalidValue, match=f"{algorithm}'s, not {other}'s"):
+            train(TrainOptions("test/PointReach-v0", replace(config, algorithm=other), env_module="point_env",
+                               state_dir=tmp_path / "state", resume=True))
     with pytest.raises(InvalidValue, match="another network"):
         train(TrainOptions("test/PointReach-v0", replace(config, hidden=32), env_module="point_env",
                            state_dir=tmp_path / "state", resume=True))
@@ -163,5 +206,5 @@ def test_bad_sac_settings_are_refused_naming_them(fields, message):
 
 def test_a_sac_learner_refuses_ddpgs_imitation_of_demonstrations():
     with pytest.raises(InvalidValue, match="set bc_weight = 0"):
-        SAC(DIMS, HerConfig(algorithm="crossq", demo_episodes=5, bc_weight=1.0))
-    SAC(DIMS, HerConfig(algorithm="crossq", demo_episodes=5, bc_weight=0.0))
+        TQC(DIMS, HerConfig(algorithm="tqc", demo_episodes=5, bc_weight=1.0))
+    TQC(DIMS, HerConfig(algorithm="tqc", demo_episodes=5, bc_weight=0.0))
