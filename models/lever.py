@@ -55,6 +55,8 @@ class Calibration:
 
     def to_angle(self, raw: int | np.ndarray) -> float | np.ndarray:
         slope = (self.angle_high - self.angle_low) / (self.raw_high - self.raw_low)
+        if isinstance(raw, int):  # one count, as every simulated step reads: the same arithmetic without numpy's
+            return self.angle_low + (raw - self.raw_low) * slope
         angle = self.angle_low + (np.asarray(raw) - self.raw_low) * slope
         return float(angle) if np.ndim(angle) == 0 else angle
 

@@ -52,13 +52,13 @@ def observe(state: ArmState, lever_angle: float, lever_position: np.ndarray, too
     sent to. The targets' lead over the measured joints is part of it: an arm held back by the lever
     or the floor has targets ahead of it, and an agent that could not see them would act on a state
     it only half knows."""
-    relative = np.asarray(lever_position, dtype=float) - np.asarray(tool_position, dtype=float)
-    lead = np.asarray(joint_targets, dtype=float)[1:] - state.q[1:]
-    return {
-        "observation": np.array([state.gripper, *state.q[1:], lever_angle, relative[0], relative[2], *lead]),
-        "achieved_goal": np.array([lever_angle]),
-        "desired_goal": np.array([goal]),
-    }
+    q = state.q
+    observation = np.empty(len(OBSERVATION_NAMES))  # filled in place: a list of numpy scalars costs more
+    observation[0], observation[1:4], observation[4] = state.gripper, q[1:], lever_angle
+    observation[5] = lever_position[0] - tool_position[0]
+    observation[6] = lever_position[2] - tool_position[2]
+    observation[7:] = np.asarray(joint_targets, dtype=float)[1:] - q[1:]
+    return {"observation": observation, "achieved_goal": np.array([lever_angle]), "desired_goal": np.array([goal])}
 
 
 def gripper_step(gripper_action_scale: float = GRIPPER_ACTION_SCALE) -> float:
@@ -88,6 +88,8 @@ def is_success(lever_angle, goal) -> np.ndarray | bool:
     """The one success rule, on the final state: the lever at its goal (thesis eq. 3.3), vectorised.
     The env judges an episode by it at its last step, a session by it on the lever as the run ends
     (written into its run log), and every benchmark and report reads one of those."""
+    if type(lever_angle) is float and type(goal) is float:  # one step's: no arrays to make
+        return abs(lever_angle - goal) <= SUCCESS_THRESHOLD
     at_goal = np.abs(np.asarray(lever_angle, dtype=float) - np.asarray(goal, dtype=float)) <= SUCCESS_THRESHOLD
     return bool(at_goal) if at_goal.ndim == 0 else at_goal
 
@@ -129,6 +131,8 @@ class Settled:
 def reward(kind: str, achieved_goal, desired_goal, ee_lever_distance=None) -> np.ndarray:
     """Sparse (thesis eq. 3.3: 0 at the goal, else -1) or dense (eq. 3.2: -1 - goal error - the tool's
     distance to the lever hinge), vectorised over leading axes."""
+    if type(achieved_goal) is float and type(desired_goal) is float:  # one step's: no arrays to make
+        return _step_reward(kind, abs(achieved_goal - desired_goal), ee_lever_distance)
     error = goal_error(achieved_goal, desired_goal)
     if kind == "sparse":
         return -(error > SUCCESS_THRESHOLD).astype(np.float64)
@@ -136,4 +140,15 @@ def reward(kind: str, achieved_goal, desired_goal, ee_lever_distance=None) -> np
         if ee_lever_distance is None:
             raise InvalidValue("the dense reward needs the tool's distance to the lever (info['ee_lever_distance'])")
         return -1.0 - error - np.asarray(ee_lever_distance, dtype=float)
+    raise InvalidValue(f"reward {kind!r} is not one of {REWARDS}")
+
+
+def _step_reward(kind: str, error: float, ee_lever_distance) -> float:
+    """`reward` of one step, its goal error given, in Python floats."""
+    if kind == "sparse":
+        return -1.0 if error > SUCCESS_THRESHOLD else 0.0
+    if kind == "dense":
+        if ee_lever_distance is None:
+            raise InvalidValue("the dense reward needs the tool's distance to the lever (info['ee_lever_distance'])")
+        return -1.0 - error - float(ee_lever_distance)
     raise InvalidValue(f"reward {kind!r} is not one of {REWARDS}")

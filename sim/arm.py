@@ -32,14 +32,17 @@ class Contact:
 
 
 class _Profile:
-    """Trapezoidal move from `start` to `goal` over `duration`, as a share of the way done."""
+    """Trapezoidal move from `start` to `goal` over `duration`, as a share of the way done. In Python
+    floats: for four joints numpy's per-call overhead costs more than the arithmetic."""
 
     def __init__(self, start: np.ndarray, goal: np.ndarray, begin: float, duration: float):
-        self.start, self.goal, self.begin = start, goal, begin
-        self.duration = max(duration, 1e-9)
+        self.start = [float(x) for x in start]
+        self.way = [float(g) - s for g, s in zip(goal, self.start)]
+        self.begin, self.duration = begin, max(duration, 1e-9)
 
-    def at(self, now: float) -> np.ndarray:
-        return self.start + (self.goal - self.start) * trapezoid_share((now - self.begin) / self.duration)
+    def at(self, now: float) -> list[float]:
+        share = trapezoid_share((now - self.begin) / self.duration)
+        return [s + w * share for s, w in zip(self.start, self.way)]
 
 
 RESET_REST = 0.3  # s a rig rests after it is reset, so what follows starts still
@@ -85,6 +88,9 @@ class SimArm:
         self._lever_qpos = self.model.joint(scene.LEVER_JOINT).qposadr[0]
         self._lever_dof = self.model.joint(scene.LEVER_JOINT).dofadr[0]
         self._arm_ctrl = np.array([self.model.actuator(n).id for n in scene.ARM_JOINTS])
+        first = int(self._arm_ctrl[0])  # a slice where the actuators are in a row (they are): quicker to write through
+        in_a_row = np.array_equal(self._arm_ctrl, np.arange(first, first + len(self._arm_ctrl)))
+        self._arm_ctrl_slice = slice(first, first + len(self._arm_ctrl)) if in_a_row else self._arm_ctrl
         self._gripper_ctrl = self.model.actuator("gripper").id
         self._lever_body = self.model.body(scene.LEVER_BASE_BODY).id
         self._tool_site = self.model.site(scene.TOOL_SITE).id
@@ -148,12 +154,13 @@ class SimArm:
 
     # --- the Arm interface -------------------------------------------------------------
     def state(self) -> ArmState:
-        return ArmState(
-            q=self.data.qpos[self._arm_qpos].copy(),
-            dq=self.data.qvel[self._arm_dof].copy(),
-            gripper=float(self.data.qpos[self._finger_qpos[0]]),
-            timestamp=self.time,
-        )
+        qpos = self.data.qpos
+        return ArmState(q=qpos[self._arm_qpos], dq=self.data.qvel[self._arm_dof],  # indexing by arrays copies
+                        gripper=float(qpos[self._finger_qpos[0]]), timestamp=float(self.data.time))
+
+    def joint_positions(self) -> np.ndarray:
+        """The four joint angles (rad), a copy: `state().q` without the rest."""
+        return self.data.qpos[self._arm_qpos]
 
     def move(self, q_target: np.ndarray, duration: float) -> None:
         q_target = np.asarray(q_target, dtype=float)
@@ -165,8 +172,12 @@ class SimArm:
                 f"{omx.LOWER.round(4).tolist()} .. {omx.UPPER.round(4).tolist()}; clip it or plan another pose")
         if duration <= 0.0:
             raise InvalidValue(f"move duration must be positive, got {duration} s")
-        start = self.data.ctrl[self._arm_ctrl].copy()
-        self._profile = _Profile(start, q_target, self.time, duration)
+        self.follow(q_target, duration)
+
+    def follow(self, q_target: np.ndarray, duration: float) -> None:
+        """`move` without its checks, for a caller whose targets are within the limits already (LeverPull
+        clips each step's; the checks cost a tenth of what is not physics in its step)."""
+        self._profile = _Profile(self.data.ctrl[self._arm_ctrl], q_target, float(self.data.time), duration)
 
     def grip(self, width: float) -> None:
         low, high = omx.GRIPPER_RANGE
@@ -187,12 +198,18 @@ class SimArm:
     # --- time --------------------------------------------------------------------------
     def advance(self, seconds: float) -> None:
         """Run the physics for `seconds`, updating the move profile at the servos' rate."""
-        steps = round(seconds / self.model.opt.timestep)
+        model, data = self.model, self.data
+        timestep = model.opt.timestep
+        steps = round(seconds / timestep)
+        profile = self._profile
+        if profile is None:
+            mujoco.mj_step(model, data, nstep=steps)
+            return
+        ctrl, arm = data.ctrl, self._arm_ctrl_slice
         while steps > 0:
             chunk = min(steps, self._substeps_per_update)
-            if self._profile is not None:
-                self.data.ctrl[self._arm_ctrl] = self._profile.at(self.time + chunk * self.model.opt.timestep)
-            mujoco.mj_step(self.model, self.data, nstep=chunk)
+            ctrl[arm] = profile.at(data.time + chunk * timestep)
+            mujoco.mj_step(model, data, nstep=chunk)
             steps -= chunk
 
     # --- the lever -----------------------------------------------------------------------

@@ -32,6 +32,7 @@ from sim.lever_sources import EstimatedLever, EstimateNoise, LeverSensor, Measur
 from sim.scenes import random_scene
 from sim.variation import DrawnRig, RigVariation
 
+JOINT_LOWER, JOINT_UPPER = omx.LOWER.tolist(), omx.UPPER.tolist()  # as floats, for the step's arithmetic
 START_DRAWS = 100  # draws of a start from home before it falls back to home itself
 # m a start keeps from the workspace's obstacles: beyond the safety filter's d_safe (12 mm), so no
 # episode begins inside the margin the filter keeps
@@ -212,24 +213,27 @@ class LeverPullEnv(gym.Env):
         return self._observation(), self._info(start_on_lever=start_on_lever)
 
     def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(4), -1.0, 1.0)
         cfg = self.config
-        measured = self.arm.state().q[1:]
-        target = np.clip(self._target[1:] + action[1:] * cfg.action_scale,
-                         measured - cfg.max_target_lead, measured + cfg.max_target_lead)
-        self._target[1:] = np.clip(target, omx.LOWER[1:], omx.UPPER[1:])
+        # in Python floats: on four numbers numpy's per-call overhead is most of the work
+        action = [min(max(value, -1.0), 1.0) for value in _finite_action(action)]
+        measured, target = self.arm.joint_positions().tolist(), self._target.tolist()
+        for i in (1, 2, 3):
+            lead = min(max(target[i] + action[i] * cfg.action_scale, measured[i] - cfg.max_target_lead),
+                       measured[i] + cfg.max_target_lead)
+            target[i] = min(max(lead, JOINT_LOWER[i]), JOINT_UPPER[i])
+        self._target = np.array(target)
         if self._steps >= self._gripper_locked_until:
-            self._gripper_target = float(np.clip(self._gripper_target + action[0] * self._gripper_step,
-                                                 *omx.GRIPPER_RANGE))
-        self._sent.append((self._target.copy(), self._gripper_target))
+            low, high = omx.GRIPPER_RANGE
+            self._gripper_target = min(max(self._gripper_target + action[0] * self._gripper_step, low), high)
+        self._sent.append((self._target, self._gripper_target))
         target, gripper = self._sent[0]  # what reaches the arm now: sent latency steps ago
-        self.arm.move(target, cfg.control_period)
+        self.arm.follow(target, cfg.control_period)  # within the limits: clipped above
         self.arm.grip(gripper)
         self.arm.advance(cfg.control_period)
         self._steps += 1
         obs = self._observation()
         info = self._info()
-        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        reward = float(task.reward(cfg.reward, self._seen.angle, self._goal, info["ee_lever_distance"]))
         truncated = self._steps >= cfg.max_episode_steps
         return obs, reward, False, truncated, info
 
@@ -338,10 +342,19 @@ class LeverPullEnv(gym.Env):
             "is_success": task.is_success(true_angle, self._goal),
             "lever_angle": true_angle,
             "goal": self._goal,
-            "ee_lever_distance": float(np.linalg.norm(self.arm.lever_base - self.arm.tool_position())),
+            "ee_lever_distance": math.dist(self.arm.lever_base.tolist(), self.arm.tool_position().tolist()),
             "collisions": [(c.arm_geom, c.touches.value) for c in self.arm.collisions()],
             **extra,
         }
+
+
+def _finite_action(action) -> list[float]:
+    """An action's four numbers, refused in one line when it is not four finite numbers."""
+    values = np.asarray(action, dtype=np.float64).ravel().tolist()
+    if len(values) != 4 or not all(math.isfinite(v) for v in values):
+        raise InvalidValue(f"a LeverPull action is 4 finite numbers (gripper, joints 2-4, each in [-1, 1]), got "
+                           f"{np.asarray(action).tolist()!r}")
+    return values
 
 
 def _ee_lever_distance(info, shape) -> np.ndarray:

@@ -13,13 +13,39 @@ from models.errors import InvalidValue
 from sim.lever_pull import LeverPullEnv
 
 
-def benchmark(steps: int = 4000, seed: int = 0) -> dict:
+def benchmark(steps: int = 4000, seed: int = 0, repeats: int = 5) -> dict:
     """Env steps per second with random actions, and raw mj_step calls replaying the same motion.
 
     The raw run starts from the env's state after reset and sets the same joint and gripper
-    targets once per control period, so both simulate the same contacts over the same time."""
-    if steps < 1:
-        raise InvalidValue(f"steps must be at least 1, got {steps}")
+    targets once per control period, so both simulate the same contacts over the same time. The
+    two runs alternate `repeats` times and each figure is the median: on a shared machine a run's
+    speed swings by a fifth from one second to the next, and a ratio of runs taken side by side
+    swings less."""
+    if steps < 1 or repeats < 1:
+        raise InvalidValue(f"steps and repeats must be at least 1, got {steps} and {repeats}")
+    runs = [_env_and_raw(steps, seed) for _ in range(repeats)]
+    env_seconds = float(np.median([run["env_seconds"] for run in runs]))
+    raw_seconds = float(np.median([run["raw_seconds"] for run in runs]))
+    ratios = [run["raw_seconds"] / run["env_seconds"] for run in runs]
+    substeps, period = runs[0]["substeps"], runs[0]["control_period"]
+    raw_calls, simulated = steps * substeps, steps * period
+    return {
+        "env_steps": steps,
+        "repeats": repeats,
+        "env_steps_per_s": steps / env_seconds,
+        "env_realtime_factor": simulated / env_seconds,
+        "mj_step_calls": raw_calls,
+        "mj_step_per_s": raw_calls / raw_seconds,
+        "raw_realtime_factor": simulated / raw_seconds,
+        "env_to_raw_ratio": float(np.median(ratios)),
+        "env_to_raw_ratio_range": [min(ratios), max(ratios)],
+        "substeps_per_env_step": substeps,
+        "control_period_s": period,
+    }
+
+
+def _env_and_raw(steps: int, seed: int) -> dict:
+    """One env run of `steps` random actions and the raw replay of its motion, each timed."""
     env = LeverPullEnv(max_episode_steps=steps)
     env.reset(seed=seed)
     env.action_space.seed(seed)
@@ -44,20 +70,8 @@ def benchmark(steps: int = 4000, seed: int = 0) -> dict:
             mujoco.mj_step(model, raw)
     raw_seconds = time.perf_counter() - begin
     env.close()
-
-    raw_calls = steps * substeps
-    simulated = steps * env.config.control_period
-    return {
-        "env_steps": steps,
-        "env_steps_per_s": steps / env_seconds,
-        "env_realtime_factor": simulated / env_seconds,
-        "mj_step_calls": raw_calls,
-        "mj_step_per_s": raw_calls / raw_seconds,
-        "raw_realtime_factor": simulated / raw_seconds,
-        "env_to_raw_ratio": raw_seconds / env_seconds,
-        "substeps_per_env_step": substeps,
-        "control_period_s": env.config.control_period,
-    }
+    return {"env_seconds": env_seconds, "raw_seconds": raw_seconds, "substeps": substeps,
+            "control_period": env.config.control_period}
 
 
 def kinematics_agreement(configurations: int = 1000, seed: int = 0) -> dict:
@@ -114,7 +128,9 @@ def format_table(figures: dict) -> str:
         ("env, x real time", f"{figures['env_realtime_factor']:.1f}"),
         ("raw mj_step calls/s", f"{figures['mj_step_per_s']:.0f}"),
         ("raw, x real time", f"{figures['raw_realtime_factor']:.1f}"),
-        ("env / raw (same simulated time)", f"{figures['env_to_raw_ratio']:.3f}"),
+        (f"env / raw (same simulated time), median of {figures['repeats']}",
+         f"{figures['env_to_raw_ratio']:.3f} ({figures['env_to_raw_ratio_range'][0]:.3f}-"
+         f"{figures['env_to_raw_ratio_range'][1]:.3f})"),
         ("mj_step calls per env step", f"{figures['substeps_per_env_step']}"),
     ]
     if "kinematics" in figures:

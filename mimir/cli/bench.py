@@ -17,7 +17,7 @@ from models.errors import InvalidValue
 def _sim(args: argparse.Namespace) -> int:
     from mimir.bench.sim import benchmark, format_table, home_starts, kinematics_agreement
 
-    figures = benchmark(steps=args.steps, seed=args.seed)
+    figures = benchmark(steps=args.steps, seed=args.seed, repeats=args.repeats)
     figures["kinematics"] = kinematics_agreement(args.configurations, seed=args.seed)
     figures["home_starts"] = home_starts(args.starts, seed=args.seed)
     print(format_table(figures))
@@ -280,6 +280,8 @@ def add_commands(commands) -> None:
 
     sim = benches.add_parser("sim", help="env steps/s and the ratio to raw mj_step")
     sim.add_argument("--steps", type=positive_int, default=4000)
+    sim.add_argument("--repeats", type=positive_int, default=5,
+                     help="env and raw runs taken in turn; each figure is their median")
     sim.add_argument("--configurations", type=positive_int, default=1000,
                      help="random joint configurations for the kinematics agreement")
     sim.add_argument("--starts", type=positive_int, default=1000, help="LeverPull starts from home to place")

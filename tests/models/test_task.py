@@ -38,3 +38,20 @@ def test_success_and_the_rewards_follow_the_threshold():
         task.reward("dense", [[far]], [[goal]])
     with pytest.raises(ValueError, match="shaped"):
         task.reward("shaped", [[far]], [[goal]])
+
+
+@pytest.mark.parametrize("kind", ["sparse", "dense"])
+def test_one_steps_reward_and_success_in_floats_are_the_vectorised_rules(kind):
+    """The env's every step takes the floats' path; HER's relabelling the arrays'. Both are one rule."""
+    rng = np.random.default_rng(0)
+    goals = rng.uniform(-0.5, 0.5, 200)
+    angles = goals + rng.uniform(-2.0, 2.0, 200) * task.SUCCESS_THRESHOLD
+    distances = rng.uniform(0.0, 0.3, 200)
+    vectorised = task.reward(kind, angles[:, None], goals[:, None], distances)
+    for angle, goal, distance, expected in zip(angles.tolist(), goals.tolist(), distances.tolist(), vectorised):
+        assert type(task.reward(kind, angle, goal, distance)) is float
+        assert task.reward(kind, angle, goal, distance) == expected
+    assert [task.is_success(a, g) for a, g in zip(angles.tolist(), goals.tolist())] == \
+        task.is_success(angles, goals).tolist()
+    with pytest.raises(ValueError, match="shaped"):
+        task.reward("shaped", 0.1, 0.2, 0.0)

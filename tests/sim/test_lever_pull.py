@@ -70,6 +70,15 @@ def test_step_reward_agrees_with_compute_reward(env):
     assert reward == env.compute_reward(obs["achieved_goal"], obs["desired_goal"], info)
 
 
+@pytest.mark.parametrize("action", [[0.0, float("nan"), 0.0, 0.0], [0.0, 0.0, float("inf"), 0.0], [0.0, 0.0, 0.0]])
+def test_an_action_that_is_not_four_finite_numbers_is_refused_naming_it(env, action):
+    env.reset(seed=3)
+    before = env.joint_targets
+    with pytest.raises(ValueError, match="a LeverPull action is 4 finite numbers"):
+        env.step(np.array(action))
+    np.testing.assert_array_equal(env.joint_targets, before)  # nothing was sent
+
+
 def test_episode_truncates_at_its_length():
     short = LeverPullEnv(max_episode_steps=5)
     short.reset(seed=0)
