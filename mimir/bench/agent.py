@@ -1,12 +1,13 @@
-"""`mimir bench agent`: this DDPG + HER against Stable-Baselines3's (DDPG + HerReplayBuffer) on the
-same environment with the same hyperparameters where SB3 has them, one after the other on this
-machine: wall-clock and training env steps until the test success first reaches the target.
+"""`mimir bench agent`: this DDPG (or TQC) + HER against Stable-Baselines3's (DDPG, or SB3-contrib's
+TQC, + HerReplayBuffer) on the same environment with the same hyperparameters where SB3 has them,
+one after the other on this machine: wall-clock and training env steps until the test success first
+reaches the target.
 
 Both test every epoch (cycles x episodes_per_cycle training episodes) on test_episodes episodes
 without noise, and both run two environments in subprocesses. What SB3's DDPG does not have and
 therefore runs without: the random-action probability, the action L2 penalty, the observation
-normalizer, target clipping and the noise's decay over epochs. SB3 is a benchmark-only dependency
-(`pip install mimir[bench]`).
+normalizer, target clipping and the noise's decay over epochs; SB3's TQC has no n-step returns
+with HER. SB3 is a benchmark-only dependency (`pip install mimir[bench]`).
 """
 
 from __future__ import annotations
@@ -70,15 +71,19 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
             return success < target and len(history) < config.epochs and in_time
 
     actions = envs.action_space.shape[0]
-    model = DDPG(
-        "MultiInputPolicy", envs, learning_rate=config.lr_actor, buffer_size=1_000_000,
-        batch_size=config.batch_size, tau=1.0 - config.polyak, gamma=config.gamma,
-        # every env's episode, then the updates (SB3 counts episodes only with one env)
-        train_freq=(_episode_length(test_env), "step"), gradient_steps=config.batches,
-        action_noise=NormalActionNoise(np.zeros(actions), config.noise_eps * np.ones(actions)),
-        replay_buffer_class=HerReplayBuffer,
-        replay_buffer_kwargs={"n_sampled_goal": config.replay_k, "goal_selection_strategy": "future"},
-        policy_kwargs={"net_arch": [config.hidden] * config.layers}, seed=config.seed, device="cpu")
+    shared = dict(learning_rate=config.lr_actor, buffer_size=1_000_000, batch_size=config.batch_size,
+                  tau=1.0 - config.polyak, gamma=config.gamma,
+                  # every env's episode, then the updates (SB3 counts episodes only with one env)
+                  train_freq=(_episode_length(test_env), "step"), gradient_steps=config.batches,
+                  replay_buffer_class=HerReplayBuffer,
+                  replay_buffer_kwargs={"n_sampled_goal": config.replay_k, "goal_selection_strategy": "future"},
+                  seed=config.seed, device="cpu")
+    net_arch = [config.hidden] * config.layers
+    if config.algorithm == "ddpg":
+        model = DDPG("MultiInputPolicy", envs, policy_kwargs={"net_arch": net_arch},
+                     action_noise=NormalActionNoise(np.zeros(actions), config.noise_eps * np.ones(actions)), **shared)
+    else:
+        model = _sb3_tqc(envs, config, shared)
     model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default writes a folder in the temp dir
     try:
         model.learn(total_timesteps=10 ** 12, callback=TestEveryEpoch())
@@ -86,6 +91,21 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
         envs.close()
         test_env.close()
     return _result(history, target, time.perf_counter() - began)
+
+
+def _sb3_tqc(envs, config: HerConfig, shared: dict):
+    """SB3-contrib's TQC with ours' critics, quantiles and drop, its targets moved as often as ours."""
+    if config.algorithm != "tqc":
+        raise InvalidValue(f"the SB3 side has DDPG and TQC, not {config.algorithm}: compare with --algorithm ddpg or tqc")
+    try:
+        from sb3_contrib import TQC
+    except ImportError:
+        raise InvalidValue("the SB3 side of TQC needs SB3-contrib: pip install 'mimir[bench]'") from None
+    width = config.critic_hidden or config.hidden
+    return TQC("MultiInputPolicy", envs, top_quantiles_to_drop_per_net=config.drop_quantiles,
+               target_update_interval=max(1, config.batches // config.target_updates),
+               policy_kwargs={"net_arch": {"pi": [config.hidden] * config.layers, "qf": [width] * config.layers},
+                              "n_quantiles": config.quantiles, "n_critics": config.critics}, **shared)
 
 
 def _factory(env_id: str, env_kwargs: dict, env_module: str | None) -> Callable:

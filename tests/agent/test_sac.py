@@ -208,3 +208,31 @@ def test_a_sac_learner_refuses_ddpgs_imitation_of_demonstrations():
     with pytest.raises(InvalidValue, match="set bc_weight = 0"):
         TQC(DIMS, HerConfig(algorithm="tqc", demo_episodes=5, bc_weight=1.0))
     TQC(DIMS, HerConfig(algorithm="tqc", demo_episodes=5, bc_weight=0.0))
+
+
+def test_bench_agent_sets_tqc_against_sb3_contribs_tqc_with_the_same_critics():
+    from mimir.bench.agent import benchmark
+
+    config = HerConfig(algorithm="tqc", epochs=3, cycles=10, batches=30, batch_size=64, num_envs=1,
+                       episodes_per_cycle=2, test_episodes=10, random_eps=0.0, target_updates=10, seed=4,
+                       critics=3, quantiles=7, drop_quantiles=1)
+    figures = benchmark("test/PointReach-v0", {}, "point_env", config, target=0.6)
+    for who in ("mimir", "sb3"):  # both learn the point env within three epochs
+        assert figures[who]["reached"] and figures[who]["history"][0]["env_steps"] == 10 * 2 * 15
+    with pytest.raises(ValueError, match="SB3 side has DDPG and TQC, not crossq"):
+        benchmark("test/PointReach-v0", {}, "point_env", replace(config, algorithm="crossq"), learners=("sb3",))
+
+
+def test_sb3_contribs_tqc_is_given_our_critics():
+    from stable_baselines3 import HerReplayBuffer
+
+    from mimir.bench.agent import _factory, _sb3_tqc
+
+    config = HerConfig(algorithm="tqc", hidden=16, critic_hidden=24, layers=2, critics=3, quantiles=7,
+                       drop_quantiles=1, batches=30, target_updates=10)
+    env = _factory("test/PointReach-v0", {}, "point_env")()
+    model = _sb3_tqc(env, config, {"replay_buffer_class": HerReplayBuffer, "device": "cpu"})
+    critics = [getattr(model.critic, f"qf{i}") for i in range(3)]
+    assert not hasattr(model.critic, "qf3") and critics[0][-1].out_features == 7  # three critics of 7 quantiles
+    assert critics[0][0].out_features == 24 and model.actor.latent_pi[0].out_features == 16
+    assert model.top_quantiles_to_drop_per_net == 1 and model.target_update_interval == 3
