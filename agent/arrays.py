@@ -289,6 +289,49 @@ def tqc_target(actor, critic_targets, x_next, returns, discount, noise, alpha, k
 
 
 @compiled
+def _quantile_huber(q, target, kappa):
+    """TQC's quantile Huber loss of the quantiles q (rows, n: quantile i at (i + 0.5) / n) against the
+    target atoms (rows, kept, each row ascending), its mean over rows and atoms summed over the
+    quantiles; and its gradient at q. Each atom's error u = atom - q is weighted |tau - [u < 0]| and
+    is 0.5 u^2 within kappa, kappa (|u| - kappa / 2) beyond: with the atoms sorted, a quantile's sum
+    over them splits into four runs (u < -kappa, -kappa <= u < 0, 0 <= u <= kappa, u > kappa), each
+    summed from prefix sums, the runs' ends found by one sweep of the quantiles in ascending order."""
+    rows, n = q.shape
+    kept = target.shape[1]
+    grad = np.empty_like(q)
+    sums = np.zeros(kept + 1)
+    squares = np.zeros(kept + 1)
+    loss = 0.0
+    for r in range(rows):
+        atoms = target[r]
+        for j in range(kept):
+            sums[j + 1] = sums[j] + atoms[j]
+            squares[j + 1] = squares[j] + atoms[j] * atoms[j]
+        far_below = below = within = 0  # atoms below q - kappa, below q, at most q + kappa
+        for i in np.argsort(q[r]):
+            value, tau = float(q[r, i]), (i + 0.5) / n
+            while far_below < kept and atoms[far_below] < value - kappa:
+                far_below += 1
+            while below < kept and atoms[below] < value:
+                below += 1
+            while within < kept and atoms[within] <= value + kappa:
+                within += 1
+            near_sum, near_squares = sums[below] - sums[far_below], squares[below] - squares[far_below]
+            up_sum, up_squares = sums[within] - sums[below], squares[within] - squares[below]
+            near_count, up_count, far_above = below - far_below, within - below, kept - within
+            quadratic_near = near_squares - 2.0 * value * near_sum + near_count * value * value
+            quadratic_up = up_squares - 2.0 * value * up_sum + up_count * value * value
+            loss += ((1.0 - tau) * (kappa * (far_below * (value - 0.5 * kappa) - sums[far_below]) + 0.5 * quadratic_near)
+                     + tau * (0.5 * quadratic_up
+                              + kappa * (sums[kept] - sums[within] - far_above * (value + 0.5 * kappa))))
+            grad[r, i] = ((1.0 - tau) * (kappa * far_below + near_count * value - near_sum)
+                          - tau * (up_sum - up_count * value + kappa * far_above))
+    scale = 1.0 / (rows * kept)
+    grad *= np.float32(scale)
+    return loss * scale, grad
+
+
+@compiled
 def _tqc_gradients(actor, critics, critic_targets, x, x_next, action, returns, discount, noise, alpha, kept, kappa,
                    update_actor):
     """The critics' gradients, and with `update_actor` the actor's, written (see tqc_step)."""
@@ -302,24 +345,10 @@ def _tqc_gradients(actor, critics, critic_targets, x, x_next, action, returns, d
     for m in range(members):
         seen = forward(critics[m], inputs)
         q = seen[-1]
-        grad = np.zeros_like(q)
-        for r in range(rows):
-            for i in range(quantiles):
-                tau = (i + 0.5) / quantiles
-                q_total += q[r, i]
-                for j in range(kept):
-                    error = target[r, j] - q[r, i]
-                    weight = tau - 1.0 if error < 0.0 else tau
-                    weight = abs(weight)
-                    if abs(error) <= kappa:
-                        critic_loss += weight * 0.5 * error * error
-                        grad[r, i] -= weight * error
-                    else:
-                        critic_loss += weight * kappa * (abs(error) - 0.5 * kappa)
-                        grad[r, i] -= weight * kappa * (1.0 if error > 0.0 else -1.0)
-        grad *= np.float32(1.0 / (rows * kept))
+        q_total += q.sum()
+        loss, grad = _quantile_huber(q, target, kappa)
+        critic_loss += loss
         _backward(critics[m], seen, grad, True, False)
-    critic_loss /= rows * kept
     mean_q = q_total / (rows * members * quantiles)
     if not update_actor:
         return critic_loss, np.nan, mean_q, np.nan
