@@ -1,5 +1,5 @@
-"""DDPG, TQC or CrossQ with HER on any gymnasium goal environment: the normaliser, the networks
-(torch modules holding the weights) and replay with hindsight relabelling (her), the SAC family (sac),
+"""DDPG or TQC with HER on any gymnasium goal environment: the normaliser, the networks (torch
+modules holding the weights) and replay with hindsight relabelling (her), TQC (tqc),
 DDPG's and TQC's updates compiled with numba (arrays), rollout workers (episodes, ray_rollouts),
 training (train), demonstrations, evaluation and `Policy`."""
 

@@ -14,13 +14,13 @@ MAX_COUNTS = {"batch_size": 1 << 16, "buffer_episodes": 1_000_000, "batches": 10
               "policy_delay": 1_000}
 
 
-LOG_STD_RANGE = (-5.0, 2.0)  # a Gaussian actor's log standard deviation is clamped to this (agent.sac)
-ALGORITHMS = ("ddpg", "tqc", "crossq")  # agent.her.DDPG; agent.sac.SAC with its two critics
+LOG_STD_RANGE = (-5.0, 2.0)  # TQC's Gaussian actor's log standard deviation is clamped to this
+ALGORITHMS = ("ddpg", "tqc")  # agent.her.DDPG, agent.tqc.TQC
 
 
 @dataclass(frozen=True)
 class HerConfig:
-    # the learner: the thesis's DDPG, or the SAC family's TQC or CrossQ (agent.sac), each with HER
+    # the learner: the thesis's DDPG, or the SAC family's TQC (agent.tqc), each with HER
     algorithm: str = "ddpg"
     epochs: int = 50
     cycles: int = 50
@@ -64,10 +64,9 @@ class HerConfig:
     demo_episodes: int = 0
     demo_batch_size: int = 128
     bc_weight: float = 8.0
-    # the SAC family's (agent.sac): its critics (TQC's networks, CrossQ's pair), TQC's quantiles a
-    # critic and the highest it drops from each in the target, the critics' width (0: hidden), and
-    # critic updates per actor update. Its exploring episodes sample from its actor: noise_eps is
-    # not added to them (random_eps is)
+    # TQC's (agent.tqc): its critics, the quantiles each gives and the highest it drops from each in
+    # the target, the critics' width (0: hidden), and critic updates per actor update. Its exploring
+    # episodes sample from its actor: noise_eps is not added to them (random_eps is)
     critics: int = 2
     quantiles: int = 25
     drop_quantiles: int = 2

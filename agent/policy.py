@@ -49,7 +49,7 @@ def policy_files(path: str | Path) -> tuple[Path, Path]:
 
 
 class Policy:
-    """A saved actor and its normalizers. `sampling` (a SAC-family learner's whole actor: weights and
+    """A saved actor and its normalizers. `sampling` (TQC's whole actor: weights and
     biases by layer, its outputs each action's mean and log std) makes a policy that explores by
     sampling (`sample`); it is the learner's, never saved."""
 

@@ -21,7 +21,7 @@ from agent.episodes import ProcessRollouts, explore, import_env_module, make_env
 from agent.evaluation import evaluate_agent
 from agent.her import DDPG, EpisodeBuffer, HerConfig
 from agent.policy import Policy, average, observation_layout, tensor_bytes
-from agent.sac import TQC, CrossQ, sac_learner
+from agent.tqc import TQC
 from models.errors import InvalidValue
 from models.files import write_together
 
@@ -54,7 +54,7 @@ class TrainOptions:
 
 def train(options: TrainOptions, progress: Callable[[dict], None] | None = None,
           on_epoch: Callable[[Policy, list[dict]], None] | None = None) -> tuple[Policy, list[dict]]:
-    """Train the learner config.algorithm names (DDPG, TQC or CrossQ) with HER; `progress(record)`
+    """Train the learner config.algorithm names (DDPG or TQC) with HER; `progress(record)`
     after every cycle and epoch, `on_epoch(policy, history)` after every test epoch (the CLI saves a
     checkpoint there, so a stopped run keeps its latest policy). Demonstrations are recorded again,
     identically, on resume. Each epoch's record counts the training env steps so far."""
@@ -97,12 +97,12 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None,
     return run.kept.policy(run.snapshot), run.history
 
 
-Learner = DDPG | TQC | CrossQ
+Learner = DDPG | TQC
 
 
 def learner(dims: dict[str, int], config: HerConfig) -> Learner:
     """The learner `config.algorithm` names."""
-    return DDPG(dims, config) if config.algorithm == "ddpg" else sac_learner(dims, config)
+    return DDPG(dims, config) if config.algorithm == "ddpg" else TQC(dims, config)
 
 
 def _budget_spent(options: TrainOptions, epoch: dict) -> bool:
@@ -130,7 +130,7 @@ class _Run:
                        options.expert, actor)
 
     def exploring(self) -> Policy:
-        """The policy the cycle's episodes explore with: a SAC-family learner's samples from its whole actor."""
+        """The policy the cycle's episodes explore with: TQC's samples from its whole actor."""
         policy = self.snapshot()
         if not isinstance(self.agent, DDPG):
             policy.sampling = self.agent.sampling_weights()

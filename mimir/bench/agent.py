@@ -95,8 +95,6 @@ def run_sb3(env_id: str, env_kwargs: dict, env_module: str | None, config: HerCo
 
 def _sb3_tqc(envs, config: HerConfig, shared: dict):
     """SB3-contrib's TQC with ours' critics, quantiles and drop, its targets moved as often as ours."""
-    if config.algorithm != "tqc":
-        raise InvalidValue(f"the SB3 side has DDPG and TQC, not {config.algorithm}: compare with --algorithm ddpg or tqc")
     try:
         from sb3_contrib import TQC
     except ImportError:

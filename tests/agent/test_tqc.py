@@ -9,15 +9,27 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))  # point_env, the tests' own goal environment
 
 from agent.arrays import tqc_step, tqc_target  # noqa: E402
-from agent.config import HerConfig  # noqa: E402
+from agent.config import LOG_STD_RANGE, HerConfig  # noqa: E402
 from agent.policy import Policy  # noqa: E402
-from agent.sac import TQC, BatchRenorm, CrossQ, squashed_sample  # noqa: E402
+from agent.tqc import TQC  # noqa: E402
 from agent.train import TrainOptions, train  # noqa: E402
 from models.errors import InvalidValue  # noqa: E402
 
 DIMS = {"observation": 2, "goal": 2, "action": 2}
 POINT = {"observation": np.array([[0.2, -0.1]]), "desired_goal": np.array([[0.5, 0.5]]),
          "achieved_goal": np.array([[0.2, -0.1]])}
+
+
+def squashed_sample(outputs: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The reference in torch: an action drawn through tanh from an actor's outputs (each action's
+    mean, then its log std) with the standard normal `noise`, and its log-probability by torch's
+    Normal and the change of variables through tanh."""
+    actions = noise.shape[1]
+    mean, log_std = outputs[:, :actions], outputs[:, actions:].clamp(*LOG_STD_RANGE)
+    raw = mean + noise * log_std.exp()
+    action = torch.tanh(raw)
+    log_prob = torch.distributions.Normal(mean, log_std.exp()).log_prob(raw) - torch.log(1.0 - action ** 2 + 1e-12)
+    return action, log_prob.sum(dim=1)
 
 
 def _batch(rows: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -27,9 +39,8 @@ def _batch(rows: int, seed: int = 0) -> dict[str, np.ndarray]:
             "return": -rng.random((rows, 1)).astype(np.float32), "discount": np.full((rows, 1), 0.98, np.float32)}
 
 
-@pytest.mark.parametrize("algorithm", ["tqc", "crossq"])
-def test_each_sac_learner_learns_a_generic_goal_environment_and_saves_a_plain_policy(tmp_path, algorithm):
-    config = HerConfig(algorithm=algorithm, epochs=5, cycles=10, batches=30, batch_size=64, num_envs=1,
+def test_tqc_learns_a_generic_goal_environment_and_saves_a_plain_policy(tmp_path):
+    config = HerConfig(algorithm="tqc", epochs=5, cycles=10, batches=30, batch_size=64, num_envs=1,
                        episodes_per_cycle=2, test_episodes=20, buffer_episodes=500, random_eps=0.0, target_updates=10, seed=1)
     policy, history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
     _, barely = train(TrainOptions("test/PointReach-v0", replace(config, epochs=1, cycles=1, batches=1, target_updates=1),
@@ -38,7 +49,7 @@ def test_each_sac_learner_learns_a_generic_goal_environment_and_saves_a_plain_po
     assert late >= 0.7 and late >= barely[0]["test_success"] + 0.3
     policy.save(tmp_path / "point")
     loaded = Policy.load(tmp_path / "point")  # the same files as DDPG's: the actor's mean alone
-    assert loaded.sampling is None and loaded.meta["config"]["algorithm"] == algorithm
+    assert loaded.sampling is None and loaded.meta["config"]["algorithm"] == "tqc"
     np.testing.assert_allclose(loaded.act(POINT), policy.act(POINT), atol=1e-6)
 
 
@@ -61,20 +72,17 @@ def test_the_policy_is_the_tanh_of_the_actors_mean_and_explores_by_its_spread():
     assert np.arctanh(mean[1]) == pytest.approx(raw[:, 1].mean(), abs=0.01)
 
 
-def test_the_squashed_log_probability_is_the_density_of_the_drawn_action():
-    outputs = torch.tensor([[0.3, -0.5]])  # mean 0.3, log std -0.5
-    action, log_prob = squashed_sample(outputs.expand(5, 2), torch.randn(5, 1, generator=torch.Generator().manual_seed(0)))
-    raw = torch.atanh(action[:, 0])
-    normal = torch.distributions.Normal(0.3, np.exp(-0.5))
-    expected = normal.log_prob(raw) - torch.log(1 - action[:, 0] ** 2)  # change of variables through tanh
-    torch.testing.assert_close(log_prob, expected, atol=1e-4, rtol=1e-4)
+def test_the_compiled_squashed_sample_is_the_density_of_the_drawn_action():
+    from agent.arrays import squash
 
-
-def _nets(modules) -> tuple:
-    """The compiled arithmetic's view of MLP modules (agent.arrays.Layers.net)."""
-    from agent.arrays import Layers
-
-    return tuple(Layers(m).net for m in modules)
+    outputs = np.array([[0.3, -0.5, 1.5, 4.0], [-2.0, 1.0, 0.0, -9.0]], dtype=np.float32)  # log stds 4, -9: clamped
+    noise = np.random.default_rng(0).standard_normal((2, 2)).astype(np.float32)
+    drawn, log_prob, std, clamped = squash(outputs, noise, *LOG_STD_RANGE)
+    action, expected = squashed_sample(torch.from_numpy(outputs), torch.from_numpy(noise))
+    np.testing.assert_allclose(drawn, action.numpy(), atol=1e-6)
+    np.testing.assert_allclose(log_prob, expected.numpy(), atol=1e-4)
+    np.testing.assert_array_equal(clamped, [[False, True], [False, True]])
+    np.testing.assert_allclose(std, np.exp(np.clip(outputs[:, 2:], *LOG_STD_RANGE)), rtol=1e-6)
 
 
 def test_tqc_targets_drop_the_highest_atoms_of_each_critic():
@@ -149,32 +157,18 @@ def test_tqc_quantile_regression_recovers_a_distributions_quantiles():
     torch.testing.assert_close(atoms, torch.tensor([-18.0, -14.0, -10.0, -6.0, -2.0]), atol=1.0, rtol=0)
 
 
-def test_batch_renorm_normalises_each_member_by_the_batch_then_by_its_running_statistics():
-    norm = BatchRenorm(2, 3)
-    x = torch.randn(2, 500, 3) * torch.tensor([2.0, 0.5, 1.0]) + 4.0
-    out = norm(x)
-    torch.testing.assert_close(out.mean(dim=1), torch.zeros(2, 3), atol=1e-4, rtol=0)
-    torch.testing.assert_close(out.std(dim=1, unbiased=False), torch.ones(2, 3), atol=5e-3, rtol=0)  # eps
-    for _ in range(1000):
-        norm(x)
-    norm.eval()
-    torch.testing.assert_close(norm(x).mean(dim=1), torch.zeros(2, 3), atol=0.02, rtol=0)
-    assert int(norm.steps) == 1001
-
-
-def test_crossq_updates_its_actor_every_policy_delay_updates():
-    agent = CrossQ(DIMS, HerConfig(algorithm="crossq", hidden=8, layers=2, policy_delay=2))
-    before = [p.detach().clone() for p in agent.policy_net.parameters()]
-    agent.step(_batch(32))  # a critic update alone (the actor's comes every second)
-    assert all(torch.equal(a, b) for a, b in zip(before, agent.policy_net.parameters()))
+def test_the_actor_and_temperature_update_every_policy_delay_updates():
+    agent = TQC(DIMS, HerConfig(algorithm="tqc", hidden=8, layers=2, policy_delay=2))
+    before, alpha = agent.actor_layers.values.copy(), agent.alpha
+    stats = agent.step(_batch(32))  # the critics' update alone: the actor's comes every second
+    assert np.array_equal(agent.actor_layers.values, before) and agent.alpha == alpha and np.isnan(stats.actor_loss)
     stats = agent.step(_batch(32, seed=1))
-    assert np.isfinite(stats.actor_loss)
-    assert not all(torch.equal(a, b) for a, b in zip(before, agent.policy_net.parameters()))
+    assert np.isfinite(stats.actor_loss) and not np.array_equal(agent.actor_layers.values, before)
+    assert agent.alpha != alpha
 
 
-@pytest.mark.parametrize("algorithm", ["tqc", "crossq"])
-def test_a_resumed_sac_run_continues_exactly_and_refuses_another_learners_state(tmp_path, algorithm):
-    config = HerConfig(algorithm=algorithm, epochs=3, cycles=2, batches=5, num_envs=1, episodes_per_cycle=1,
+def test_a_resumed_tqc_run_continues_exactly_and_refuses_another_learners_state(tmp_path):
+    config = HerConfig(algorithm="tqc", epochs=3, cycles=2, batches=5, num_envs=1, episodes_per_cycle=1,
                        test_episodes=3, buffer_episodes=50, seed=3, random_eps=0.0)
     straight, straight_history = train(TrainOptions("test/PointReach-v0", config, env_module="point_env"))
     train(TrainOptions("test/PointReach-v0", replace(config, epochs=1), env_module="point_env",
@@ -184,27 +178,31 @@ def test_a_resumed_sac_run_continues_exactly_and_refuses_another_learners_state(
     assert [h["mean_q"] for h in resumed_history] == pytest.approx([h["mean_q"] for h in straight_history], abs=1e-6)
     for a, b in zip(straight.actor.parameters(), resumed.actor.parameters()):
         assert torch.allclose(a, b, atol=1e-6)
-    for other in {"ddpg", "tqc", "crossq"} - {algorithm}:
-        with pytest.raises(InvalidValue, match=f"{algorithm}'s, not {other}'s"):
-            train(TrainOptions("test/PointReach-v0", replace(config, algorithm=other), env_module="point_env",
-                               state_dir=tmp_path / "state", resume=True))
+    with pytest.raises(InvalidValue, match="tqc's, not ddpg's"):
+        train(TrainOptions("test/PointReach-v0", replace(config, algorithm="ddpg"), env_module="point_env",
+                           state_dir=tmp_path / "state", resume=True))
+    train(TrainOptions("test/PointReach-v0", replace(config, algorithm="ddpg", epochs=1), env_module="point_env",
+                       state_dir=tmp_path / "ddpg"))
+    with pytest.raises(InvalidValue, match="ddpg's, not tqc's"):
+        train(TrainOptions("test/PointReach-v0", config, env_module="point_env", state_dir=tmp_path / "ddpg",
+                           resume=True))
     with pytest.raises(InvalidValue, match="another network"):
         train(TrainOptions("test/PointReach-v0", replace(config, hidden=32), env_module="point_env",
                            state_dir=tmp_path / "state", resume=True))
 
 
 @pytest.mark.parametrize("fields, message", [
-    ({"algorithm": "ppo"}, "algorithm must be one of ddpg, tqc, crossq"),
+    ({"algorithm": "crossq"}, "algorithm must be one of ddpg, tqc"),
     ({"quantiles": 5, "drop_quantiles": 5}, "drop_quantiles must be from 0 to quantiles - 1"),
     ({"critics": 0}, "critics must be at least 1"),
     ({"critic_hidden": -1}, "critic_hidden must be a whole number >= 0"),
 ])
-def test_bad_sac_settings_are_refused_naming_them(fields, message):
+def test_bad_tqc_settings_are_refused_naming_them(fields, message):
     with pytest.raises(InvalidValue, match=message):
         HerConfig(**fields)
 
 
-def test_a_sac_learner_refuses_ddpgs_imitation_of_demonstrations():
+def test_tqc_refuses_ddpgs_imitation_of_demonstrations():
     with pytest.raises(InvalidValue, match="set bc_weight = 0"):
         TQC(DIMS, HerConfig(algorithm="tqc", demo_episodes=5, bc_weight=1.0))
     TQC(DIMS, HerConfig(algorithm="tqc", demo_episodes=5, bc_weight=0.0))
@@ -219,8 +217,6 @@ def test_bench_agent_sets_tqc_against_sb3_contribs_tqc_with_the_same_critics():
     figures = benchmark("test/PointReach-v0", {}, "point_env", config, target=0.6)
     for who in ("mimir", "sb3"):  # both learn the point env within three epochs
         assert figures[who]["reached"] and figures[who]["history"][0]["env_steps"] == 10 * 2 * 15
-    with pytest.raises(ValueError, match="SB3 side has DDPG and TQC, not crossq"):
-        benchmark("test/PointReach-v0", {}, "point_env", replace(config, algorithm="crossq"), learners=("sb3",))
 
 
 def test_sb3_contribs_tqc_is_given_our_critics():
