@@ -20,12 +20,13 @@ def test_demo_refuses_a_bad_lever_position(capsys):
 
 def test_bench_sim_writes_its_figures(tmp_path, capsys):
     path = tmp_path / "bench.json"
-    assert main(["bench", "sim", "--steps", "50", "--configurations", "20", "--json", str(path)]) == 0
+    assert main(["bench", "sim", "--steps", "50", "--repeats", "3", "--configurations", "20", "--json", str(path)]) == 0
     figures = json.loads(path.read_text())
     assert figures["kinematics"]["configurations"] == 20
     assert figures["kinematics"]["drake_vs_mujoco_max_m"] < 1e-9
-    assert figures["env_steps"] == 50
-    assert figures["env_steps_per_s"] > 0 and 0 < figures["env_to_raw_ratio"] <= 1.5
+    assert figures["env_steps"] == 50 and figures["repeats"] == 3
+    low, high = figures["env_to_raw_ratio_range"]
+    assert figures["env_steps_per_s"] > 0 and 0 < low <= figures["env_to_raw_ratio"] <= high <= 1.5
     assert "env / raw" in capsys.readouterr().out
 
 
