@@ -232,3 +232,21 @@ def test_sb3_contribs_tqc_is_given_our_critics():
     assert not hasattr(model.critic, "qf3") and critics[0][-1].out_features == 7  # three critics of 7 quantiles
     assert critics[0][0].out_features == 24 and model.actor.latent_pi[0].out_features == 16
     assert model.top_quantiles_to_drop_per_net == 1 and model.target_update_interval == 3
+
+
+def test_the_tqc_recipe_is_the_shipped_one_with_tqc_demonstrations_and_more_updates():
+    import argparse
+    from dataclasses import asdict
+
+    from mimir.cli.learn import add_training_options, resolve
+
+    parser = argparse.ArgumentParser()
+    add_training_options(parser)
+    folder = Path(__file__).resolve().parents[2] / "models" / "policies"
+    shipped, tqc = (resolve(parser.parse_args(["--config", str(folder / name)]))
+                    for name in ("lever_pull.toml", "lever_pull_tqc.toml"))
+    assert tqc.env_kwargs == shipped.env_kwargs and tqc.env == shipped.env
+    differences = {k: v for k, v in asdict(tqc.her).items() if asdict(shipped.her)[k] != v}
+    assert differences == {"algorithm": "tqc", "batches": 600, "target_updates": 60, "batch_size": 64,
+                           "random_eps": 0.0, "demo_episodes": 100, "demo_batch_size": 64, "bc_weight": 0.0}
+    TQC({"observation": 10, "goal": 1, "action": 4}, tqc.her)  # a learner it makes
