@@ -54,6 +54,12 @@ MUJOCO_SHAPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mj
 SWEEP_STEPS = 315  # lever angles the sweep is checked at: 0.01 rad apart, 1.2 mm at the handle's tip
 
 
+def _as_slice(ids: np.ndarray) -> slice | np.ndarray:
+    """Addresses in a row as the slice over them; others as they are."""
+    first = int(ids[0])
+    return slice(first, first + len(ids)) if np.array_equal(ids, np.arange(first, first + len(ids))) else ids
+
+
 def rig_model(workspace: Workspace = EMPTY) -> mujoco.MjModel:
     """The rig's MuJoCo model (models/rig.xml) with the workspace's obstacles standing in it, for
     simulating, rendering or planning on."""
@@ -88,9 +94,9 @@ class SimArm:
         self._lever_qpos = self.model.joint(scene.LEVER_JOINT).qposadr[0]
         self._lever_dof = self.model.joint(scene.LEVER_JOINT).dofadr[0]
         self._arm_ctrl = np.array([self.model.actuator(n).id for n in scene.ARM_JOINTS])
-        first = int(self._arm_ctrl[0])  # a slice where the actuators are in a row (they are): quicker to write through
-        in_a_row = np.array_equal(self._arm_ctrl, np.arange(first, first + len(self._arm_ctrl)))
-        self._arm_ctrl_slice = slice(first, first + len(self._arm_ctrl)) if in_a_row else self._arm_ctrl
+        # the same as slices, the addresses being in a row (they are): quicker to read and write through
+        self._arm_qpos_slice, self._arm_dof_slice, self._arm_ctrl_slice = (
+            _as_slice(ids) for ids in (self._arm_qpos, self._arm_dof, self._arm_ctrl))
         self._gripper_ctrl = self.model.actuator("gripper").id
         self._lever_body = self.model.body(scene.LEVER_BASE_BODY).id
         self._tool_site = self.model.site(scene.TOOL_SITE).id
@@ -155,12 +161,12 @@ class SimArm:
     # --- the Arm interface -------------------------------------------------------------
     def state(self) -> ArmState:
         qpos = self.data.qpos
-        return ArmState(q=qpos[self._arm_qpos], dq=self.data.qvel[self._arm_dof],  # indexing by arrays copies
+        return ArmState(q=qpos[self._arm_qpos_slice].copy(), dq=self.data.qvel[self._arm_dof_slice].copy(),
                         gripper=float(qpos[self._finger_qpos[0]]), timestamp=float(self.data.time))
 
     def joint_positions(self) -> np.ndarray:
         """The four joint angles (rad), a copy: `state().q` without the rest."""
-        return self.data.qpos[self._arm_qpos]
+        return self.data.qpos[self._arm_qpos_slice].copy()
 
     def move(self, q_target: np.ndarray, duration: float) -> None:
         q_target = np.asarray(q_target, dtype=float)
@@ -177,7 +183,7 @@ class SimArm:
     def follow(self, q_target: np.ndarray, duration: float) -> None:
         """`move` without its checks, for a caller whose targets are within the limits already (LeverPull
         clips each step's; the checks cost a tenth of what is not physics in its step)."""
-        self._profile = _Profile(self.data.ctrl[self._arm_ctrl], q_target, float(self.data.time), duration)
+        self._profile = _Profile(self.data.ctrl[self._arm_ctrl_slice], q_target, float(self.data.time), duration)
 
     def grip(self, width: float) -> None:
         low, high = omx.GRIPPER_RANGE
