@@ -70,7 +70,10 @@ def _train(args: argparse.Namespace) -> int:
     config = resolve(args).her
     budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
 
+    progressed = []  # whether a progress line is open on stderr
+
     def progress(state: dict) -> None:
+        progressed.append(True)
         success = state.get("test_success")
         print(f"\repoch {state['epoch']:>3}/{config.epochs} cycle {state.get('cycle', config.cycles):>3}/{config.cycles}"
               f"  test success {_figure(success, '.2f')}  reward {_figure(state.get('mean_reward'), '7.3f')}"
@@ -101,9 +104,11 @@ def _train(args: argparse.Namespace) -> int:
     try:
         policy, history = train(options, progress, checkpoint)
     except (KeyboardInterrupt, UserError):
-        print(file=sys.stderr)  # end the progress line: the interrupt's or the error's own line follows
+        if progressed:  # end the progress line: the interrupt's or the error's own line follows
+            print(file=sys.stderr)
         raise
-    print(file=sys.stderr)
+    if progressed:
+        print(file=sys.stderr)
     policy.meta["recipe"] = args.recipe_settings
     weights, meta = policy.save(args.out)
     plot = weights.with_suffix(".png")

@@ -190,3 +190,9 @@ def test_default_run_folders_made_in_one_second_are_each_a_run_s_own(tmp_path, m
     folders = [default_run_dir("demo") for _ in range(3)]
     assert [f.name for f in folders] == ["demo-20261222-101010", "demo-20261222-101010-2", "demo-20261222-101010-3"]
     assert all(f.is_dir() for f in folders)
+
+
+def test_training_that_cannot_start_says_so_in_one_line_without_a_blank_one(capsys):
+    assert main(["train", "--env-module", "no_such_module_here", "--num-envs", "1", "--env-steps", "10"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("mimir: cannot import")
