@@ -71,8 +71,7 @@ def make_env(env_id: str, env_kwargs: dict):
 
 def explore(agent: DDPG | Policy, rng: np.random.Generator, noise: float = 0.0, random_eps: float = 0.0):
     """The agent's (or a policy's) actions for a batch of observations, with Gaussian noise and
-    random actions; a policy that samples (TQC's) explores by its samples instead
-    of the noise."""
+    random actions; a policy that samples (TQC's) explores by its samples instead of the noise."""
     samples = isinstance(agent, Policy) and agent.sampling is not None
     added = 0.0 if samples else noise
 

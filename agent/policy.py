@@ -49,9 +49,9 @@ def policy_files(path: str | Path) -> tuple[Path, Path]:
 
 
 class Policy:
-    """A saved actor and its normalizers. `sampling` (TQC's whole actor: weights and
-    biases by layer, its outputs each action's mean and log std) makes a policy that explores by
-    sampling (`sample`); it is the learner's, never saved."""
+    """A saved actor and its normalizers. `sampling` (TQC's whole actor: weights and biases by layer,
+    its outputs each action's mean and log std) makes a policy that explores by sampling (`sample`);
+    it is the learner's, never saved."""
 
     def __init__(self, actor: Actor, normalizers: dict[str, np.ndarray], meta: dict,
                  sampling: tuple[tuple, tuple] | None = None):
