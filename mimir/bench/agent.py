@@ -190,6 +190,9 @@ def format_table(figures: dict) -> str:
     if not figures["mimir"]["reached"]:
         lines.append(f"mimir did not reach {figures['target']:.0%} test success within "
                      f"{_budget(figures)}: no ratio")
+    elif figures["ratio_is_lower_bound"] and ratio["env_steps"] < 1.0:  # SB3 stopped on its clock before our steps
+        lines.append(f"SB3 / mimir to {figures['target']:.0%} test success: wall-clock {ratio['wall_s']:.2f}x{bound}; "
+                     f"env steps unbounded (SB3 stopped after {figures['sb3']['env_steps']:,}, fewer than ours)")
     else:
         lines.append(f"SB3 / mimir to {figures['target']:.0%} test success: wall-clock {ratio['wall_s']:.2f}x, "
                      f"env steps {ratio['env_steps']:.2f}x{bound}")

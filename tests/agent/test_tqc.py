@@ -250,3 +250,18 @@ def test_the_tqc_recipe_is_the_shipped_one_with_tqc_demonstrations_and_more_upda
     assert differences == {"algorithm": "tqc", "batches": 600, "target_updates": 60, "batch_size": 64,
                            "random_eps": 0.0, "demo_episodes": 100, "demo_batch_size": 64, "bc_weight": 0.0}
     TQC({"observation": 10, "goal": 1, "action": 4}, tqc.her)  # a learner it makes
+
+
+def test_bench_agent_gives_no_env_step_bound_when_sb3_stopped_on_its_clock_first():
+    from mimir.bench.agent import format_table
+
+    run = lambda reached, steps, wall: {"reached": reached, "epochs": 2, "env_steps": steps, "wall_s": wall,  # noqa: E731
+                                        "best_success": 0.5, "history": []}
+    figures = {"target": 0.9, "epochs_budget": 300, "budget_s": 420.0, "mimir": run(True, 240_000, 407.0),
+               "sb3": run(False, 40_000, 478.0), "ratio_is_lower_bound": True,
+               "sb3_over_mimir": {"wall_s": 478.0 / 407.0, "env_steps": 40_000 / 240_000}}
+    line = format_table(figures).splitlines()[-1]
+    assert "wall-clock 1.17x (at least" in line and "env steps unbounded (SB3 stopped after 40,000" in line
+    figures["sb3"] = run(False, 480_000, 900.0)
+    figures["sb3_over_mimir"] = {"wall_s": 900.0 / 407.0, "env_steps": 2.0}
+    assert "env steps 2.00x (at least" in format_table(figures)
