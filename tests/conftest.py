@@ -10,6 +10,20 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 @pytest.fixture
+def shipped_recipe():
+    """(NAME, *flags) -> the settings `mimir train --config models/policies/NAME` trains with."""
+    import argparse
+    from pathlib import Path
+
+    from mimir.cli.learn import add_training_options, resolve
+
+    parser = argparse.ArgumentParser()
+    add_training_options(parser)
+    folder = Path(__file__).resolve().parent.parent / "models" / "policies"
+    return lambda name, *flags: resolve(parser.parse_args(["--config", str(folder / name), *flags]))
+
+
+@pytest.fixture
 def untrained_policy(tmp_path):
     """save(name, env_kwargs) -> path of an untrained policy with LeverPull's layout."""
     from agent.her import Actor

@@ -356,33 +356,19 @@ def test_a_training_recipe_sets_everything_and_flags_override_it(tmp_path):
     assert main(["train", "--config", str(recipe), "--out", str(out)]) == 2
 
 
-def test_the_shipped_recipe_reads():
-    import argparse
-
-    from mimir.cli.learn import add_training_options, resolve
-
-    parser = argparse.ArgumentParser()
-    add_training_options(parser)
-    shipped = Path(__file__).resolve().parents[2] / "models" / "policies" / "lever_pull.toml"
-    args = resolve(parser.parse_args(["--config", str(shipped)]))
+def test_the_shipped_recipe_reads(shipped_recipe):
+    args = shipped_recipe("lever_pull.toml")
     assert args.env_kwargs == {"safety_filter": True, "max_episode_steps": 200} and args.her.seed == 1
     assert args.her.epochs == 300 and args.her.overlap_rollouts
     # a flag turns off what the recipe turns on (Ray's workers cannot overlap the updates)
-    assert not resolve(parser.parse_args(["--config", str(shipped), "--no-overlap-rollouts"])).her.overlap_rollouts
+    assert not shipped_recipe("lever_pull.toml", "--no-overlap-rollouts").her.overlap_rollouts
 
 
-def test_the_varied_recipe_is_the_shipped_one_on_rigs_of_the_robustness_bench_s_spread():
-    import argparse
-
-    from mimir.cli.learn import add_training_options, resolve
+def test_the_varied_recipe_is_the_shipped_one_on_rigs_of_the_robustness_bench_s_spread(shipped_recipe):
     from sim.lever_pull import LeverPullConfig
     from sim.variation import WIDE
 
-    parser = argparse.ArgumentParser()
-    add_training_options(parser)
-    folder = Path(__file__).resolve().parents[2] / "models" / "policies"
-    shipped, varied = (resolve(parser.parse_args(["--config", str(folder / name)]))
-                       for name in ("lever_pull.toml", "lever_pull_varied.toml"))
+    shipped, varied = shipped_recipe("lever_pull.toml"), shipped_recipe("lever_pull_varied.toml")
     assert LeverPullConfig.from_table({"variation": varied.env_kwargs["variation"]}).variation == WIDE
     assert {k: v for k, v in varied.env_kwargs.items() if k != "variation"} == shipped.env_kwargs
     assert varied.her == shipped.her

@@ -234,17 +234,10 @@ def test_sb3_contribs_tqc_is_given_our_critics():
     assert model.top_quantiles_to_drop_per_net == 1 and model.target_update_interval == 3
 
 
-def test_the_tqc_recipe_is_the_shipped_one_with_tqc_demonstrations_and_more_updates():
-    import argparse
+def test_the_tqc_recipe_is_the_shipped_one_with_tqc_demonstrations_and_more_updates(shipped_recipe):
     from dataclasses import asdict
 
-    from mimir.cli.learn import add_training_options, resolve
-
-    parser = argparse.ArgumentParser()
-    add_training_options(parser)
-    folder = Path(__file__).resolve().parents[2] / "models" / "policies"
-    shipped, tqc = (resolve(parser.parse_args(["--config", str(folder / name)]))
-                    for name in ("lever_pull.toml", "lever_pull_tqc.toml"))
+    shipped, tqc = shipped_recipe("lever_pull.toml"), shipped_recipe("lever_pull_tqc.toml")
     assert tqc.env_kwargs == shipped.env_kwargs and tqc.env == shipped.env
     differences = {k: v for k, v in asdict(tqc.her).items() if asdict(shipped.her)[k] != v}
     assert differences == {"algorithm": "tqc", "batches": 600, "target_updates": 60, "batch_size": 64,
