@@ -88,15 +88,13 @@ class SimArm:
         self.workspace = workspace
         self.model = rig_model(workspace)
         self.data = mujoco.MjData(self.model)
-        self._arm_qpos = np.array([self.model.joint(n).qposadr[0] for n in scene.ARM_JOINTS])
-        self._arm_dof = np.array([self.model.joint(n).dofadr[0] for n in scene.ARM_JOINTS])
+        # as slices where the addresses are in a row (they are): quicker to read and write through than arrays
+        self._arm_qpos = _as_slice(np.array([self.model.joint(n).qposadr[0] for n in scene.ARM_JOINTS]))
+        self._arm_dof = _as_slice(np.array([self.model.joint(n).dofadr[0] for n in scene.ARM_JOINTS]))
         self._finger_qpos = np.array([self.model.joint(n).qposadr[0] for n in scene.FINGER_JOINTS])
         self._lever_qpos = self.model.joint(scene.LEVER_JOINT).qposadr[0]
         self._lever_dof = self.model.joint(scene.LEVER_JOINT).dofadr[0]
-        self._arm_ctrl = np.array([self.model.actuator(n).id for n in scene.ARM_JOINTS])
-        # the same as slices, the addresses being in a row (they are): quicker to read and write through
-        self._arm_qpos_slice, self._arm_dof_slice, self._arm_ctrl_slice = (
-            _as_slice(ids) for ids in (self._arm_qpos, self._arm_dof, self._arm_ctrl))
+        self._arm_ctrl = _as_slice(np.array([self.model.actuator(n).id for n in scene.ARM_JOINTS]))
         self._gripper_ctrl = self.model.actuator("gripper").id
         self._lever_body = self.model.body(scene.LEVER_BASE_BODY).id
         self._tool_site = self.model.site(scene.TOOL_SITE).id
@@ -161,12 +159,12 @@ class SimArm:
     # --- the Arm interface -------------------------------------------------------------
     def state(self) -> ArmState:
         qpos = self.data.qpos
-        return ArmState(q=qpos[self._arm_qpos_slice].copy(), dq=self.data.qvel[self._arm_dof_slice].copy(),
+        return ArmState(q=qpos[self._arm_qpos].copy(), dq=self.data.qvel[self._arm_dof].copy(),
                         gripper=float(qpos[self._finger_qpos[0]]), timestamp=float(self.data.time))
 
     def joint_positions(self) -> np.ndarray:
         """The four joint angles (rad), a copy: `state().q` without the rest."""
-        return self.data.qpos[self._arm_qpos_slice].copy()
+        return self.data.qpos[self._arm_qpos].copy()
 
     def move(self, q_target: np.ndarray, duration: float) -> None:
         q_target = np.asarray(q_target, dtype=float)
@@ -183,7 +181,7 @@ class SimArm:
     def follow(self, q_target: np.ndarray, duration: float) -> None:
         """`move` without its checks, for a caller whose targets are within the limits already (LeverPull
         clips each step's; the checks cost a tenth of what is not physics in its step)."""
-        self._profile = _Profile(self.data.ctrl[self._arm_ctrl_slice], q_target, float(self.data.time), duration)
+        self._profile = _Profile(self.data.ctrl[self._arm_ctrl], q_target, float(self.data.time), duration)
 
     def grip(self, width: float) -> None:
         low, high = omx.GRIPPER_RANGE
@@ -211,7 +209,7 @@ class SimArm:
         if profile is None:
             mujoco.mj_step(model, data, nstep=steps)
             return
-        ctrl, arm = data.ctrl, self._arm_ctrl_slice
+        ctrl, arm = data.ctrl, self._arm_ctrl
         while steps > 0:
             chunk = min(steps, self._substeps_per_update)
             ctrl[arm] = profile.at(data.time + chunk * timestep)
