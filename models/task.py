@@ -128,27 +128,16 @@ class Settled:
         return span >= RATE_WINDOW - 1e-9 and abs(seen[-1][1] - seen[0][1]) <= SETTLED_RATE * span
 
 
-def reward(kind: str, achieved_goal, desired_goal, ee_lever_distance=None) -> np.ndarray:
+def reward(kind: str, achieved_goal, desired_goal, ee_lever_distance=None) -> np.ndarray | float:
     """Sparse (thesis eq. 3.3: 0 at the goal, else -1) or dense (eq. 3.2: -1 - goal error - the tool's
-    distance to the lever hinge), vectorised over leading axes."""
-    if type(achieved_goal) is float and type(desired_goal) is float:  # one step's: no arrays to make
-        return _step_reward(kind, abs(achieved_goal - desired_goal), ee_lever_distance)
-    error = goal_error(achieved_goal, desired_goal)
+    distance to the lever hinge), vectorised over leading axes; one step's floats give a float, with
+    no arrays made."""
+    one_step = type(achieved_goal) is float and type(desired_goal) is float
+    error = abs(achieved_goal - desired_goal) if one_step else goal_error(achieved_goal, desired_goal)
     if kind == "sparse":
-        return -(error > SUCCESS_THRESHOLD).astype(np.float64)
+        return (-1.0 if error > SUCCESS_THRESHOLD else 0.0) if one_step else -(error > SUCCESS_THRESHOLD).astype(np.float64)
     if kind == "dense":
         if ee_lever_distance is None:
             raise InvalidValue("the dense reward needs the tool's distance to the lever (info['ee_lever_distance'])")
-        return -1.0 - error - np.asarray(ee_lever_distance, dtype=float)
-    raise InvalidValue(f"reward {kind!r} is not one of {REWARDS}")
-
-
-def _step_reward(kind: str, error: float, ee_lever_distance) -> float:
-    """`reward` of one step, its goal error given, in Python floats."""
-    if kind == "sparse":
-        return -1.0 if error > SUCCESS_THRESHOLD else 0.0
-    if kind == "dense":
-        if ee_lever_distance is None:
-            raise InvalidValue("the dense reward needs the tool's distance to the lever (info['ee_lever_distance'])")
-        return -1.0 - error - float(ee_lever_distance)
+        return -1.0 - error - (float(ee_lever_distance) if one_step else np.asarray(ee_lever_distance, dtype=float))
     raise InvalidValue(f"reward {kind!r} is not one of {REWARDS}")
