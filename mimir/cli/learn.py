@@ -70,10 +70,11 @@ def _train(args: argparse.Namespace) -> int:
     config = resolve(args).her
     budget_s = math.inf if args.minutes is None else 60.0 * args.minutes
 
-    progressed = []  # whether a progress line is open on stderr
+    progressed = False  # whether a progress line is open on stderr
 
     def progress(state: dict) -> None:
-        progressed.append(True)
+        nonlocal progressed
+        progressed = True
         success = state.get("test_success")
         print(f"\repoch {state['epoch']:>3}/{config.epochs} cycle {state.get('cycle', config.cycles):>3}/{config.cycles}"
               f"  test success {_figure(success, '.2f')}  reward {_figure(state.get('mean_reward'), '7.3f')}"
