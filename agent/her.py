@@ -204,11 +204,55 @@ def _column(values) -> np.ndarray:
     return np.asarray(values, dtype=np.float32).reshape(-1, 1)
 
 
-class DDPG:
+class NormalisedInputs:
+    """What a learner's networks see: the observation and the goal, each through its running
+    normaliser; a sampled batch made into a step's arrays; the normalisers' sums a resumed run needs.
+    The learners (DDPG, agent.tqc.TQC) share it."""
+
+    def __init__(self, dims: dict[str, int], config: HerConfig):
+        norm = (config.clip_obs, config.clip_range, config.std_floor)
+        self.obs_norm = Normalizer(dims["observation"], *norm)
+        self.goal_norm = Normalizer(dims["goal"], *norm)
+
+    def inputs(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        return np.concatenate([self.obs_norm(obs), self.goal_norm(goal)], axis=-1).astype(np.float32)
+
+    def arrays(self, batch: dict) -> dict[str, np.ndarray]:
+        """A sampled batch as `step` takes it: the inputs normalised, all float32. The normalisers
+        stand still through a cycle's updates, so a cycle's batches can be made in one go."""
+        return {"x": self.inputs(batch["obs"], batch["goal"]), "x_next": self.inputs(batch["next_obs"], batch["goal"]),
+                "action": np.asarray(batch["action"], dtype=np.float32),
+                "return": _column(batch["return"]), "discount": _column(batch["discount"])}
+
+    def normalizer_sums(self) -> dict[str, torch.Tensor]:
+        return {f"{norm}.{k}": torch.as_tensor(v) for norm in ("obs_norm", "goal_norm")
+                for k, v in getattr(self, norm).sums().items()}
+
+    def load_normalizer_sums(self, sums: dict[str, torch.Tensor]) -> None:
+        for norm in ("obs_norm", "goal_norm"):
+            getattr(self, norm).load_sums({k: sums[f"{norm}.{k}"].numpy() for k in ("total", "total_sq", "count")})
+
+
+def load_networks(nets: dict[str, nn.Module], state: dict) -> None:
+    """A training state's weights into these networks, each first checked to be the shape it was
+    trained with (into the modules in place: the Layers' arrays that are their parameters follow)."""
+    for name, net in nets.items():
+        theirs = {k: tuple(v.shape) for k, v in state[name].items()}
+        ours = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+        if theirs != ours:
+            raise InvalidValue(f"this training state's {name} is another network ({_shape(theirs)}) than the "
+                               f"one asked for ({_shape(ours)}): resume with the sizes it was trained with, "
+                               f"or train anew into another --out")
+    for name, net in nets.items():
+        net.load_state_dict(state[name])
+
+
+class DDPG(NormalisedInputs):
     """DDPG's networks as torch modules (what a policy is made of), trained by compiled arithmetic
     on their weights (agent.arrays)."""
 
     def __init__(self, dims: dict[str, int], config: HerConfig):
+        super().__init__(dims, config)
         self.config = config
         torch.manual_seed(config.seed)
         inputs = dims["observation"] + dims["goal"]
@@ -220,23 +264,10 @@ class DDPG:
         self.layers = {name: Layers(getattr(self, name).net) for name in NETWORKS}
         self.adam = {"actor": Adam(self.layers["actor"], config.lr_actor),
                      "critic": Adam(self.layers["critic"], config.lr_critic)}
-        norm = (config.clip_obs, config.clip_range, config.std_floor)
-        self.obs_norm = Normalizer(dims["observation"], *norm)
-        self.goal_norm = Normalizer(dims["goal"], *norm)
-
-    def inputs(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        return np.concatenate([self.obs_norm(obs), self.goal_norm(goal)], axis=-1).astype(np.float32)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         return self.actor(torch.from_numpy(self.inputs(obs, goal))).numpy()
-
-    def arrays(self, batch: dict) -> dict[str, np.ndarray]:
-        """A sampled batch as `step` takes it: the inputs normalised, all float32. The normalisers
-        stand still through a cycle's updates, so a cycle's batches can be made in one go."""
-        return {"x": self.inputs(batch["obs"], batch["goal"]), "x_next": self.inputs(batch["next_obs"], batch["goal"]),
-                "action": np.asarray(batch["action"], dtype=np.float32),
-                "return": _column(batch["return"]), "discount": _column(batch["discount"])}
 
     def update(self, batch: dict, demo: dict | None = None) -> UpdateStats:
         """One gradient step of critic and actor on the sampled `batch` (and the demonstration batch
@@ -256,9 +287,8 @@ class DDPG:
     def training_state(self) -> dict:
         """Everything a resumed run needs: the four networks, the optimisers, the normalizers' sums."""
         nets = {name: getattr(self, name).state_dict() for name in NETWORKS}
-        sums = {f"{norm}.{k}": torch.as_tensor(v) for norm in ("obs_norm", "goal_norm")
-                for k, v in getattr(self, norm).sums().items()}
-        return {**nets, "adam": {name: adam.state() for name, adam in self.adam.items()}, "normalizers": sums}
+        return {**nets, "adam": {name: adam.state() for name, adam in self.adam.items()},
+                "normalizers": self.normalizer_sums()}
 
     def load_training_state(self, state: dict) -> None:
         if "algorithm" in state:
@@ -267,20 +297,10 @@ class DDPG:
         if "adam" not in state:
             raise InvalidValue("this training state holds torch's optimisers (saved by an older mimir) and cannot "
                                "be resumed: train anew into another --out")
-        for name in NETWORKS:
-            theirs = {k: tuple(v.shape) for k, v in state[name].items()}
-            ours = {k: tuple(v.shape) for k, v in getattr(self, name).state_dict().items()}
-            if theirs != ours:
-                raise InvalidValue(f"this training state's {name} is another network ({_shape(theirs)}) than the "
-                                   f"one asked for ({_shape(ours)}): resume with the sizes it was trained with, "
-                                   f"or train anew into another --out")
-        for name in NETWORKS:
-            getattr(self, name).load_state_dict(state[name])
+        load_networks({name: getattr(self, name) for name in NETWORKS}, state)
         for name, adam in self.adam.items():
             adam.load(state["adam"][name])
-        for norm in ("obs_norm", "goal_norm"):
-            getattr(self, norm).load_sums({k: state["normalizers"][f"{norm}.{k}"].numpy()
-                                           for k in ("total", "total_sq", "count")})
+        self.load_normalizer_sums(state["normalizers"])
 
     def update_targets(self) -> None:
         for name in ("actor", "critic"):

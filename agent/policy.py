@@ -63,9 +63,7 @@ class Policy:
         self._clip_obs, self._clip_range = meta["clip_obs"], meta["clip_range"]
         # the actor's weights for agent.arrays.act: one small forward pass costs microseconds, not
         # torch's overhead
-        linears = [m for m in actor.net if isinstance(m, torch.nn.Linear)]
-        self._weights = tuple(m.weight.detach().numpy().astype(np.float64) for m in linears)
-        self._biases = tuple(m.bias.detach().numpy().astype(np.float64) for m in linears)
+        self._weights, self._biases = layer_arrays(actor.net)
 
     @property
     def env_id(self) -> str:
@@ -73,23 +71,25 @@ class Policy:
 
     def act(self, observation: dict) -> np.ndarray:
         """The action for a dict observation (or a vector env's batch of them), deterministic, no gradients."""
-        obs = np.asarray(observation["observation"], dtype=np.float64)
-        goal = np.asarray(observation["desired_goal"], dtype=np.float64)
-        rows = obs.shape[:-1]
-        action = act(self._weights, self._biases, obs.reshape(-1, obs.shape[-1]), goal.reshape(-1, goal.shape[-1]),
-                     self._obs_mean, self._obs_std, self._goal_mean, self._goal_std, self._clip_obs, self._clip_range)
-        return action.reshape(*rows, -1)
+        rows, inputs = self._inputs(observation)
+        return act(self._weights, self._biases, *inputs).reshape(*rows, -1)
 
     def sample(self, observation: dict, rng: np.random.Generator) -> np.ndarray:
         """An action drawn for each observation from the squashed Gaussian of the `sampling` actor."""
-        obs = np.asarray(observation["observation"], dtype=np.float64)
-        goal = np.asarray(observation["desired_goal"], dtype=np.float64)
-        raw = outputs(*self.sampling, obs.reshape(-1, obs.shape[-1]), goal.reshape(-1, goal.shape[-1]),
-                      self._obs_mean, self._obs_std, self._goal_mean, self._goal_std, self._clip_obs, self._clip_range)
+        rows, inputs = self._inputs(observation)
+        raw = outputs(*self.sampling, *inputs)
         actions = raw.shape[1] // 2
         std = np.exp(np.clip(raw[:, actions:], *LOG_STD_RANGE))
         drawn = np.tanh(raw[:, :actions] + std * rng.standard_normal((len(raw), actions)))
-        return drawn.reshape(*obs.shape[:-1], actions)
+        return drawn.reshape(*rows, actions)
+
+    def _inputs(self, observation: dict) -> tuple[tuple, tuple]:
+        """The observation's leading shape, and what agent.arrays' act and outputs take after the
+        actor's weights: its rows of observations and goals, the normalisers' statistics and clips."""
+        obs = np.asarray(observation["observation"], dtype=np.float64)
+        goal = np.asarray(observation["desired_goal"], dtype=np.float64)
+        return obs.shape[:-1], (obs.reshape(-1, obs.shape[-1]), goal.reshape(-1, goal.shape[-1]), self._obs_mean,
+                                self._obs_std, self._goal_mean, self._goal_std, self._clip_obs, self._clip_range)
 
     def reset(self, observation: dict) -> None:
         """A policy keeps nothing between steps (models.Agent)."""
@@ -153,6 +153,13 @@ class Policy:
         except (AttributeError, KeyError, RuntimeError, TypeError):
             raise InvalidValue(f"{weights} does not hold the actor and normalizers {meta_path} describes") from None
         return cls(actor, normalizers, meta)
+
+
+def layer_arrays(net: torch.nn.Module) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+    """An MLP's linear layers' weights and biases, each a float64 copy, as agent.arrays' passes take them."""
+    linears = [m for m in net if isinstance(m, torch.nn.Linear)]
+    return (tuple(m.weight.detach().numpy().astype(np.float64) for m in linears),
+            tuple(m.bias.detach().numpy().astype(np.float64) for m in linears))
 
 
 def tensor_bytes(tensors) -> bytes:

@@ -20,13 +20,14 @@ from torch import nn
 
 from agent.arrays import Adam, Layers, tqc_step
 from agent.config import HerConfig
-from agent.her import Actor, Normalizer, UpdateStats, mlp
+from agent.her import Actor, NormalisedInputs, UpdateStats, load_networks, mlp
+from agent.policy import layer_arrays
 from models.errors import InvalidValue
 
 HUBER_KAPPA = 1.0  # the quantile Huber loss is quadratic within this of a target atom
 
 
-class TQC:
+class TQC(NormalisedInputs):
     """TQC's networks as torch modules (the actor: each action's mean, then its log std; the critics
     and their targets), trained by compiled arithmetic on their weights (agent.arrays: Layers, Adam),
     the temperature's logarithm by the same Adam on one number. The same interface to training as
@@ -36,6 +37,7 @@ class TQC:
         if config.demo_episodes and config.bc_weight:
             raise InvalidValue("bc_weight is DDPG's imitation of demonstrations; TQC learns from them as a share "
                                "of each batch alone: set bc_weight = 0")
+        super().__init__(dims, config)
         self.config = config
         torch.manual_seed(config.seed)
         self.actions = dims["action"]
@@ -57,9 +59,6 @@ class TQC:
         self.kept_atoms = config.critics * (config.quantiles - config.drop_quantiles)  # the target keeps the lowest
         self.generator = torch.Generator().manual_seed(config.seed)  # the actor's samples in updates
         self.updates = 0
-        norm = (config.clip_obs, config.clip_range, config.std_floor)
-        self.obs_norm = Normalizer(dims["observation"], *norm)
-        self.goal_norm = Normalizer(dims["goal"], *norm)
 
     @property
     def alpha(self) -> float:
@@ -71,7 +70,7 @@ class TQC:
         actor = Actor(self.input_size, self.actions, self.config.hidden, self.config.layers)
         theirs = [m for m in actor.net if isinstance(m, nn.Linear)]
         with torch.no_grad():
-            for mine, copy_to in zip(self._linears(), theirs):
+            for mine, copy_to in zip((m for m in self.policy_net if isinstance(m, nn.Linear)), theirs):
                 rows = slice(0, copy_to.out_features)
                 copy_to.weight.copy_(mine.weight[rows])
                 copy_to.bias.copy_(mine.bias[rows])
@@ -79,27 +78,12 @@ class TQC:
 
     def sampling_weights(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
         """The whole actor's weights and biases (its outputs: mean and log std), as a Policy samples with them."""
-        linears = self._linears()
-        return (tuple(m.weight.detach().numpy().astype(np.float64) for m in linears),
-                tuple(m.bias.detach().numpy().astype(np.float64) for m in linears))
-
-    def _linears(self) -> list[nn.Linear]:
-        return [m for m in self.policy_net if isinstance(m, nn.Linear)]
-
-    def inputs(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        return np.concatenate([self.obs_norm(obs), self.goal_norm(goal)], axis=-1).astype(np.float32)
+        return layer_arrays(self.policy_net)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         outputs = self.policy_net(torch.from_numpy(self.inputs(obs, goal)))
         return torch.tanh(outputs[:, :self.actions]).numpy()
-
-    def arrays(self, batch: dict) -> dict[str, np.ndarray]:
-        """A sampled batch as `step` takes it (as DDPG.arrays)."""
-        return {"x": self.inputs(batch["obs"], batch["goal"]), "x_next": self.inputs(batch["next_obs"], batch["goal"]),
-                "action": np.asarray(batch["action"], dtype=np.float32),
-                "return": np.asarray(batch["return"], dtype=np.float32).reshape(-1, 1),
-                "discount": np.asarray(batch["discount"], dtype=np.float32).reshape(-1, 1)}
 
     def step(self, batch: dict[str, np.ndarray], demos: int = 0) -> UpdateStats:
         """One update of the critics on the batch (its demonstrations are rows like any other), and
@@ -128,26 +112,18 @@ class TQC:
     def training_state(self) -> dict:
         """Everything a resumed run needs: the networks, the temperature, the optimisers, the draws'
         generator, the normalizers' sums."""
-        sums = {f"{norm}.{k}": torch.as_tensor(v) for norm in ("obs_norm", "goal_norm")
-                for k, v in getattr(self, norm).sums().items()}
         adams = {"actor": self.adam["actor"].state(), "alpha": self.adam["alpha"].state(),
                  **{f"critic{i}": adam.state() for i, adam in enumerate(self.adam["critics"])}}
         return {"algorithm": "tqc", **{name: net.state_dict() for name, net in self._nets().items()},
                 "log_alpha": torch.from_numpy(self.log_alpha.values.copy()), "adam": adams,
-                "updates": torch.tensor(self.updates), "generator": self.generator.get_state(), "normalizers": sums}
+                "updates": torch.tensor(self.updates), "generator": self.generator.get_state(),
+                "normalizers": self.normalizer_sums()}
 
     def load_training_state(self, state: dict) -> None:
         if state.get("algorithm") != "tqc":
             raise InvalidValue(f"this training state is {state.get('algorithm', 'ddpg')}'s, not tqc's: resume with "
                                f"the algorithm it was trained with, or train anew into another --out")
-        nets = self._nets()
-        for name, net in nets.items():
-            theirs = {k: tuple(v.shape) for k, v in state[name].items()}
-            if theirs != {k: tuple(v.shape) for k, v in net.state_dict().items()}:
-                raise InvalidValue(f"this training state's {name} is another network than the one asked for: "
-                                   f"resume with the sizes it was trained with, or train anew into another --out")
-        for name, net in nets.items():  # into the modules, whose parameters the Layers' arrays are
-            net.load_state_dict(state[name])
+        load_networks(self._nets(), state)
         self.log_alpha.values[:] = state["log_alpha"].numpy()
         self.adam["actor"].load(state["adam"]["actor"])
         self.adam["alpha"].load(state["adam"]["alpha"])
@@ -155,6 +131,4 @@ class TQC:
             adam.load(state["adam"][f"critic{i}"])
         self.updates = int(state["updates"])
         self.generator.set_state(state["generator"])
-        for norm in ("obs_norm", "goal_norm"):
-            getattr(self, norm).load_sums({k: state["normalizers"][f"{norm}.{k}"].numpy()
-                                           for k in ("total", "total_sq", "count")})
+        self.load_normalizer_sums(state["normalizers"])
